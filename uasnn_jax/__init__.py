@@ -1,0 +1,19 @@
+"""uasnn_jax: a differentiable JAX simulator of an underwater acoustic sensor network node
+under the fault-tolerant prescribed-performance controller (TSPPC) of Qin et al."""
+
+from ._pytree import replace
+from .controller import SIGMA
+from .current import OceanCurrent, paper_current
+from .envelope import Envelope, exponential_envelope, finite_time_envelope, paper_envelope
+from .gains import Gains, make_gains, paper_gains
+from .kinematics import AXES, kinematics, kinematics_inv
+from .lyapunov import kappa1, kappa2, kappa3
+from .rollout import Metrics, Observation, Rollout, Status, simulate
+from .scenario import Scenario, paper_scenario
+from .summary import summarize
+from .thrusters import (FaultProfile, abrupt_fault, fault_effectiveness, incipient_fault,
+                        intermittent_fault, no_fault, thruster_matrix)
+from .trajectory import Trajectory, spiral, straight_line
+from .vehicle import VehicleParams, coriolis, nominal_vehicle, perturb
+
+__version__ = "0.1.0"

@@ -1,0 +1,113 @@
+"""The closed-loop vector field: vehicle + TSPPC/PPC, one RK4 stage (SPEC §5, §8).
+
+Integrated state x = [η, ν, z_D, I_s] (24,); z_a is held constant within a step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass
+from .controller import control_law, nominal_model, observer_estimate, observer_rhs
+from .current import body_current
+from .envelope import band, envelope
+from .kinematics import kinematics, kinematics_inv
+from .thrusters import fault_effectiveness, saturate
+from .trajectory import desired, desired_pose
+from .transform import clamp_to_band, error_state
+from .vehicle import acceleration, mass_matrix
+
+
+@pytree_dataclass
+class LoopConstants:
+    """What a rollout computes once from its scenario."""
+
+    M_truth_inv: jnp.ndarray  # (M_RB + M_A)⁻¹ of the truth model
+    M0: jnp.ndarray  # nominal M₀
+    M0_inv: jnp.ndarray
+    B0_pinv: jnp.ndarray  # B₀ᵀ (B₀ B₀ᵀ)⁻¹
+    lo: jnp.ndarray  # (6,) band of z = e/ρ, (4)
+    hi: jnp.ndarray
+
+
+def loop_constants(sc) -> LoopConstants:
+    M0 = mass_matrix(sc.nominal)
+    B0 = sc.B0
+    t0 = jnp.zeros_like(sc.dt)
+    lo, hi = band(sc.envelope, sc.eta0 - desired_pose(sc.trajectory, t0))
+    return LoopConstants(
+        M_truth_inv=jnp.linalg.inv(mass_matrix(sc.truth)),
+        M0=M0,
+        M0_inv=jnp.linalg.inv(M0),
+        B0_pinv=B0.T @ jnp.linalg.inv(B0 @ B0.T),
+        lo=lo,
+        hi=hi,
+    )
+
+
+def pack(eta, nu, z_D, I_s):
+    return jnp.concatenate([eta, nu, z_D, I_s])
+
+
+def unpack(x):
+    return x[0:6], x[6:12], x[12:18], x[18:24]
+
+
+@pytree_dataclass
+class StageOutput:
+    """Everything the loop computes at one (t, x) besides ẋ."""
+
+    eta_d: jnp.ndarray
+    e: jnp.ndarray  # η − η_d (unclamped)
+    rho: jnp.ndarray
+    epsilon: jnp.ndarray
+    s: jnp.ndarray
+    r: jnp.ndarray
+    r_dot: jnp.ndarray
+    u: jnp.ndarray  # (8,) commanded
+    u_c: jnp.ndarray  # (8,) saturated
+    H: jnp.ndarray  # (6, 8)
+    D: jnp.ndarray  # true lumped uncertainty, ë − G − H u_c
+    D_hat: jnp.ndarray
+    k_fault: jnp.ndarray  # (8,)
+
+
+def closed_loop_rhs(t, x, z_a, sc, gains, const: LoopConstants):
+    """ẋ = [η̇, ν̇, ż_D, s] and the stage's outputs."""
+    eta, nu, z_D, I_s = unpack(x)
+    eta_d, eta_d_dot, eta_d_ddot = desired(sc.trajectory, t)
+    rho, rho_dot, rho_ddot = envelope(sc.envelope, t)
+    J = kinematics(eta)
+    eta_dot = J @ nu
+    J_dot = jax.jvp(kinematics, (eta,), (eta_dot,))[1]
+    e = eta - eta_d
+    e_dot = eta_dot - eta_d_dot
+    e_c = clamp_to_band(e / rho, const.lo, const.hi) * rho
+    err = error_state(e_c, e_dot, rho, rho_dot, rho_ddot, const.lo, const.hi, gains.lam)
+
+    G, H = nominal_model(sc.nominal, const.M0_inv, sc.B0, eta, nu, J, J_dot, eta_d_ddot)
+    D_hat = observer_estimate(gains, z_D, err.s, I_s)
+    H_pinv = const.B0_pinv @ (const.M0 @ kinematics_inv(eta))
+    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, H_pinv)
+    u_c = saturate(u, sc.u_max)
+    H_u_c = H @ u_c
+    z_D_dot = observer_rhs(gains, err, z_D, I_s, G, H_u_c)
+
+    k_fault = fault_effectiveness(sc.fault, t)
+    tau = sc.B0 @ ((1.0 - k_fault) * u_c)
+    nu_c, nu_c_dot = body_current(sc.current, t, eta, nu)
+    nu_dot = acceleration(sc.truth, const.M_truth_inv, eta, nu, tau, nu_c, nu_c_dot)
+    D = J @ nu_dot + J_dot @ nu - eta_d_ddot - G - H_u_c
+
+    x_dot = pack(eta_dot, nu_dot, z_D_dot, err.s)
+    out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, H, D, D_hat, k_fault)
+    return x_dot, out
+
+
+def initial_state(sc, gains, const: LoopConstants):
+    """x(0) = [η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0] so that D̂(0) = 0 (SPEC §5)."""
+    zero = jnp.zeros_like(sc.eta0)
+    x = pack(sc.eta0, sc.nu0, zero, zero)
+    _, out = closed_loop_rhs(jnp.zeros_like(sc.dt), x, zero, sc, gains, const)
+    return pack(sc.eta0, sc.nu0, -gains.K1 * out.s, zero)

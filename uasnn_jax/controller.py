@@ -1,0 +1,61 @@
+"""TSPPC (the paper's (20), (23)–(25), SPEC §5) and the PPC baseline (SPEC §6).
+
+The baseline is the same law with the exponential envelope (3) and the auxiliary system
+switched off (``aux_enabled = 0``: K₄ z_a dropped, z_a ≡ 0); both are data, not branches.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .vehicle import passive_force
+
+SIGMA = 1e-3  # σ of (23), SPEC §5 default
+
+
+def nominal_model(nominal, M0_inv, B0, eta, nu, J, J_dot, eta_d_ddot):
+    """(20): ë = G + H u_c + D with
+    G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d and H = J M₀⁻¹ B₀."""
+    zero = jnp.zeros_like(nu)
+    JM = J @ M0_inv
+    G = J_dot @ nu + JM @ passive_force(nominal, eta, nu, zero, zero) - eta_d_ddot
+    return G, JM @ B0
+
+
+def observer_estimate(gains, z_D, s, I_s):
+    """(24) D̂ = z_D + K₁ s + P ∫s."""
+    return z_D + gains.K1 * s + gains.P * I_s
+
+
+def observer_rhs(gains, err, z_D, I_s, G, H_u_c):
+    """(24) ż_D = −L z_D − L (G + H u_c + R⁻¹V + K₁ s + P ∫s), L = K₁ R."""
+    L = gains.K1 * err.r
+    return -L * z_D - L * (G + H_u_c + err.V / err.r + gains.K1 * err.s + gains.P * I_s)
+
+
+def control_law(gains, err, G, D_hat, z_a, aux_enabled, H_pinv):
+    """(25) u = H⁺ (−R⁻¹V − G − K₂ s − K₄ z_a − D̂), H⁺ = B₀⁺ M₀ J⁻¹ (minimum-norm)."""
+    return H_pinv @ (-err.V / err.r - G - gains.K2 * err.s - aux_enabled * gains.K4 * z_a - D_hat)
+
+
+def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
+    """One step of the auxiliary system (23), linearly implicit (SPEC §5).
+
+    ‖z_a‖ ≥ σ:  z_a,i ← (z_a,i − dt (HΔu)_i) / (1 + dt (K₃,i + c)),  c = ‖H‖²‖Δu‖²/(2‖z_a‖²)
+    ‖z_a‖ < σ:  unchanged (the paper), or z_a ← z_a − dt HΔu (the documented variant).
+    ‖H‖ is the Frobenius norm. H, Δu, z_a are taken at the start of the step.
+    """
+    norm2 = jnp.sum(z_a**2)
+    active = norm2 >= sigma**2
+    safe_norm2 = jnp.where(active, norm2, 1.0)
+    H_du = H @ delta_u
+    c = jnp.sum(H**2) * jnp.sum(delta_u**2) / (2.0 * safe_norm2)
+    implicit = (z_a - dt * H_du) / (1.0 + dt * (K3 + c))
+    below = jnp.where(aux_variant > 0.5, z_a - dt * H_du, z_a)
+    updated = jnp.where(active, implicit, below)
+    return jnp.where(aux_enabled > 0.5, updated, z_a)
+
+
+def initial_aux_state(sigma, aux_enabled, like):
+    """z_a(0) = (2σ/√6)(1, …, 1) (Remark 7), or 0 without the auxiliary system."""
+    return jnp.ones_like(like) * (2.0 * sigma / jnp.sqrt(6.0)) * aux_enabled

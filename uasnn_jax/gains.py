@@ -1,0 +1,34 @@
+"""Controller and observer gains (Table 4), per-axis diagonals, and the static checks."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass
+
+# Table 4 (each times I₆)
+PAPER_GAINS = dict(lam=0.125, P=0.1, K1=0.5, K2=0.8, K3=0.6, K4=0.1)
+
+
+@pytree_dataclass
+class Gains:
+    """λ, P, K₁ … K₄ of (18), (23)–(25) as per-axis diagonals, each (6,)."""
+
+    lam: jnp.ndarray
+    P: jnp.ndarray
+    K1: jnp.ndarray
+    K2: jnp.ndarray
+    K3: jnp.ndarray
+    K4: jnp.ndarray
+
+
+def make_gains(dtype=None, **values) -> Gains:
+    """Gains from scalars or 6-vectors (missing ones from Table 4)."""
+    dtype = dtype or jnp.result_type(float)
+    merged = {**PAPER_GAINS, **values}
+    return Gains(**{k: jnp.broadcast_to(jnp.asarray(v, dtype=dtype), (6,)) for k, v in merged.items()})
+
+
+def paper_gains(dtype=None) -> Gains:
+    """Table 4: λ = 0.125 I, P = 0.1 I, K₁ = 0.5 I, K₂ = 0.8 I, K₃ = 0.6 I, K₄ = 0.1 I."""
+    return make_gains(dtype=dtype)

@@ -1,0 +1,260 @@
+"""The rollout: one ``jax.lax.scan`` of RK4 steps over the closed loop (SPEC §4, §8).
+
+``simulate`` is a pure function of (scenario, gains); it goes through ``jit``, ``vmap``
+and ``grad``. The first step whose result leaves the open band, reaches the Euler
+singularity or is non-finite ends the rollout: later steps hold the last valid state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass, static_field
+from .closed_loop import closed_loop_rhs, initial_state, loop_constants, unpack
+from .controller import auxiliary_update, initial_aux_state
+from .envelope import envelope_value
+from .integrator import rk4_step
+from .lyapunov import MU2, kappa1, kappa2, kappa3
+from .trajectory import desired_pose
+from .validation import SINGULAR_MARGIN, check_gains, check_scenario
+
+SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
+OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
+
+_trace_count = 0  # incremented each time the rollout is traced (tests check no retrace)
+
+
+@pytree_dataclass
+class MetricsConfig:
+    mu2: jnp.ndarray
+    settle_tol: jnp.ndarray
+    observer_t0: jnp.ndarray
+
+
+@pytree_dataclass
+class Status:
+    alive: jnp.ndarray  # bool: no end-of-rollout event yet
+    violated: jnp.ndarray  # bool: z left the open band
+    singular: jnp.ndarray  # bool: |θ| ≥ π/2 − 0.01
+    diverged: jnp.ndarray  # bool: a non-finite state
+    t_end: jnp.ndarray  # time of the first event (inf if none)
+
+
+@pytree_dataclass
+class Metrics:
+    """Running reductions over the valid part of a rollout (memory flat in the horizon)."""
+
+    n_valid: jnp.ndarray  # steps counted
+    t_last: jnp.ndarray  # last valid time
+    max_ratio: jnp.ndarray  # max_t,i |e_i|/ρ_i on the bound's side
+    min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
+    last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
+    final_abs_error: jnp.ndarray  # (6,)
+    saturated_steps: jnp.ndarray  # steps with any |u_i| > u_max
+    observer_sq: jnp.ndarray  # (6,) Σ (D − D̂)² after observer_t0
+    observer_n: jnp.ndarray
+    kappa1_min: jnp.ndarray
+    kappa2_min: jnp.ndarray
+    kappa3: jnp.ndarray
+    stiffness: jnp.ndarray  # max_t,i dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ)
+    za_norm_max: jnp.ndarray
+    int_epsilon2: jnp.ndarray  # ∫ ‖ε‖² dt
+    int_e2: jnp.ndarray  # ∫ ‖e‖² dt
+    int_uc2: jnp.ndarray  # ∫ ‖u_c‖² dt
+    int_du2: jnp.ndarray  # ∫ ‖u − u_c‖² dt
+
+
+@pytree_dataclass
+class Observation:
+    """What a rollout records at the start of each saved step."""
+
+    t: jnp.ndarray
+    eta: jnp.ndarray
+    nu: jnp.ndarray
+    eta_d: jnp.ndarray
+    e: jnp.ndarray
+    rho: jnp.ndarray
+    epsilon: jnp.ndarray
+    s: jnp.ndarray
+    u: jnp.ndarray
+    u_c: jnp.ndarray
+    D: jnp.ndarray
+    D_hat: jnp.ndarray
+    z_a: jnp.ndarray
+    k_fault: jnp.ndarray
+    kappa1: jnp.ndarray
+    kappa2: jnp.ndarray
+    alive: jnp.ndarray
+
+
+@pytree_dataclass
+class Rollout(Observation):
+    """A rollout: the ``Observation`` fields along time (None in metrics-only mode), the
+    running ``metrics`` and the end-of-rollout ``status``."""
+
+    metrics: Metrics
+    status: Status
+    dt: jnp.ndarray
+    save_every: int = static_field(default=1)
+
+
+def envelope_ratio(z, lo, hi):
+    """|e_i|/ρ_i relative to the bound on e's side: z/hi for z ≥ 0, z/lo for z < 0."""
+    big = jnp.full_like(z, jnp.inf)
+    up = jnp.where(hi > 0, z / jnp.where(hi > 0, hi, 1.0), big)
+    down = jnp.where(lo < 0, z / jnp.where(lo < 0, lo, -1.0), big)
+    return jnp.where(z >= 0, up, down)
+
+
+def _initial_metrics(like, gains):
+    zero = jnp.zeros((), like.dtype)
+    return Metrics(
+        n_valid=zero, t_last=zero, max_ratio=zero,
+        min_signed_ratio=jnp.full((6,), jnp.inf, like.dtype),
+        last_unsettled=jnp.zeros((6,), like.dtype), final_abs_error=jnp.zeros((6,), like.dtype),
+        saturated_steps=zero, observer_sq=jnp.zeros((6,), like.dtype), observer_n=zero,
+        kappa1_min=jnp.asarray(jnp.inf, like.dtype), kappa2_min=jnp.asarray(jnp.inf, like.dtype),
+        kappa3=kappa3(gains), stiffness=zero, za_norm_max=zero,
+        int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
+    )
+
+
+def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid):
+    dt = sc.dt
+    z = obs.e / obs.rho
+    ratio = envelope_ratio(z, const.lo, const.hi)
+    sign0 = jnp.where(const.hi > 0, 1.0, -1.0)  # positive branch ⇔ hi = 1
+    abs_e = jnp.abs(obs.e)
+    saturated = jnp.any(jnp.abs(obs.u) > sc.u_max)
+    stiff = dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
+    past_t0 = obs.t >= cfg.observer_t0
+    w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
+    keep = lambda new, old: jnp.where(valid, new, old)
+    return Metrics(
+        n_valid=m.n_valid + w,
+        t_last=keep(obs.t, m.t_last),
+        max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio)), m.max_ratio),
+        min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, sign0 * z), m.min_signed_ratio),
+        last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
+        final_abs_error=keep(abs_e, m.final_abs_error),
+        saturated_steps=m.saturated_steps + w * saturated,
+        observer_sq=m.observer_sq + jnp.where(valid & past_t0, (obs.D - obs.D_hat) ** 2, 0.0),
+        observer_n=m.observer_n + w * past_t0,
+        kappa1_min=keep(jnp.minimum(m.kappa1_min, obs.kappa1), m.kappa1_min),
+        kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
+        kappa3=m.kappa3,
+        stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
+        za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.linalg.norm(obs.z_a)), m.za_norm_max),
+        int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2),
+        int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2),
+        int_uc2=m.int_uc2 + w * dt * jnp.sum(obs.u_c**2),
+        int_du2=m.int_du2 + w * dt * jnp.sum((obs.u - obs.u_c) ** 2),
+    )
+
+
+def _end_of_rollout(status: Status, x_new, t_new, sc, const):
+    """Checks on a step's result (SPEC §4); returns the new status."""
+    eta = unpack(x_new)[0]
+    finite = jnp.all(jnp.isfinite(x_new))
+    eta_safe = jnp.where(finite, eta, sc.eta0)
+    z = (eta_safe - desired_pose(sc.trajectory, t_new)) / envelope_value(sc.envelope, t_new)
+    in_band = jnp.all((z > const.lo) & (z < const.hi))
+    regular = jnp.abs(eta_safe[4]) < (math.pi / 2 - SINGULAR_MARGIN)
+    ok = finite & in_band & regular
+    ends = status.alive & ~ok
+    return Status(
+        alive=status.alive & ok,
+        violated=status.violated | (status.alive & finite & ~in_band),
+        singular=status.singular | (status.alive & finite & ~regular),
+        diverged=status.diverged | (status.alive & ~finite),
+        t_end=jnp.where(ends, t_new, status.t_end),
+    )
+
+
+def _rollout(sc, gains, cfg, save_every, metrics_only, checkpoint_every):
+    global _trace_count
+    _trace_count += 1
+    const = loop_constants(sc)
+    dt = sc.dt
+    x0 = initial_state(sc, gains, const)
+    z_a0 = initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0)
+    status0 = Status(jnp.asarray(True), jnp.asarray(False), jnp.asarray(False),
+                     jnp.asarray(False), jnp.asarray(jnp.inf, dt.dtype))
+
+    def step(carry, i):
+        x, z_a, status, metrics = carry[:4]
+        t = i.astype(dt.dtype) * dt
+        rhs = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
+        x_new, out = rk4_step(rhs, t, x, dt)
+        z_a_new = auxiliary_update(z_a, out.H, out.u - out.u_c, gains.K3, sc.sigma, dt,
+                                   sc.aux_enabled, sc.aux_variant)
+        eta, nu = unpack(x)[:2]
+        obs = Observation(
+            t=t, eta=eta, nu=nu, eta_d=out.eta_d, e=out.e, rho=out.rho, epsilon=out.epsilon,
+            s=out.s, u=out.u, u_c=out.u_c, D=out.D, D_hat=out.D_hat, z_a=z_a, k_fault=out.k_fault,
+            kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
+            alive=status.alive,
+        )
+        metrics = _accumulate(metrics, obs, out, sc, gains, const, cfg, status.alive)
+        status = _end_of_rollout(status, x_new, t + dt, sc, const)
+        x = jnp.where(status.alive, x_new, x)
+        z_a = jnp.where(status.alive, z_a_new, z_a)
+        return (x, z_a, status, metrics), obs
+
+    n = sc.n_steps
+    carry0 = (x0, z_a0, status0, _initial_metrics(dt, gains))
+    if metrics_only:
+        chunk = checkpoint_every or n
+        def run_chunk(carry, start):
+            body = lambda c, i: (step(c, i)[0], None)
+            return jax.lax.scan(body, carry, start + jnp.arange(chunk))[0], None
+        if checkpoint_every:
+            run_chunk = jax.checkpoint(run_chunk)
+        carry, _ = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
+        trace = None
+    elif save_every == 1:
+        carry, trace = jax.lax.scan(step, carry0, jnp.arange(n))
+    else:
+        def run_chunk(carry, start):
+            # the observation of the chunk's first step is kept in the carry
+            def body(c, i):
+                c_new, obs = step(c[:4], i)
+                snap = jax.tree_util.tree_map(lambda a, b: jnp.where(i == start, a, b), obs, c[4])
+                return c_new + (snap,), None
+            first_obs = jax.eval_shape(lambda c: step(c, start)[1], carry)
+            snap0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), first_obs)
+            c, _ = jax.lax.scan(body, carry + (snap0,), start + jnp.arange(save_every))
+            return c[:4], c[4]
+        carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, save_every))
+    fields = {name: None if trace is None else getattr(trace, name)
+              for name in Observation.__dataclass_fields__}
+    return Rollout(**fields, metrics=carry[3], status=carry[2], dt=dt,
+                   save_every=1 if metrics_only else save_every)
+
+
+_rollout_jit = jax.jit(_rollout, static_argnames=("save_every", "metrics_only", "checkpoint_every"))
+
+
+def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
+             mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+    """Roll out the closed loop of ``scenario`` under ``gains`` (pure; jit/vmap/grad-able).
+
+    save_every: record every k-th step (k must divide n_steps).
+    metrics_only: record nothing along time; keep only running reductions (flat memory).
+    checkpoint_every: with metrics_only, rematerialise chunks of this many steps in the
+        backward pass (``jax.checkpoint``) so reverse-mode memory stays bounded.
+    mu2, settle_tol, observer_t0: the μ₂ of κ₂, the settling threshold, the observer window.
+    Concrete inputs are validated first (ValueError naming the field and the bound).
+    """
+    check_scenario(scenario)
+    check_gains(gains)
+    n = scenario.n_steps
+    for name, k in (("save_every", save_every), ("checkpoint_every", checkpoint_every)):
+        if k is not None and (not isinstance(k, int) or k < 1 or n % k):
+            raise ValueError(f"{name}: must be a positive integer dividing n_steps = {n}, got {k!r}")
+    dtype = jnp.asarray(scenario.dt).dtype
+    cfg = MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0)))
+    return _rollout_jit(scenario, gains, cfg, save_every, metrics_only, checkpoint_every)

@@ -1,0 +1,135 @@
+"""Thrusters: allocation B₀, saturation and loss-of-effectiveness faults (SPEC §2, (35)–(37)).
+
+τ = B₀ (I − K(t)) u_c,  u_c = sat(u),  K = diag(k₁ … k₈), k_i ∈ [0, 1].
+
+A fault profile is data: a ``FaultProfile`` holds the parameters of a few fault
+"slots", each acting on one thruster, and ``fault_effectiveness`` evaluates k(t) for all
+eight thrusters with the same arithmetic for every profile, so ``vmap`` can batch
+incipient, intermittent and abrupt faults on different thrusters together.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass
+
+N_THRUSTERS = 8
+N_FAULT_SLOTS = 2  # up to two faulty thrusters at once
+
+_S = 1.0 / math.sqrt(2.0)
+# SPEC §2 default layout: positions r_i (m) and unit directions d_i in the body frame.
+THRUSTER_POSITIONS = (
+    (0.60, 0.45, 0.0), (0.60, -0.45, 0.0), (-0.60, 0.45, 0.0), (-0.60, -0.45, 0.0),
+    (0.50, 0.45, 0.0), (0.50, -0.45, 0.0), (-0.50, 0.45, 0.0), (-0.50, -0.45, 0.0),
+)
+THRUSTER_DIRECTIONS = (
+    (_S, -_S, 0.0), (_S, _S, 0.0), (_S, _S, 0.0), (_S, -_S, 0.0),
+    (0.0, 0.0, 1.0), (0.0, 0.0, 1.0), (0.0, 0.0, 1.0), (0.0, 0.0, 1.0),
+)
+U_MAX = 60.0  # N per thruster (85 N in the TSPPC-vs-PPC comparison)
+
+
+def thruster_matrix(positions=THRUSTER_POSITIONS, directions=THRUSTER_DIRECTIONS, dtype=None):
+    """B₀ (6×n): column i is [d_i; r_i × d_i]."""
+    dtype = dtype or jnp.result_type(float)
+    r = jnp.asarray(positions, dtype=dtype)
+    d = jnp.asarray(directions, dtype=dtype)
+    return jnp.concatenate([d, jnp.cross(r, d)], axis=1).T
+
+
+def saturate(u, u_max):
+    """sat(u_i) = min(|u_i|, u_max,i) sgn(u_i)."""
+    return jnp.clip(u, -u_max, u_max)
+
+
+@pytree_dataclass
+class FaultProfile:
+    """Parameters of ``N_FAULT_SLOTS`` loss-of-effectiveness faults (each field shape (slots,)).
+
+    Slot j acts on thruster ``thruster[j]`` (0-based) from ``onset[j]`` on. With τ = t − onset:
+      base(τ) = severity · clip(τ / ramp, 0, 1) + amplitude · sin(ω_ramp τ)          (τ < ramp)
+              = severity + amplitude · sin(ω_hold (τ − ramp))                       (τ ≥ ramp)
+      gate(τ) = 1 while on (τ mod (on + off) < on, or off = 0, or t ≥ permanent_after)
+      k_j(t)  = clip(base, 0, 1) · gate · [τ ≥ 0].
+    Incipient (35), intermittent (36) and abrupt (37) are points in this space.
+    """
+
+    thruster: jnp.ndarray  # int, 0-based thruster index
+    onset: jnp.ndarray  # s
+    severity: jnp.ndarray  # k level reached, in [0, 1]
+    ramp: jnp.ndarray  # s, 0 = step
+    amplitude: jnp.ndarray  # sinusoidal ripple
+    omega_ramp: jnp.ndarray  # rad/s during the ramp
+    omega_hold: jnp.ndarray  # rad/s after the ramp
+    on_time: jnp.ndarray  # s, intermittent on-duration
+    off_time: jnp.ndarray  # s, intermittent off-duration (0: never off)
+    permanent_after: jnp.ndarray  # s, after this time the fault stays on
+
+
+_INACTIVE_SLOT = dict(thruster=0, onset=0.0, severity=0.0, ramp=0.0, amplitude=0.0,
+                      omega_ramp=0.0, omega_hold=0.0, on_time=1.0, off_time=0.0,
+                      permanent_after=math.inf)
+
+
+def _slots(dtype, **fields):
+    """A FaultProfile whose slot 0 has ``fields`` and whose other slots are inactive."""
+    dtype = dtype or jnp.result_type(float)
+    slot0 = {**_INACTIVE_SLOT, **fields}
+    return FaultProfile(**{
+        name: jnp.asarray([slot0[name]] + [value] * (N_FAULT_SLOTS - 1),
+                          dtype=jnp.int32 if name == "thruster" else dtype)
+        for name, value in _INACTIVE_SLOT.items()
+    })
+
+
+def no_fault(dtype=None) -> FaultProfile:
+    """k(t) ≡ 0."""
+    return _slots(dtype)
+
+
+def incipient_fault(thruster=0, dtype=None) -> FaultProfile:
+    """(35): 0 for t < 20; 0.5/40 t − 0.25 + 0.1 sin(π t/5 − 4π) on [20, 60); 0.5 + 0.1 sin(π t/10 − 6π)."""
+    return _slots(dtype, thruster=thruster, onset=20.0, severity=0.5, ramp=40.0, amplitude=0.1,
+                  omega_ramp=math.pi / 5.0, omega_hold=math.pi / 10.0)
+
+
+def intermittent_fault(thruster=0, dtype=None) -> FaultProfile:
+    """(36): 0.6 on [20, 50), 0 on [50, 70), 0.6 from 70 s on."""
+    return _slots(dtype, thruster=thruster, onset=20.0, severity=0.6, on_time=30.0,
+                  off_time=20.0, permanent_after=70.0)
+
+
+def abrupt_fault(thruster=0, dtype=None) -> FaultProfile:
+    """(37): 0 for t < 50, 0.6 from 50 s on."""
+    return _slots(dtype, thruster=thruster, onset=50.0, severity=0.6)
+
+
+PAPER_FAULTS = {
+    "none": no_fault,
+    "incipient": incipient_fault,
+    "intermittent": intermittent_fault,
+    "abrupt": abrupt_fault,
+}
+
+
+def fault_effectiveness(fault: FaultProfile, t):
+    """k(t) ∈ [0, 1]⁸, the loss of effectiveness of every thruster (SPEC §2, clipped)."""
+    tau = t - fault.onset
+    ramp_safe = jnp.where(fault.ramp > 0, fault.ramp, 1.0)
+    in_ramp = tau < fault.ramp
+    level = fault.severity * jnp.where(fault.ramp > 0, jnp.clip(tau / ramp_safe, 0.0, 1.0), 1.0)
+    ripple = fault.amplitude * jnp.where(
+        in_ramp, jnp.sin(fault.omega_ramp * tau), jnp.sin(fault.omega_hold * (tau - fault.ramp))
+    )
+    period = fault.on_time + fault.off_time
+    period_safe = jnp.where(period > 0, period, 1.0)
+    on = (fault.off_time <= 0) | (jnp.mod(jnp.maximum(tau, 0.0), period_safe) < fault.on_time)
+    on = on | (t >= fault.permanent_after)
+    k_slot = jnp.clip(level + ripple, 0.0, 1.0) * (on & (tau >= 0)).astype(level.dtype)
+    onehot = jax.nn.one_hot(fault.thruster, N_THRUSTERS, dtype=level.dtype)  # (slots, 8)
+    # Two slots on one thruster compose multiplicatively: 1 − k = Π (1 − k_j).
+    return 1.0 - jnp.prod(1.0 - onehot * k_slot[:, None], axis=0)

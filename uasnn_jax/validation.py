@@ -1,0 +1,149 @@
+"""Input checks, run on concrete arrays before tracing (inside jit/vmap/grad they are skipped).
+
+Every message names the field, the axis or thruster, and the bound it broke.
+Batched inputs (leading batch axes) are checked element by element.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+from .envelope import finite_time_coefficients
+from .kinematics import AXES
+from .trajectory import desired_pose
+
+SINGULAR_MARGIN = 0.01  # |θ| ≥ π/2 − 0.01 counts as the Euler singularity (SPEC §4)
+
+
+def is_concrete(tree) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"{name}: unknown value {value!r}; choose one of {sorted(choices)}")
+
+
+def _where(mask, batch_ndim):
+    """A readable location of the first failing element: 'scenario 3, axis y'."""
+    idx = np.argwhere(mask)[0]
+    parts = []
+    if batch_ndim:
+        parts.append("scenario " + ",".join(str(i) for i in idx[:batch_ndim]))
+    return idx, parts
+
+
+def _check(name, value, ok, bound, batch_ndim=0, labels=None):
+    value = np.asarray(value, dtype=float)
+    ok = np.broadcast_to(np.asarray(ok), value.shape)
+    if ok.all():
+        return
+    idx, parts = _where(~ok, batch_ndim)
+    if value.ndim > batch_ndim:
+        i = int(idx[-1])
+        parts.append(f"{'axis' if labels is AXES else 'index'} {labels[i] if labels else i}")
+    where = f" ({', '.join(parts)})" if parts else ""
+    raise ValueError(f"{name}{where}: {value[tuple(idx)]:.6g} violates {bound}")
+
+
+def _shape(name, value, trailing, batch_shape):
+    shape = np.shape(value)
+    if tuple(shape) != tuple(batch_shape) + tuple(trailing):
+        raise ValueError(f"{name}: shape {tuple(shape)}, expected {tuple(batch_shape) + tuple(trailing)}")
+
+
+def _finite(prefix, tree, allow_inf=()):
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    for path, leaf in flat:
+        name = prefix + jax.tree_util.keystr(path)
+        arr = np.asarray(leaf, dtype=float)
+        bad = np.isnan(arr) if any(a in name for a in allow_inf) else ~np.isfinite(arr)
+        if bad.any():
+            raise ValueError(f"{name}: non-finite value {arr[bad].ravel()[0]} (must be a finite number)")
+
+
+def check_gains(gains):
+    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors."""
+    if not is_concrete(gains):
+        return
+    _finite("gains", gains)
+    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+        value = np.asarray(getattr(gains, name))
+        if value.shape[-1:] != (6,):
+            raise ValueError(f"gains.{name}: shape {value.shape}, expected (6,) per axis")
+        strict = name != "K4"
+        _check(f"gains.{name}", value, value > 0 if strict else value >= 0,
+               "> 0" if strict else "≥ 0", value.ndim - 1, AXES)
+
+
+def check_scenario(sc):
+    """Every bound of SPEC §2–§4 that a scenario must respect before a rollout."""
+    if not is_concrete(sc):
+        return
+    batch = np.shape(sc.eta0)[:-1]
+    nb = len(batch)
+    _finite("scenario", sc, allow_inf=("permanent_after",))
+    for name, trailing in (("eta0", (6,)), ("nu0", (6,)), ("B0", (6, 8)), ("u_max", (8,)),
+                           ("dt", ()), ("sigma", ()), ("aux_enabled", ()), ("aux_variant", ())):
+        _shape(name, getattr(sc, name), trailing, batch)
+    for name in ("rho0", "rho_inf", "k", "tf", "delta"):
+        _shape(f"envelope.{name}", getattr(sc.envelope, name), (6,), batch)
+    if sc.n_steps < 1:
+        raise ValueError(f"n_steps: must be ≥ 1 (duration ≥ dt), got {sc.n_steps}")
+    _check("dt", sc.dt, np.asarray(sc.dt) > 0, "dt > 0", nb)
+    _check("u_max", sc.u_max, np.asarray(sc.u_max) > 0, "u_max > 0", nb)
+    _check("sigma", sc.sigma, np.asarray(sc.sigma) > 0, "σ > 0", nb)
+    for vname in ("truth", "nominal"):
+        v = getattr(sc, vname)
+        for field in ("mass", "inertia", "added_mass", "damping_linear", "damping_quadratic", "bg", "gravity"):
+            value = np.asarray(getattr(v, field))
+            _check(f"{vname}.{field}", value, value > 0, "> 0", nb)
+    cur = sc.current
+    _check("current.amplitude", cur.amplitude, np.asarray(cur.amplitude) >= 0, "A ≥ 0", nb)
+    _check("current.omega", cur.omega, np.asarray(cur.omega) >= 0, "ω ≥ 0", nb)
+
+    env = sc.envelope
+    rho0, rho_inf = np.asarray(env.rho0), np.asarray(env.rho_inf)
+    _check("envelope.rho0", rho0, rho0 > 0, "ρ₀ > 0", nb, AXES)
+    _check("envelope.rho_inf", rho_inf, rho_inf > 0, "ρ_∞ > 0", nb, AXES)
+    _check("envelope.rho_inf", rho_inf, rho_inf < rho0, "ρ_∞ < ρ₀", nb, AXES)
+    _check("envelope.k", env.k, np.asarray(env.k) > 0, "k > 0", nb, AXES)
+    _check("envelope.tf", env.tf, np.asarray(env.tf) > 0, "t_f > 0", nb, AXES)
+    delta = np.asarray(env.delta)
+    _check("envelope.delta", delta, (delta >= 0) & (delta <= 1), "0 ≤ δ ≤ 1", nb, AXES)
+    a4 = np.asarray(finite_time_coefficients(rho0, rho_inf, np.asarray(env.k), np.asarray(env.tf))[3])
+    _check("envelope (a₄ of (6))", a4, np.isfinite(a4) & (a4 > 0), "a₄ > 0 (k t_f too small)", nb, AXES)
+
+    fault = sc.fault
+    thr = np.asarray(fault.thruster)
+    _check("fault.thruster", thr, (thr >= 0) & (thr < 8), "0 ≤ index ≤ 7 (thrusters 1–8)", nb)
+    sev = np.asarray(fault.severity)
+    _check("fault.severity", sev, (sev >= 0) & (sev <= 1), "0 ≤ k ≤ 1", nb)
+    _check("fault.ramp", fault.ramp, np.asarray(fault.ramp) >= 0, "ramp ≥ 0", nb)
+    _check("fault.on_time", fault.on_time, np.asarray(fault.on_time) > 0, "on_time > 0", nb)
+    _check("fault.off_time", fault.off_time, np.asarray(fault.off_time) >= 0, "off_time ≥ 0", nb)
+
+    eta0 = np.asarray(sc.eta0, dtype=float)
+    theta0 = eta0[..., 4]
+    _check("eta0[θ]", theta0, np.abs(theta0) < math.pi / 2 - SINGULAR_MARGIN,
+           f"|θ| < π/2 − {SINGULAR_MARGIN} (Euler singularity)", nb)
+    traj_flat = jax.tree_util.tree_map(lambda x: np.reshape(x, (-1,) + np.shape(x)[nb:]), sc.trajectory)
+    eta_d0 = np.asarray(jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(traj_flat)).reshape(eta0.shape)
+    e0 = eta0 - eta_d0
+    z0 = e0 / rho0
+    positive = e0 >= 0
+    lo = np.where(positive, -delta, -1.0)
+    hi = np.where(positive, 1.0, delta)
+    singular = (e0 == 0) & (delta == 0)
+    if singular.any():
+        idx, parts = _where(singular, nb)
+        parts.append(f"axis {AXES[int(idx[-1])]}")
+        raise ValueError(
+            f"initial error ({', '.join(parts)}): e(0) = 0 with δ = 0 makes ε(0) infinite "
+            "(the paper's Remark 2); choose δ > 0 or a non-zero initial error")
+    _check("initial error e(0)/ρ₀", z0, (z0 > lo) & (z0 < hi),
+           "the open band of (4): −δ < e/ρ₀ < 1 if e(0) ≥ 0, −1 < e/ρ₀ < δ if e(0) < 0 "
+           "(|e(0)| must be below ρ₀)", nb, AXES)
