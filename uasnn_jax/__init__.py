@@ -8,8 +8,8 @@ from .envelope import Envelope, exponential_envelope, finite_time_envelope, pape
 from .gains import Gains, make_gains, paper_gains
 from .kinematics import AXES, kinematics, kinematics_inv
 from .lyapunov import kappa1, kappa2, kappa3
-from .rollout import Metrics, Observation, Rollout, Status, simulate
-from .scenario import Scenario, paper_scenario
+from .rollout import Metrics, Observation, Rollout, Status, simulate, simulate_batch
+from .scenario import Scenario, paper_scenario, stack_scenarios
 from .summary import summarize
 from .thrusters import (FaultProfile, abrupt_fault, fault_effectiveness, incipient_fault,
                         intermittent_fault, no_fault, thruster_matrix)

@@ -258,3 +258,13 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
     dtype = jnp.asarray(scenario.dt).dtype
     cfg = MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0)))
     return _rollout_jit(scenario, gains, cfg, save_every, metrics_only, checkpoint_every)
+
+
+def simulate_batch(scenarios, gains, **kwargs) -> Rollout:
+    """``simulate`` vmapped over a batched Scenario (leading axis), shared gains.
+
+    The whole batch is validated once, then one compiled ``vmap`` runs it.
+    """
+    check_scenario(scenarios)
+    check_gains(gains)
+    return jax.vmap(lambda sc: simulate(sc, gains, **kwargs))(scenarios)

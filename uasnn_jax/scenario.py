@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass, static_field
@@ -111,3 +112,11 @@ def paper_scenario(
     )
     check_scenario(scenario)
     return scenario
+
+
+def stack_scenarios(scenarios):
+    """A batched Scenario (leading axis) from a list of scenarios of the same shapes."""
+    steps = {sc.n_steps for sc in scenarios}
+    if len(steps) != 1:
+        raise ValueError(f"stack_scenarios: all scenarios need the same n_steps, got {sorted(steps)}")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)

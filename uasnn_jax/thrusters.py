@@ -86,9 +86,9 @@ def _slots(dtype, **fields):
     })
 
 
-def no_fault(dtype=None) -> FaultProfile:
-    """k(t) ≡ 0."""
-    return _slots(dtype)
+def no_fault(thruster=0, dtype=None) -> FaultProfile:
+    """k(t) ≡ 0 (``thruster`` is accepted for a uniform signature and ignored)."""
+    return _slots(dtype, thruster=thruster)
 
 
 def incipient_fault(thruster=0, dtype=None) -> FaultProfile:

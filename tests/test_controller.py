@@ -1,0 +1,77 @@
+"""Controller: the auxiliary system's update, the allocation, the observer identity."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uasnn_jax import kinematics, paper_gains, paper_scenario, simulate
+from uasnn_jax.closed_loop import closed_loop_rhs, loop_constants, pack
+from uasnn_jax.controller import auxiliary_update
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_aux_update_never_grows_za(seed):
+    """‖z_a‖ non-increasing under the linearly implicit update, λ_min(K₃) ≥ ½ (SPEC §5)."""
+    key = jax.random.PRNGKey(seed)
+    sigma, dt = 1e-3, 0.01
+    K3 = 0.5 + jax.random.uniform(key, (6,))
+    z_a = jnp.full((6,), 2 * sigma / jnp.sqrt(6.0))
+    for i in range(300):
+        k1, k2, key = jax.random.split(key, 3)
+        H = jax.random.normal(k1, (6, 8)) * 0.05
+        delta_u = jax.random.normal(k2, (8,)) * 10.0 ** jax.random.uniform(k2, (), minval=-2, maxval=3)
+        new = auxiliary_update(z_a, H, delta_u, K3, sigma, dt, 1.0, 0.0)
+        assert float(jnp.linalg.norm(new)) <= float(jnp.linalg.norm(z_a)) * (1 + 1e-12)
+        z_a = new
+    # the worst case c = ½ with K₃ = ½ exactly: still no growth
+    H = jnp.eye(6, 8)
+    z_a = jnp.full((6,), 0.01)
+    du = jnp.zeros(8).at[0].set(1.0) * jnp.linalg.norm(z_a) / jnp.sqrt(6.0) * 1.0
+    new = auxiliary_update(z_a, H, du, jnp.full((6,), 0.5), sigma, dt, 1.0, 0.0)
+    assert float(jnp.linalg.norm(new)) <= float(jnp.linalg.norm(z_a))
+
+
+def test_aux_frozen_below_sigma_and_off_switch():
+    sigma = 1e-3
+    z_a = jnp.full((6,), 0.3 * sigma)
+    H = jnp.ones((6, 8))
+    du = jnp.ones(8)
+    assert np.allclose(np.asarray(auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, 1.0, 0.0)), np.asarray(z_a))
+    variant = auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, 1.0, 1.0)
+    np.testing.assert_allclose(np.asarray(variant), np.asarray(z_a - 0.01 * H @ du))
+    off = auxiliary_update(jnp.zeros(6), H, du, jnp.full(6, 0.6), sigma, 0.01, 0.0, 0.0)
+    assert np.all(np.isfinite(np.asarray(off))) and np.allclose(np.asarray(off), 0.0)
+
+
+def test_allocation_inverts_H():
+    sc = paper_scenario("straight", "none", current_amplitude=0.25, duration=1.0)
+    const = loop_constants(sc)
+    eta = sc.eta0
+    H = kinematics(eta) @ const.M0_inv @ sc.B0
+    H_pinv = const.B0_pinv @ const.M0 @ jnp.linalg.inv(kinematics(eta))
+    np.testing.assert_allclose(np.asarray(H @ H_pinv), np.eye(6), atol=1e-9)
+
+
+@pytest.mark.parametrize("trajectory,fault", [("straight", "incipient"), ("spiral", "abrupt")])
+def test_observer_identity_along_a_rollout(trajectory, fault):
+    """D̂̇ = L (D − D̂) + P s, with D̂̇ the exact derivative along the closed-loop vector field."""
+    sc = paper_scenario(trajectory, fault, current_amplitude=0.25, duration=60.0)
+    gains = paper_gains()
+    ro = simulate(sc, gains, save_every=100)
+    const = loop_constants(sc)
+    for k in (1, 10, 25, 55):
+        t = ro.t[k]
+        z_a = ro.z_a[k]
+        nu = ro.nu[k]
+        # the identity holds at every state: use the recorded (η, ν) with probe observer states
+        z_D = jnp.linspace(-0.3, 0.4, 6)
+        I_s = jnp.linspace(0.2, -0.1, 6)
+        x = pack(ro.eta[k], nu, z_D, I_s)
+        f = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
+        x_dot, out = f(t, x)
+        D_hat_of = lambda tt, xx: f(tt, xx)[1].D_hat
+        _, D_hat_dot = jax.jvp(D_hat_of, (t, x), (jnp.ones_like(t), x_dot))
+        L = gains.K1 * out.r
+        expected = L * (out.D - out.D_hat) + gains.P * out.s
+        np.testing.assert_allclose(np.asarray(D_hat_dot), np.asarray(expected), rtol=1e-7, atol=1e-7)

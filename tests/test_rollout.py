@@ -1,0 +1,177 @@
+"""The rollout: reference numbers, transformations (jit/vmap/grad), precision, retracing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import uasnn_jax as u
+from uasnn_jax import rollout as rollout_module
+
+GAINS = u.paper_gains()
+
+
+@pytest.fixture(scope="module")
+def straight_incipient():
+    sc = u.paper_scenario("straight", "incipient", current_amplitude=0.25)
+    return sc, u.simulate(sc, GAINS)
+
+
+def test_reference_numbers_of_spec_section_9(straight_incipient):
+    """SPEC §9 comes from an independent implementation of the same specification."""
+    _, ro = straight_incipient
+    s = u.summarize(ro)
+    assert not (s["violated"] or s["singular"] or s["diverged"])
+    assert s["max_envelope_ratio"] == pytest.approx(0.89, abs=0.01)
+    assert all(53.0 < t < 55.0 for t in s["settling_time"])
+    np.testing.assert_allclose(s["final_abs_error"], 0.0055, atol=2e-4)
+    assert s["kappa1_min"] >= 0.053 and s["kappa2_min"] == pytest.approx(0.578, abs=2e-3)
+    assert s["kappa3"] == pytest.approx(0.095)
+    assert s["stiffness"] == pytest.approx(1.46, abs=0.02)
+    assert s["za_norm_max"] <= 0.002 + 1e-12
+    assert all(s["no_sign_change"])
+
+
+def test_trace_fields_and_za_never_grows(straight_incipient):
+    sc, ro = straight_incipient
+    n = sc.n_steps
+    for name in ("t", "eta", "nu", "eta_d", "e", "rho", "u", "u_c", "D", "D_hat", "z_a", "k_fault"):
+        arr = np.asarray(getattr(ro, name))
+        assert arr.shape[0] == n and np.all(np.isfinite(arr)), name
+    norms = np.linalg.norm(np.asarray(ro.z_a), axis=1)
+    assert np.all(np.diff(norms) <= 1e-15) and norms[0] == pytest.approx(2e-3)
+    assert np.all(np.abs(np.asarray(ro.u_c)) <= 60.0 + 1e-9)
+    np.testing.assert_allclose(np.asarray(ro.e), np.asarray(ro.eta - ro.eta_d))
+    np.testing.assert_allclose(np.asarray(ro.D_hat[0]), 0.0, atol=1e-12)  # z_D(0) = −K₁ s(0)
+
+
+def test_literal_current_fails_cleanly():
+    """A = 2 m/s exceeds the thrusters (SPEC §2): the x-axis leaves its envelope at ≈ 17.85 s."""
+    sc = u.paper_scenario("straight", "incipient", current_amplitude=2.0, duration=30.0)
+    ro = u.simulate(sc, GAINS)
+    s = u.summarize(ro)
+    assert s["violated"] and not s["diverged"]
+    assert s["t_violation"] == pytest.approx(17.85, abs=0.1)
+    assert s["max_envelope_ratio"] < 1.0  # metrics come from the valid part only
+    eta = np.asarray(ro.eta)
+    assert np.all(np.isfinite(eta))
+    held = np.asarray(ro.t) >= s["t_violation"]
+    assert np.all(eta[held] == eta[held][0])  # the last valid state is held
+    assert not np.asarray(ro.alive)[held].any()
+
+
+def test_save_every_and_metrics_only_agree(straight_incipient):
+    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=20.0)
+    full = u.simulate(sc, GAINS)
+    sparse = u.simulate(sc, GAINS, save_every=50)
+    lean = u.simulate(sc, GAINS, metrics_only=True)
+    np.testing.assert_allclose(np.asarray(sparse.eta), np.asarray(full.eta)[::50], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(sparse.u_c), np.asarray(full.u_c)[::50], rtol=1e-12)
+    assert lean.eta is None
+    for a, b in zip(jax.tree_util.tree_leaves(full.metrics), jax.tree_util.tree_leaves(lean.metrics)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+
+
+def test_vmap_equals_python_loop():
+    kw = dict(duration=10.0)
+    scenarios = [
+        u.paper_scenario("straight", "incipient", current_amplitude=0.25, **kw),
+        u.paper_scenario("spiral", "abrupt", current_amplitude=0.5, faulty_thruster=3, **kw),
+        u.paper_scenario("straight", "intermittent", current_amplitude=1.0, faulty_thruster=6, **kw),
+        u.paper_scenario("straight", "none", controller="ppc", u_max=85.0,
+                         initial_error=(-1.0, 0.5, -1.2, 1.0, -0.7, 0.3), **kw),
+    ]
+    batch = u.stack_scenarios(scenarios)
+    batched = u.simulate_batch(batch, GAINS, save_every=10)
+    jitted = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=10)))(batch)
+    for i, sc in enumerate(scenarios):
+        single = u.simulate(sc, GAINS, save_every=10)
+        for name in ("eta", "u_c", "D_hat", "z_a"):
+            np.testing.assert_allclose(np.asarray(getattr(batched, name)[i]), np.asarray(getattr(single, name)),
+                                       rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(getattr(jitted, name)[i]), np.asarray(getattr(single, name)),
+                                       rtol=1e-9, atol=1e-12)
+        assert u.summarize(batched)[i]["max_envelope_ratio"] == pytest.approx(u.summarize(single)["max_envelope_ratio"])
+
+
+def _loss(gains, sc):
+    m = u.simulate(sc, gains, metrics_only=True).metrics
+    return m.int_e2 + 1e-4 * m.int_uc2 + m.int_epsilon2
+
+
+def test_gradient_matches_central_differences():
+    sc = u.paper_scenario("straight", "incipient", current_amplitude=0.25, duration=5.0)
+    g = jax.jit(jax.grad(_loss))(GAINS, sc)
+    leaves = jax.tree_util.tree_leaves(g)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    key = jax.random.PRNGKey(0)
+    direction = jax.tree_util.tree_map(lambda x: x * jax.random.uniform(key, x.shape, minval=-1, maxval=1), GAINS)
+    analytic = sum(float(jnp.vdot(a, d)) for a, d in zip(leaves, jax.tree_util.tree_leaves(direction)))
+    h = 1e-6
+    shift = lambda sgn: jax.tree_util.tree_map(lambda x, d: x + sgn * h * d, GAINS, direction)
+    f = jax.jit(_loss)
+    numeric = (float(f(shift(1), sc)) - float(f(shift(-1), sc))) / (2 * h)
+    assert abs(analytic - numeric) / abs(numeric) < 1e-4, (analytic, numeric)
+    # per-gain check on K2 (axis x) too
+    e = jax.tree_util.tree_map(jnp.zeros_like, GAINS)
+    e = u.replace(e, K2=e.K2.at[0].set(1.0))
+    plus = jax.tree_util.tree_map(lambda x, d: x + h * d, GAINS, e)
+    minus = jax.tree_util.tree_map(lambda x, d: x - h * d, GAINS, e)
+    numeric = (float(f(plus, sc)) - float(f(minus, sc))) / (2 * h)
+    assert abs(float(g.K2[0]) - numeric) / abs(numeric) < 1e-4
+
+
+def test_checkpointed_gradient_equals_plain():
+    sc = u.paper_scenario("spiral", "none", current_amplitude=0.25, duration=2.0)
+    loss = lambda gains, k: u.simulate(sc, gains, metrics_only=True, checkpoint_every=k).metrics.int_epsilon2
+    plain = jax.grad(loss)(GAINS, None)
+    remat = jax.grad(loss)(GAINS, 20)
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
+
+
+def test_no_nan_in_values_or_gradients_for_every_paper_case():
+    """All trajectories × faults × both currents, TSPPC and PPC, through vmap and grad (25 s)."""
+    cases = [u.paper_scenario(tr, f, current_amplitude=a, controller=c, u_max=85.0 if c == "ppc" else 60.0,
+                              duration=25.0)
+             for tr in ("straight", "spiral") for f in ("none", "incipient", "intermittent", "abrupt")
+             for a in (0.25, 2.0) for c in ("tsppc", "ppc")]
+    batch = u.stack_scenarios(cases)
+
+    def loss(gains):
+        m = jax.vmap(lambda sc: u.simulate(sc, gains, metrics_only=True).metrics)(batch)
+        return jnp.sum(m.int_e2 + m.int_epsilon2 + 1e-4 * m.int_uc2 + m.max_ratio)
+
+    value, grad = jax.jit(jax.value_and_grad(loss))(GAINS)
+    assert np.isfinite(float(value))
+    for leaf in jax.tree_util.tree_leaves(grad):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    summaries = u.summarize(u.simulate_batch(batch, GAINS, metrics_only=True))
+    literal = [s for s, sc in zip(summaries, cases) if float(sc.current.amplitude) == 2.0]
+    assert all(s["violated"] for s in literal)  # infeasible, as SPEC §2 predicts
+
+
+def test_float32_close_to_float64():
+    sc64 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0)
+    sc32 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0, dtype=jnp.float32)
+    r64 = u.simulate(sc64, GAINS, save_every=100)
+    r32 = u.simulate(sc32, u.paper_gains(jnp.float32), save_every=100)
+    assert r32.eta.dtype == jnp.float32 and r32.metrics.max_ratio.dtype == jnp.float32
+    s32, s64 = u.summarize(r32), u.summarize(r64)
+    assert not s32["violated"] and not s32["diverged"]
+    assert s32["max_envelope_ratio"] == pytest.approx(s64["max_envelope_ratio"], rel=1e-3)
+    np.testing.assert_allclose(np.asarray(r32.e), np.asarray(r64.e), atol=2e-4)
+    np.testing.assert_allclose(s32["settling_time"], s64["settling_time"], atol=0.05)
+
+
+def test_new_scenario_of_same_shapes_does_not_retrace():
+    a = u.paper_scenario("straight", "incipient", current_amplitude=0.25, duration=3.0)
+    b = u.paper_scenario("spiral", "abrupt", current_amplitude=0.7, faulty_thruster=5, duration=3.0,
+                         u_max=85.0, controller="ppc")
+    u.simulate(a, GAINS, metrics_only=True)
+    before = rollout_module._trace_count
+    r = u.simulate(b, u.make_gains(K2=0.9), metrics_only=True)
+    jax.block_until_ready(r)
+    assert rollout_module._trace_count == before
+    u.simulate(a, GAINS, metrics_only=True, save_every=1)
+    assert rollout_module._trace_count == before
