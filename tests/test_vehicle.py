@@ -138,3 +138,10 @@ def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
     errs = [float(jnp.max(jnp.abs(integrate(T / n, n) - ref))) for n in (25, 50, 100)]
     orders = [math.log2(errs[i] / errs[i + 1]) for i in range(2)]
     assert all(3.7 < p < 4.3 for p in orders), (errs, orders)
+
+
+def test_coriolis_force_equals_matrix_product():
+    from uasnn_jax.vehicle import coriolis_force
+    k1, k2 = jax.random.split(jax.random.PRNGKey(7))
+    M, nu = random_spd(k1), jax.random.normal(k2, (6,))
+    np.testing.assert_allclose(np.asarray(coriolis_force(M, nu)), np.asarray(coriolis(M, nu) @ nu), atol=1e-12)

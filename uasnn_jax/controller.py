@@ -8,18 +8,18 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .linalg import matmul, matvec
 from .vehicle import passive_force
 
 SIGMA = 1e-3  # σ of (23), SPEC §5 default
 
 
-def nominal_model(nominal, M0_inv, B0, eta, nu, J, J_dot, eta_d_ddot):
+def nominal_model(nominal, M0_inv, M0_inv_B0, eta, nu, J, J_dot_nu, eta_d_ddot):
     """(20): ë = G + H u_c + D with
     G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d and H = J M₀⁻¹ B₀."""
     zero = jnp.zeros_like(nu)
-    JM = J @ M0_inv
-    G = J_dot @ nu + JM @ passive_force(nominal, eta, nu, zero, zero) - eta_d_ddot
-    return G, JM @ B0
+    G = J_dot_nu + matvec(J, matvec(M0_inv, passive_force(nominal, eta, nu, zero, zero))) - eta_d_ddot
+    return G, matmul(J, M0_inv_B0)
 
 
 def observer_estimate(gains, z_D, s, I_s):
@@ -33,9 +33,10 @@ def observer_rhs(gains, err, z_D, I_s, G, H_u_c):
     return -L * z_D - L * (G + H_u_c + err.V / err.r + gains.K1 * err.s + gains.P * I_s)
 
 
-def control_law(gains, err, G, D_hat, z_a, aux_enabled, H_pinv):
+def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, M0, J_inv):
     """(25) u = H⁺ (−R⁻¹V − G − K₂ s − K₄ z_a − D̂), H⁺ = B₀⁺ M₀ J⁻¹ (minimum-norm)."""
-    return H_pinv @ (-err.V / err.r - G - gains.K2 * err.s - aux_enabled * gains.K4 * z_a - D_hat)
+    w = -err.V / err.r - G - gains.K2 * err.s - aux_enabled * gains.K4 * z_a - D_hat
+    return matvec(B0_pinv, matvec(M0, matvec(J_inv, w)))
 
 
 def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
@@ -48,7 +49,7 @@ def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
     norm2 = jnp.sum(z_a**2)
     active = norm2 >= sigma**2
     safe_norm2 = jnp.where(active, norm2, 1.0)
-    H_du = H @ delta_u
+    H_du = matvec(H, delta_u)
     c = jnp.sum(H**2) * jnp.sum(delta_u**2) / (2.0 * safe_norm2)
     implicit = (z_a - dt * H_du) / (1.0 + dt * (K3 + c))
     below = jnp.where(aux_variant > 0.5, z_a - dt * H_du, z_a)

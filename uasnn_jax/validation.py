@@ -83,6 +83,11 @@ def check_scenario(sc):
     """Every bound of SPEC §2–§4 that a scenario must respect before a rollout."""
     if not is_concrete(sc):
         return
+    with jax.ensure_compile_time_eval():  # concrete even when called while tracing
+        _check_scenario(sc)
+
+
+def _check_scenario(sc):
     batch = np.shape(sc.eta0)[:-1]
     nb = len(batch)
     _finite("scenario", sc, allow_inf=("permanent_after",))

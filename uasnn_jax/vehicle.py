@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass, replace
 from .kinematics import skew
+from .linalg import matvec
 
 # Table 1 and Table 2 of the paper, rows mapped to (u, v, w, p, q, r) as SPEC §2 says:
 # the table lists surge, lateral, heave, yaw, roll, pitch.
@@ -88,15 +89,25 @@ def coriolis(M, nu):
     C = [[0, −S(M₁₁ν₁ + M₁₂ν₂)], [−S(M₁₁ν₁ + M₁₂ν₂), −S(M₂₁ν₁ + M₂₂ν₂)]] with M
     symmetrised first; C is skew-symmetric, so νᵀ C(ν) ν = 0.
     """
-    M = 0.5 * (M + M.T)
-    nu1, nu2 = nu[:3], nu[3:]
-    a = M[:3, :3] @ nu1 + M[:3, 3:] @ nu2
-    b = M[3:, :3] @ nu1 + M[3:, 3:] @ nu2
+    a, b = _momenta(M, nu)
     Sa, Sb = skew(a), skew(b)
     Z = jnp.zeros_like(Sa)
     return jnp.concatenate(
         [jnp.concatenate([Z, -Sa], axis=1), jnp.concatenate([-Sa, -Sb], axis=1)], axis=0
     )
+
+
+def _momenta(M, nu):
+    """a = M₁₁ν₁ + M₁₂ν₂, b = M₂₁ν₁ + M₂₂ν₂ of the symmetrised M."""
+    p = matvec(0.5 * (M + M.T), nu)
+    return p[:3], p[3:]
+
+
+def coriolis_force(M, nu):
+    """C(ν) ν without forming C: [ν₂ × a; ν₁ × a + ν₂ × b] (same a, b as ``coriolis``)."""
+    a, b = _momenta(M, nu)
+    nu1, nu2 = nu[:3], nu[3:]
+    return jnp.concatenate([jnp.cross(nu2, a), jnp.cross(nu1, a) + jnp.cross(nu2, b)])
 
 
 def damping_force(vehicle: VehicleParams, nu_r):
@@ -122,9 +133,9 @@ def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
     M_RB, M_A = rigid_body_mass(vehicle), added_mass(vehicle)
     nu_r = nu - nu_c
     return (
-        M_A @ nu_c_dot
-        - coriolis(M_RB, nu) @ nu
-        - coriolis(M_A, nu_r) @ nu_r
+        matvec(M_A, nu_c_dot)
+        - coriolis_force(M_RB, nu)
+        - coriolis_force(M_A, nu_r)
         - damping_force(vehicle, nu_r)
         - restoring_force(vehicle, eta)
     )
@@ -135,7 +146,7 @@ def acceleration(vehicle: VehicleParams, M_inv, eta, nu, tau, nu_c, nu_c_dot):
 
     ``M_inv`` is (M_RB + M_A)⁻¹, computed once per rollout by the caller.
     """
-    return M_inv @ (tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot))
+    return matvec(M_inv, tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot))
 
 
 def mass_matrix(vehicle: VehicleParams):
