@@ -143,12 +143,19 @@ def _check_scenario(sc):
     lo = np.where(positive, -delta, -1.0)
     hi = np.where(positive, 1.0, delta)
     singular = (e0 == 0) & (delta == 0)
-    if singular.any():
-        idx, parts = _where(singular, nb)
-        parts.append(f"axis {AXES[int(idx[-1])]}")
-        raise ValueError(
-            f"initial error ({', '.join(parts)}): e(0) = 0 with δ = 0 makes ε(0) infinite "
-            "(the paper's Remark 2); choose δ > 0 or a non-zero initial error")
-    _check("initial error e(0)/ρ₀", z0, (z0 > lo) & (z0 < hi),
-           "the open band of (4): −δ < e/ρ₀ < 1 if e(0) ≥ 0, −1 < e/ρ₀ < δ if e(0) < 0 "
-           "(|e(0)| must be below ρ₀)", nb, AXES)
+    outside = ~((z0 > lo) & (z0 < hi)) & ~singular
+    bad = singular | outside
+    if bad.any():  # report every bad axis of the first bad scenario
+        idx = tuple(np.argwhere(bad)[0][:nb])
+        problems = []
+        for i in range(6):
+            if singular[idx + (i,)]:
+                problems.append(f"axis {AXES[i]}: e(0) = 0 with δ = 0 makes ε(0) infinite "
+                                "(the paper's Remark 2); choose δ > 0 or a non-zero initial error")
+            elif outside[idx + (i,)]:
+                problems.append(
+                    f"axis {AXES[i]}: e(0)/ρ₀ = {z0[idx + (i,)]:.4g} is outside the open band "
+                    f"({lo[idx + (i,)]:g}, {hi[idx + (i,)]:g}) of (4) (|e(0)| must be below ρ₀ = "
+                    f"{rho0[idx + (i,)]:g})")
+        where = f" (scenario {','.join(map(str, idx))})" if nb else ""
+        raise ValueError(f"initial error{where}: " + "; ".join(problems))

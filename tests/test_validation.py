@@ -1,0 +1,106 @@
+"""Bad input: a clear ValueError that names the field and the bound, before tracing."""
+
+import math
+
+import jax.numpy as jnp
+import pytest
+
+import uasnn_jax as u
+
+GAINS = u.paper_gains()
+
+
+def short(**kw):
+    kw.setdefault("current_amplitude", 0.25)
+    kw.setdefault("duration", 1.0)
+    return u.paper_scenario(**kw)
+
+
+def test_paper_spiral_start_is_refused():
+    """The paper's η(0) with η_d2 gives e_y(0) = −4 (outside ρ₀ = 1.8)."""
+    with pytest.raises(ValueError, match=r"initial error: axis x.*Remark 2.*axis y.*outside the open band"):
+        short(trajectory="spiral", eta0=(0, 0, 0, 1.5, 1.5, 1.5))
+
+
+def test_zero_initial_error_with_zero_delta_is_refused():
+    with pytest.raises(ValueError, match=r"axis x.*Remark 2"):
+        short(initial_error=(0.0, -1.5, -1.5, 1.5, 1.5, 1.5))
+
+
+def test_initial_error_outside_rho0():
+    with pytest.raises(ValueError, match=r"axis psi"):
+        short(initial_error=(-1.5, -1.5, -1.5, 1.5, 1.5, 1.9))
+
+
+def test_singular_pitch_start():
+    with pytest.raises(ValueError, match=r"θ.*singularity"):
+        short(initial_error=(-1.5, -1.5, -1.5, 1.5, 1.565, 1.5))
+
+
+@pytest.mark.parametrize("field,value,pattern", [
+    ("K2", 0.0, r"gains.K2.*> 0"), ("lam", -0.1, r"gains.lam.*> 0"), ("K4", -1.0, r"gains.K4.*≥ 0"),
+    ("P", math.nan, r"non-finite"),
+])
+def test_bad_gains(field, value, pattern):
+    g = u.replace(GAINS, **{field: getattr(GAINS, field).at[2].set(value)})
+    with pytest.raises(ValueError, match=pattern):
+        u.simulate(short(), g)
+
+
+@pytest.mark.parametrize("field,value,pattern", [
+    ("rho0", -1.0, r"envelope.rho0.*ρ₀ > 0"),
+    ("rho_inf", 2.0, r"envelope.rho_inf.*ρ_∞ < ρ₀"),
+    ("rho_inf", 0.0, r"envelope.rho_inf.*ρ_∞ > 0"),
+    ("k", 0.0, r"envelope.k.*k > 0"),
+    ("tf", -5.0, r"envelope.tf.*t_f > 0"),
+    ("delta", 1.5, r"envelope.delta.*δ ≤ 1"),
+])
+def test_bad_envelope(field, value, pattern):
+    sc = short()
+    env = u.replace(sc.envelope, **{field: getattr(sc.envelope, field).at[1].set(value)})
+    with pytest.raises(ValueError, match=pattern):
+        u.simulate(u.replace(sc, envelope=env), GAINS)
+
+
+def test_bad_time_settings():
+    with pytest.raises(ValueError, match=r"dt: must be > 0"):
+        short(dt=0.0)
+    with pytest.raises(ValueError, match=r"dt: must be > 0"):
+        short(dt=-0.01)
+    with pytest.raises(ValueError, match=r"duration: must be ≥ dt"):
+        short(duration=0.001)
+    with pytest.raises(ValueError, match=r"save_every.*dividing n_steps = 100"):
+        u.simulate(short(), GAINS, save_every=7)
+    with pytest.raises(ValueError, match=r"dt.*non-finite|dt: must be a finite"):
+        short(dt=math.nan)
+
+
+def test_bad_faults():
+    sc = short(fault="abrupt")
+    with pytest.raises(ValueError, match=r"fault.thruster.*0 ≤ index ≤ 7"):
+        u.simulate(u.replace(sc, fault=u.replace(sc.fault, thruster=sc.fault.thruster.at[0].set(8))), GAINS)
+    with pytest.raises(ValueError, match=r"fault.severity.*0 ≤ k ≤ 1"):
+        u.simulate(u.replace(sc, fault=u.replace(sc.fault, severity=sc.fault.severity.at[0].set(1.2))), GAINS)
+    with pytest.raises(ValueError, match=r"fault.thruster"):
+        short(faulty_thruster=-1)
+
+
+def test_nan_and_shapes_and_choices():
+    sc = short()
+    with pytest.raises(ValueError, match=r"scenario.*nu0.*non-finite"):
+        u.simulate(u.replace(sc, nu0=sc.nu0.at[0].set(jnp.nan)), GAINS)
+    with pytest.raises(ValueError, match=r"eta0: shape \(5,\)"):
+        u.simulate(u.replace(sc, eta0=sc.eta0[:5]), GAINS)
+    with pytest.raises(ValueError, match=r"u_max.*> 0"):
+        short(u_max=0.0)
+    with pytest.raises(ValueError, match=r"trajectory: unknown value 'circle'"):
+        short(trajectory="circle")
+    with pytest.raises(ValueError, match=r"current.amplitude.*A ≥ 0"):
+        short(current_amplitude=-1.0)
+
+
+def test_batched_scenarios_name_the_bad_one():
+    good = short()
+    bad = u.replace(good, eta0=good.eta0.at[1].set(good.eta0[1] - 0.5))  # e_y(0) = −2.0
+    with pytest.raises(ValueError, match=r"scenario 1\): axis y"):
+        u.simulate_batch(u.stack_scenarios([good, bad]), GAINS)
