@@ -53,6 +53,13 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    reproduce(out=args.out, duration=args.duration, dt=args.dt, save_every=args.save_every)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,6 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("reproduce", help="rerun the paper's Section V: figures, summary.md/json")
+    r.add_argument("--out", default="results/paper")
+    r.add_argument("--duration", type=float, default=100.0, help="seconds per rollout")
+    r.add_argument("--dt", type=float, default=0.01)
+    r.add_argument("--save-every", type=int, default=10, help="record every k-th step for figures")
+    r.add_argument("--float32", action="store_true")
+    r.set_defaults(func=cmd_reproduce)
     return p
 
 

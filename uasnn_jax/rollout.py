@@ -41,6 +41,7 @@ class Status:
     singular: jnp.ndarray  # bool: |θ| ≥ π/2 − 0.01
     diverged: jnp.ndarray  # bool: a non-finite state
     t_end: jnp.ndarray  # time of the first event (inf if none)
+    axis_out: jnp.ndarray  # (6,) bool: the axes whose z left the band at the end
 
 
 @pytree_dataclass
@@ -55,6 +56,7 @@ class Metrics:
     final_abs_error: jnp.ndarray  # (6,)
     saturated_steps: jnp.ndarray  # steps with any |u_i| > u_max
     observer_sq: jnp.ndarray  # (6,) Σ (D − D̂)² after observer_t0
+    disturbance_sq: jnp.ndarray  # (6,) Σ D² after observer_t0 (the scale of D)
     observer_n: jnp.ndarray
     kappa1_min: jnp.ndarray
     kappa2_min: jnp.ndarray
@@ -115,7 +117,8 @@ def _initial_metrics(like, gains):
         n_valid=zero, t_last=zero, max_ratio=zero,
         min_signed_ratio=jnp.full((6,), jnp.inf, like.dtype),
         last_unsettled=jnp.zeros((6,), like.dtype), final_abs_error=jnp.zeros((6,), like.dtype),
-        saturated_steps=zero, observer_sq=jnp.zeros((6,), like.dtype), observer_n=zero,
+        saturated_steps=zero, observer_sq=jnp.zeros((6,), like.dtype),
+        disturbance_sq=jnp.zeros((6,), like.dtype), observer_n=zero,
         kappa1_min=jnp.asarray(jnp.inf, like.dtype), kappa2_min=jnp.asarray(jnp.inf, like.dtype),
         kappa3=kappa3(gains), stiffness=zero, za_norm_max=zero,
         int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
@@ -142,6 +145,7 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
         final_abs_error=keep(abs_e, m.final_abs_error),
         saturated_steps=m.saturated_steps + w * saturated,
         observer_sq=m.observer_sq + jnp.where(valid & past_t0, (obs.D - obs.D_hat) ** 2, 0.0),
+        disturbance_sq=m.disturbance_sq + jnp.where(valid & past_t0, obs.D**2, 0.0),
         observer_n=m.observer_n + w * past_t0,
         kappa1_min=keep(jnp.minimum(m.kappa1_min, obs.kappa1), m.kappa1_min),
         kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
@@ -161,7 +165,8 @@ def _end_of_rollout(status: Status, x_new, t_new, sc, const):
     finite = jnp.all(jnp.isfinite(x_new))
     eta_safe = jnp.where(finite, eta, sc.eta0)
     z = (eta_safe - desired_pose(sc.trajectory, t_new)) / envelope_value(sc.envelope, t_new)
-    in_band = jnp.all((z > const.lo) & (z < const.hi))
+    inside = (z > const.lo) & (z < const.hi)
+    in_band = jnp.all(inside)
     regular = jnp.abs(eta_safe[4]) < (math.pi / 2 - SINGULAR_MARGIN)
     ok = finite & in_band & regular
     ends = status.alive & ~ok
@@ -171,6 +176,7 @@ def _end_of_rollout(status: Status, x_new, t_new, sc, const):
         singular=status.singular | (status.alive & finite & ~regular),
         diverged=status.diverged | (status.alive & ~finite),
         t_end=jnp.where(ends, t_new, status.t_end),
+        axis_out=status.axis_out | (status.alive & finite & ~inside),
     )
 
 
@@ -182,7 +188,7 @@ def _rollout(sc, gains, cfg, save_every, metrics_only, checkpoint_every):
     x0 = initial_state(sc, gains, const)
     z_a0 = initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0)
     status0 = Status(jnp.asarray(True), jnp.asarray(False), jnp.asarray(False),
-                     jnp.asarray(False), jnp.asarray(jnp.inf, dt.dtype))
+                     jnp.asarray(False), jnp.asarray(jnp.inf, dt.dtype), jnp.zeros((6,), bool))
 
     def step(carry, i):
         x, z_a, status, metrics = carry[:4]

@@ -24,10 +24,12 @@ def _one(m, st, dt):
     obs_n = float(m.observer_n)
     observer_axis = [math.sqrt(float(v) / obs_n) if obs_n > 0 else None for v in m.observer_sq]
     observer_rms = math.sqrt(float(np.sum(m.observer_sq)) / (6 * obs_n)) if obs_n > 0 else None
+    disturbance_rms = math.sqrt(float(np.sum(m.disturbance_sq)) / (6 * obs_n)) if obs_n > 0 else None
     return {
         "max_envelope_ratio": _float(m.max_ratio),
         "violated": bool(st.violated),
         "t_violation": _float(st.t_end) if bool(st.violated) else None,
+        "axes_out": [a for a, out in zip(AXES, st.axis_out) if bool(out)],
         "singular": bool(st.singular),
         "diverged": bool(st.diverged),
         "t_end": _float(st.t_end),
@@ -39,6 +41,7 @@ def _one(m, st, dt):
         "saturation_fraction": float(m.saturated_steps) / n if n else None,
         "observer_rms": observer_rms,
         "observer_rms_axis": observer_axis,
+        "disturbance_rms": disturbance_rms,
         "kappa1_min": _float(m.kappa1_min),
         "kappa2_min": _float(m.kappa2_min),
         "kappa3": _float(m.kappa3),
