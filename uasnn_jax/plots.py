@@ -155,11 +155,13 @@ def umax_sweep(path, u_max, curves, title):
     for ax, (key, label) in zip(axes, names):
         for j, (name, c) in enumerate(curves.items()):
             ax.plot(u_max, c[key], f"C{j}o-", ms=4, label=name)
+            ended = np.asarray(c["violated"], dtype=bool)
+            ax.plot(u_max[ended], c[key][ended], f"C{j}x", ms=9, mew=2)
         ax.set_xlabel("u_max (N)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(title)
+    fig.suptitle(title + "  (× = envelope left; metrics of the valid part)")
     _save(fig, path)
 
 
