@@ -60,6 +60,27 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def cmd_montecarlo(args) -> int:
+    from .mc_study import montecarlo_study
+    from .montecarlo import SamplerSpec
+
+    controllers = ("tsppc", "ppc") if args.controller == "both" else (args.controller,)
+    spec = SamplerSpec(duration=args.duration, u_max=args.u_max)
+    montecarlo_study(n=args.n, seed=args.seed, controllers=controllers, out=args.out,
+                     chunk_size=args.chunk, spec=spec)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -85,6 +106,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--save-every", type=int, default=10, help="record every k-th step for figures")
     r.add_argument("--float32", action="store_true")
     r.set_defaults(func=cmd_reproduce)
+
+    m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
+    m.add_argument("--n", type=_positive_int, default=4096, help="scenarios per controller")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--controller", default="both", choices=["tsppc", "ppc", "both"])
+    m.add_argument("--out", default="results/mc")
+    m.add_argument("--chunk", type=_positive_int, default=512, help="scenarios per compiled chunk")
+    m.add_argument("--duration", type=float, default=100.0)
+    m.add_argument("--u-max", type=float, default=60.0)
+    m.add_argument("--float32", action="store_true")
+    m.set_defaults(func=cmd_montecarlo)
     return p
 
 

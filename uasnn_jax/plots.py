@@ -188,3 +188,74 @@ def literal_current(path, t, e, rho, lo, hi, alive, current_speed, sustainable, 
     a2.legend()
     fig.suptitle(title)
     _save(fig, path)
+
+
+def mc_histograms(path, columns_by_controller, title):
+    """Histograms of max |e|/ρ, saturation fraction, observer RMS, stiffness per controller."""
+    keys = (("max_envelope_ratio", "max |e|/ρ"), ("saturation_fraction", "share of steps saturated"),
+            ("observer_rms", "observer RMS (t ≥ 20 s)"), ("stiffness", "stiffness dt·r·max gain"))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    for ax, (key, label) in zip(axes, keys):
+        data = {c: np.asarray(cols[key], dtype=float) for c, cols in columns_by_controller.items()}
+        finite = np.concatenate([d[np.isfinite(d)] for d in data.values()])
+        if finite.size == 0:
+            continue
+        bins = np.linspace(finite.min(), finite.max() + 1e-12, 40)
+        for j, (c, d) in enumerate(data.items()):
+            ax.hist(d[np.isfinite(d)], bins=bins, alpha=0.55, color=f"C{j}", label=c)
+        ax.set_xlabel(label)
+        ax.set_ylabel("scenarios")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(title)
+    _save(fig, path)
+
+
+def mc_success_map(path, x, y, ok_by_controller, xlabel, ylabel, title, bins=8):
+    """Success rate binned over two sampled parameters, one panel per controller."""
+    n = len(ok_by_controller)
+    fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.6), squeeze=False)
+    xe = np.linspace(np.nanmin(x), np.nanmax(x) + 1e-12, bins + 1)
+    ye = np.linspace(np.nanmin(y), np.nanmax(y) + 1e-12, bins + 1)
+    for ax, (c, ok) in zip(axes[0], ok_by_controller.items()):
+        tot, _, _ = np.histogram2d(x, y, bins=(xe, ye))
+        good, _, _ = np.histogram2d(x[ok], y[ok], bins=(xe, ye))
+        with np.errstate(invalid="ignore"):
+            rate = good / tot
+        im = ax.pcolormesh(xe, ye, rate.T, vmin=0, vmax=1, cmap="RdYlGn")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(c)
+        fig.colorbar(im, ax=ax, label="success rate")
+    fig.suptitle(title)
+    _save(fig, path)
+
+
+def mc_success_curve(path, x, ok_by_controller, xlabel, title, limits=None, bins=10):
+    """Success rate (with 95 % Wilson bars) against one sampled parameter."""
+    from .montecarlo import wilson_interval
+
+    edges = np.linspace(np.nanmin(x), np.nanmax(x) + 1e-12, bins + 1)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for j, (c, ok) in enumerate(ok_by_controller.items()):
+        idx = np.digitize(x, edges) - 1
+        rate, lo, hi = [], [], []
+        for b in range(bins):
+            sel = idx == b
+            k, m = int(ok[sel].sum()), int(sel.sum())
+            rate.append(k / m if m else np.nan)
+            w = wilson_interval(k, m) if m else (np.nan, np.nan)
+            lo.append(w[0])
+            hi.append(w[1])
+        rate, lo, hi = map(np.asarray, (rate, lo, hi))
+        ax.errorbar(centres, rate, yerr=[rate - lo, hi - rate], fmt=f"C{j}o-", capsize=3, label=c)
+    for j, (label, value) in enumerate((limits or {}).items()):
+        ax.axvline(value, color=f"C{j + 3}", ls="--", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (envelope kept all run)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    _save(fig, path)
