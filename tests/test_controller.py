@@ -7,7 +7,8 @@ import pytest
 
 from uasnn_jax import kinematics, paper_gains, paper_scenario, simulate
 from uasnn_jax.closed_loop import closed_loop_rhs, loop_constants, pack
-from uasnn_jax.controller import auxiliary_update
+from uasnn_jax.controller import apply_input_matrix, auxiliary_update, input_matrix
+from uasnn_jax.vehicle import mass_matrix
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -45,12 +46,17 @@ def test_aux_frozen_below_sigma_and_off_switch():
 
 
 def test_allocation_inverts_H():
+    """H = J M₀⁻¹ B₀ against dense matrices, and H H⁺ = I for the law's H⁺ = B₀⁺ M₀ J⁻¹."""
     sc = paper_scenario("straight", "none", current_amplitude=0.25, duration=1.0)
     const = loop_constants(sc)
     eta = sc.eta0
-    H = kinematics(eta) @ const.M0_inv @ sc.B0
-    H_pinv = const.B0_pinv @ const.M0 @ jnp.linalg.inv(kinematics(eta))
-    np.testing.assert_allclose(np.asarray(H @ H_pinv), np.eye(6), atol=1e-9)
+    dense = kinematics(eta) @ jnp.linalg.inv(mass_matrix(sc.nominal)) @ sc.B0
+    np.testing.assert_allclose(np.asarray(input_matrix(sc.B0, const.m0, eta)), np.asarray(dense), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(const.B0_pinv), np.linalg.pinv(np.asarray(sc.B0)), atol=1e-12)
+    for w in (jnp.arange(1.0, 7.0), jnp.asarray([0.3, -2.0, 1.0, 0.0, 5.0, -0.1])):
+        u = const.B0_pinv @ (const.m0 * jnp.linalg.solve(kinematics(eta), w))
+        np.testing.assert_allclose(np.asarray(apply_input_matrix(sc.B0, const.m0, eta, u)), np.asarray(w),
+                                   atol=1e-9)
 
 
 @pytest.mark.parametrize("trajectory,fault", [("straight", "incipient"), ("spiral", "abrupt")])

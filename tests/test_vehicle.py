@@ -10,8 +10,8 @@ import pytest
 from uasnn_jax import coriolis, kinematics, kinematics_inv, nominal_vehicle, perturb, thruster_matrix
 from uasnn_jax.current import body_current, paper_current
 from uasnn_jax.integrator import rk4_step
-from uasnn_jax.kinematics import attitude_transform, attitude_transform_inv
-from uasnn_jax.vehicle import acceleration, mass_matrix, restoring_force
+from uasnn_jax.kinematics import attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply
+from uasnn_jax.vehicle import acceleration, restoring_force
 
 
 def random_spd(key):
@@ -66,6 +66,10 @@ def test_kinematics_closed_form(att):
     np.testing.assert_allclose(np.asarray(attitude_transform_inv(eta[3:]) @ attitude_transform(eta[3:])),
                                np.eye(3), atol=1e-9)
     np.testing.assert_allclose(np.asarray(kinematics_inv(eta) @ kinematics(eta)), np.eye(6), atol=1e-9)
+    x = jnp.asarray([0.3, -1.0, 2.0, 0.5, -0.2, 0.1])
+    np.testing.assert_allclose(np.asarray(kinematics_apply(eta, x)), J @ np.asarray(x), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(kinematics_inv_apply(eta, kinematics_apply(eta, x))), np.asarray(x),
+                               atol=1e-9)
     # T⁻¹ maps Euler rates to body rates: check it against finite differences of R
     w = np.array([0.3, -0.2, 0.5])
     theta_dot = np.asarray(attitude_transform(eta[3:]) @ w)
@@ -115,7 +119,6 @@ def test_current_rate_is_the_time_derivative():
 
 def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
     truth = perturb(nominal_vehicle(), 0.2)
-    M_inv = jnp.linalg.inv(mass_matrix(truth))
     B = thruster_matrix()
     u = jnp.asarray([40.0, -20.0, 30.0, 10.0, 25.0, -15.0, 5.0, 35.0])
     cur = paper_current(0.5)
@@ -124,7 +127,7 @@ def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
         eta, nu = x[:6], x[6:]
         nu_c, nu_c_dot = body_current(cur, t, eta, nu)
         tau = B @ (u * (1.0 + 0.3 * jnp.sin(t)))
-        return jnp.concatenate([kinematics(eta) @ nu, acceleration(truth, M_inv, eta, nu, tau, nu_c, nu_c_dot)]), None
+        return jnp.concatenate([kinematics(eta) @ nu, acceleration(truth, eta, nu, tau, nu_c, nu_c_dot)]), None
 
     x0 = jnp.asarray([0, 0, 0, 0.2, 0.3, 0.1, 0.5, 0.1, -0.2, 0.1, 0.2, -0.1])
 
@@ -145,3 +148,6 @@ def test_coriolis_force_equals_matrix_product():
     k1, k2 = jax.random.split(jax.random.PRNGKey(7))
     M, nu = random_spd(k1), jax.random.normal(k2, (6,))
     np.testing.assert_allclose(np.asarray(coriolis_force(M, nu)), np.asarray(coriolis(M, nu) @ nu), atol=1e-12)
+    d = jnp.arange(1.0, 7.0)  # the diagonal form used in the hot path
+    np.testing.assert_allclose(np.asarray(coriolis_force(d, nu)), np.asarray(coriolis(jnp.diag(d), nu) @ nu),
+                               atol=1e-12)

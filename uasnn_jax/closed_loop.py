@@ -9,41 +9,34 @@ import jax
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
-from .controller import control_law, nominal_model, observer_estimate, observer_rhs
+from .controller import (apply_input_matrix, control_law, input_matrix, nominal_drift, observer_estimate,
+                         observer_rhs)
 from .current import body_current
 from .envelope import band, envelope
-from .kinematics import kinematics, kinematics_inv
+from .kinematics import kinematics_apply
 from .linalg import matvec
 from .thrusters import fault_effectiveness, saturate
 from .trajectory import desired, desired_pose
 from .transform import clamp_to_band, error_state
-from .vehicle import acceleration, mass_matrix
+from .vehicle import acceleration, mass_diagonal
 
 
 @pytree_dataclass
 class LoopConstants:
     """What a rollout computes once from its scenario."""
 
-    M_truth_inv: jnp.ndarray  # (M_RB + M_A)⁻¹ of the truth model
-    M0: jnp.ndarray  # nominal M₀
-    M0_inv: jnp.ndarray
-    M0_inv_B0: jnp.ndarray  # M₀⁻¹ B₀
+    m0: jnp.ndarray  # (6,) diagonal of the nominal M₀
     B0_pinv: jnp.ndarray  # B₀ᵀ (B₀ B₀ᵀ)⁻¹
     lo: jnp.ndarray  # (6,) band of z = e/ρ, (4)
     hi: jnp.ndarray
 
 
 def loop_constants(sc) -> LoopConstants:
-    M0 = mass_matrix(sc.nominal)
-    M0_inv = jnp.linalg.inv(M0)
     B0 = sc.B0
     t0 = jnp.zeros_like(sc.dt)
     lo, hi = band(sc.envelope, sc.eta0 - desired_pose(sc.trajectory, t0))
     return LoopConstants(
-        M_truth_inv=jnp.linalg.inv(mass_matrix(sc.truth)),
-        M0=M0,
-        M0_inv=M0_inv,
-        M0_inv_B0=M0_inv @ B0,
+        m0=mass_diagonal(sc.nominal),
         B0_pinv=B0.T @ jnp.linalg.inv(B0 @ B0.T),
         lo=lo,
         hi=hi,
@@ -82,26 +75,26 @@ def closed_loop_rhs(t, x, z_a, sc, gains, const: LoopConstants):
     eta, nu, z_D, I_s = unpack(x)
     eta_d, eta_d_dot, eta_d_ddot = desired(sc.trajectory, t)
     rho, rho_dot, rho_ddot = envelope(sc.envelope, t)
-    J = kinematics(eta)
-    eta_dot = matvec(J, nu)
-    J_dot_nu = jax.jvp(lambda et: matvec(kinematics(et), nu), (eta,), (eta_dot,))[1]  # J̇ ν
+    eta_dot = kinematics_apply(eta, nu)
+    J_dot_nu = jax.jvp(lambda et: kinematics_apply(et, nu), (eta,), (eta_dot,))[1]  # J̇ ν
     e = eta - eta_d
     e_dot = eta_dot - eta_d_dot
     e_c = clamp_to_band(e / rho, const.lo, const.hi) * rho
     err = error_state(e_c, e_dot, rho, rho_dot, rho_ddot, const.lo, const.hi, gains.lam)
 
-    G, H = nominal_model(sc.nominal, const.M0_inv, const.M0_inv_B0, eta, nu, J, J_dot_nu, eta_d_ddot)
+    G = nominal_drift(sc.nominal, const.m0, eta, nu, J_dot_nu, eta_d_ddot)
     D_hat = observer_estimate(gains, z_D, err.s, I_s)
-    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, const.B0_pinv, const.M0, kinematics_inv(eta))
+    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, const.B0_pinv, const.m0, eta)
     u_c = saturate(u, sc.u_max)
-    H_u_c = matvec(J, matvec(const.M0_inv_B0, u_c))
+    H_u_c = apply_input_matrix(sc.B0, const.m0, eta, u_c)
     z_D_dot = observer_rhs(gains, err, z_D, I_s, G, H_u_c)
 
     k_fault = fault_effectiveness(sc.fault, t)
     tau = matvec(sc.B0, (1.0 - k_fault) * u_c)
     nu_c, nu_c_dot = body_current(sc.current, t, eta, nu)
-    nu_dot = acceleration(sc.truth, const.M_truth_inv, eta, nu, tau, nu_c, nu_c_dot)
-    D = matvec(J, nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
+    nu_dot = acceleration(sc.truth, eta, nu, tau, nu_c, nu_c_dot)
+    D = kinematics_apply(eta, nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
+    H = input_matrix(sc.B0, const.m0, eta)  # used by the z_a update (first stage only)
 
     x_dot = pack(eta_dot, nu_dot, z_D_dot, err.s)
     out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, H, D, D_hat, k_fault)

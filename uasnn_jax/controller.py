@@ -8,18 +8,27 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .linalg import matmul, matvec
+from .kinematics import kinematics_apply, kinematics_inv_apply
+from .linalg import matvec
 from .vehicle import passive_force
 
 SIGMA = 1e-3  # σ of (23), SPEC §5 default
 
 
-def nominal_model(nominal, M0_inv, M0_inv_B0, eta, nu, J, J_dot_nu, eta_d_ddot):
-    """(20): ë = G + H u_c + D with
-    G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d and H = J M₀⁻¹ B₀."""
+def nominal_drift(nominal, m0, eta, nu, J_dot_nu, eta_d_ddot):
+    """G of (20): G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d (M₀ = diag(m0))."""
     zero = jnp.zeros_like(nu)
-    G = J_dot_nu + matvec(J, matvec(M0_inv, passive_force(nominal, eta, nu, zero, zero))) - eta_d_ddot
-    return G, matmul(J, M0_inv_B0)
+    return J_dot_nu + kinematics_apply(eta, passive_force(nominal, eta, nu, zero, zero) / m0) - eta_d_ddot
+
+
+def input_matrix(B0, m0, eta):
+    """H of (20): H = J M₀⁻¹ B₀ (6×8)."""
+    return kinematics_apply(eta, B0 / m0[:, None])
+
+
+def apply_input_matrix(B0, m0, eta, u):
+    """H u without forming H."""
+    return kinematics_apply(eta, matvec(B0, u) / m0)
 
 
 def observer_estimate(gains, z_D, s, I_s):
@@ -33,10 +42,10 @@ def observer_rhs(gains, err, z_D, I_s, G, H_u_c):
     return -L * z_D - L * (G + H_u_c + err.V / err.r + gains.K1 * err.s + gains.P * I_s)
 
 
-def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, M0, J_inv):
+def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, m0, eta):
     """(25) u = H⁺ (−R⁻¹V − G − K₂ s − K₄ z_a − D̂), H⁺ = B₀⁺ M₀ J⁻¹ (minimum-norm)."""
     w = -err.V / err.r - G - gains.K2 * err.s - aux_enabled * gains.K4 * z_a - D_hat
-    return matvec(B0_pinv, matvec(M0, matvec(J_inv, w)))
+    return matvec(B0_pinv, m0 * kinematics_inv_apply(eta, w))
 
 
 def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):

@@ -76,6 +76,23 @@ def kinematics(eta):
     return _blockdiag(rotation_matrix(att), attitude_transform(att))
 
 
+def kinematics_apply(eta, x):
+    """J(η) x block by block, for x of shape (6,) or (6, k)."""
+    from .linalg import matmul, matvec
+
+    att = eta[3:6]
+    prod = matvec if x.ndim == 1 else matmul
+    return jnp.concatenate([prod(rotation_matrix(att), x[:3]), prod(attitude_transform(att), x[3:])])
+
+
+def kinematics_inv_apply(eta, x):
+    """J(η)⁻¹ x block by block (closed-form T⁻¹), for x of shape (6,)."""
+    from .linalg import matvec
+
+    att = eta[3:6]
+    return jnp.concatenate([matvec(rotation_matrix(att).T, x[:3]), matvec(attitude_transform_inv(att), x[3:])])
+
+
 def kinematics_inv(eta):
     """J(η)⁻¹ = blockdiag(R(Θ)ᵀ, T(Θ)⁻¹), closed form."""
     att = eta[3:6]

@@ -72,10 +72,21 @@ def perturb(vehicle: VehicleParams, delta) -> VehicleParams:
     )
 
 
-def rigid_body_mass(vehicle: VehicleParams):
-    """M_RB = diag(m, m, m, I_x, I_y, I_z) about the CG."""
+def rigid_body_mass_diagonal(vehicle: VehicleParams):
+    """Diagonal of M_RB = diag(m, m, m, I_x, I_y, I_z) (about the CG, products of inertia 0)."""
     m = vehicle.mass
-    return jnp.diag(jnp.concatenate([jnp.stack([m, m, m]), vehicle.inertia]))
+    return jnp.concatenate([jnp.stack([m, m, m]), vehicle.inertia])
+
+
+def mass_diagonal(vehicle: VehicleParams):
+    """Diagonal of M = M_RB + M_A. With r_g = 0 and a diagonal M_A (SPEC §2), M is diagonal,
+    so the simulator stores it as a 6-vector and divides instead of inverting."""
+    return rigid_body_mass_diagonal(vehicle) + vehicle.added_mass
+
+
+def rigid_body_mass(vehicle: VehicleParams):
+    """M_RB as a 6×6 matrix."""
+    return jnp.diag(rigid_body_mass_diagonal(vehicle))
 
 
 def added_mass(vehicle: VehicleParams):
@@ -98,13 +109,15 @@ def coriolis(M, nu):
 
 
 def _momenta(M, nu):
-    """a = M₁₁ν₁ + M₁₂ν₂, b = M₂₁ν₁ + M₂₂ν₂ of the symmetrised M."""
-    p = matvec(0.5 * (M + M.T), nu)
+    """a = M₁₁ν₁ + M₁₂ν₂, b = M₂₁ν₁ + M₂₂ν₂ of the symmetrised M (or of diag(M) if M is (6,))."""
+    p = M * nu if M.ndim == 1 else matvec(0.5 * (M + M.T), nu)
     return p[:3], p[3:]
 
 
 def coriolis_force(M, nu):
-    """C(ν) ν without forming C: [ν₂ × a; ν₁ × a + ν₂ × b] (same a, b as ``coriolis``)."""
+    """C(ν) ν without forming C: [ν₂ × a; ν₁ × a + ν₂ × b] (same a, b as ``coriolis``).
+
+    ``M`` is a 6×6 mass matrix or the 6-vector diagonal of one."""
     a, b = _momenta(M, nu)
     nu1, nu2 = nu[:3], nu[3:]
     return jnp.concatenate([jnp.cross(nu2, a), jnp.cross(nu1, a) + jnp.cross(nu2, b)])
@@ -130,10 +143,10 @@ def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
 
     With ν_c = ν̇_c = 0 this is −(C₀(ν) ν + D₀(ν) ν + g₀(η)), the nominal model's (1).
     """
-    M_RB, M_A = rigid_body_mass(vehicle), added_mass(vehicle)
+    M_RB, M_A = rigid_body_mass_diagonal(vehicle), vehicle.added_mass
     nu_r = nu - nu_c
     return (
-        matvec(M_A, nu_c_dot)
+        M_A * nu_c_dot
         - coriolis_force(M_RB, nu)
         - coriolis_force(M_A, nu_r)
         - damping_force(vehicle, nu_r)
@@ -141,14 +154,11 @@ def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
     )
 
 
-def acceleration(vehicle: VehicleParams, M_inv, eta, nu, tau, nu_c, nu_c_dot):
-    """ν̇ of the model with current (SPEC §2): (M_RB + M_A) ν̇ = τ + passive force.
-
-    ``M_inv`` is (M_RB + M_A)⁻¹, computed once per rollout by the caller.
-    """
-    return matvec(M_inv, tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot))
+def acceleration(vehicle: VehicleParams, eta, nu, tau, nu_c, nu_c_dot):
+    """ν̇ of the model with current (SPEC §2): (M_RB + M_A) ν̇ = τ + passive force."""
+    return (tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot)) / mass_diagonal(vehicle)
 
 
 def mass_matrix(vehicle: VehicleParams):
-    """M = M_RB + M_A."""
-    return rigid_body_mass(vehicle) + added_mass(vehicle)
+    """M = M_RB + M_A as a 6×6 matrix."""
+    return jnp.diag(mass_diagonal(vehicle))
