@@ -1,0 +1,128 @@
+"""Monte Carlo: sampler ranges and reproducibility, chunking, sharding, the CLI."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import uasnn_jax as u
+from uasnn_jax import montecarlo as mc
+from uasnn_jax.summary import metric_columns
+
+SPEC = mc.SamplerSpec(duration=2.0)
+GAINS = u.paper_gains()
+
+
+@pytest.fixture(scope="module")
+def sampled():
+    return mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC)
+
+
+def test_sampler_respects_ranges(sampled):
+    sc, p = sampled
+    kind = np.asarray(p["fault_type"])
+    faulty = kind != 0
+    assert set(np.unique(kind)) == {0, 1, 2, 3}
+    sev = np.asarray(p["fault_severity"])
+    assert np.all(sev[~faulty] == 0) and np.all((sev[faulty] >= 0.1) & (sev[faulty] <= 1.0))
+    onset = np.asarray(p["fault_onset"])
+    assert onset.min() >= 5 and onset.max() <= 80
+    thr = np.asarray(p["fault_thruster"])
+    assert thr.min() == 0 and thr.max() == 7
+    second = np.asarray(p["second_fault_thruster"])
+    has_second = second >= 0
+    assert 0.15 < has_second.mean() < 0.35 and np.all(second[has_second] != thr[has_second])
+    A = np.asarray(p["current_amplitude"])
+    assert A.min() >= 0 and A.max() <= 1.0
+    e0 = np.abs(np.asarray(p["initial_error"])) / 1.8
+    assert e0.min() >= 0.3 - 1e-12 and e0.max() <= 0.95 + 1e-12
+    assert np.abs(np.asarray(p["initial_error"])[:, 4]).max() <= 1.5
+    for name in ("model_error_mass", "model_error_damping_linear", "model_error_added_mass"):
+        d = np.asarray(p[name])
+        assert d.min() >= -0.2 and d.max() <= 0.2 and d.std() > 0.05
+    np.testing.assert_allclose(np.asarray(sc.truth.mass), 200.0 * (1 + np.asarray(p["model_error_mass"])))
+    assert set(np.unique(np.asarray(p["trajectory"]))) == {0, 1}
+    u.simulate_batch(mc.take(sc, 0, 4), GAINS, metrics_only=True)  # validation passes
+
+
+def test_sampler_is_reproducible_and_common_across_controllers(sampled):
+    sc, p = sampled
+    sc2, p2 = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC)
+    sc_ppc, _ = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC, controller="ppc")
+    for a, b in zip(jax.tree_util.tree_leaves(sc), jax.tree_util.tree_leaves(sc2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(sc.eta0), np.asarray(sc_ppc.eta0))
+    np.testing.assert_array_equal(np.asarray(sc.fault.severity), np.asarray(sc_ppc.fault.severity))
+    assert float(sc_ppc.aux_enabled[0]) == 0.0 and float(sc_ppc.envelope.finite_time[0]) == 0.0
+    other, _ = mc.sample_scenarios(jax.random.PRNGKey(4), 400, SPEC)
+    assert not np.allclose(np.asarray(other.eta0), np.asarray(sc.eta0))
+
+
+def test_chunked_equals_unchunked_and_simulate(sampled):
+    sc, _ = sampled
+    sub = mc.take(sc, 0, 10)
+    whole = mc.run(sub, GAINS, chunk_size=10)
+    chunked = mc.run(sub, GAINS, chunk_size=4)  # 4 + 4 + 2 (padded)
+    for k in whole:
+        np.testing.assert_allclose(whole[k].astype(float), chunked[k].astype(float), rtol=1e-12, equal_nan=True)
+    one = jax.tree_util.tree_map(lambda x: x[7], sub)
+    single = metric_columns(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 7 alone
+    for k in ("max_envelope_ratio", "int_e2", "kappa1_min", "final_abs_error"):
+        np.testing.assert_allclose(whole[k][7], single[k][0], rtol=1e-10)
+
+
+def test_sharded_equals_unsharded():
+    """Two host devices (XLA_FLAGS) and a NamedSharding over them give the same numbers."""
+    code = textwrap.dedent("""
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        import uasnn_jax as u
+        from uasnn_jax import montecarlo as mc
+        assert len(jax.devices()) == 2, jax.devices()
+        sc, _ = mc.sample_scenarios(jax.random.PRNGKey(0), 6, mc.SamplerSpec(duration=1.0))
+        a = mc.run(sc, u.paper_gains(), chunk_size=6)
+        b = mc.run(sc, u.paper_gains(), chunk_size=6, devices=jax.devices()[:1])
+        for k in a:
+            np.testing.assert_allclose(a[k].astype(float), b[k].astype(float), rtol=1e-12, equal_nan=True)
+        print("OK", mc.batch_sharding().mesh.shape)
+    """)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "OK" in proc.stdout
+
+
+def test_wilson_interval():
+    lo, hi = mc.wilson_interval(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
+    lo, hi = mc.wilson_interval(100, 100)
+    assert hi == 1.0 and lo == pytest.approx(0.963, abs=1e-3)
+
+
+def test_tiny_cli_run(tmp_path):
+    from uasnn_jax.cli import main
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--n", "8", "--chunk", "4", "--duration", "1", "--out", str(out)]) == 0
+    for name in ("metrics.npz", "summary.json", "config.json", "histograms.png", "success_severity_onset.png",
+                 "success_current.png"):
+        assert (out / name).exists(), name
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["controllers"]) == {"tsppc", "ppc"} and s["controllers"]["tsppc"]["n"] == 8
+    data = np.load(out / "metrics.npz")
+    assert data["tsppc_max_envelope_ratio"].shape == (8,) and data["param_fault_severity"].shape == (8,)
+
+
+def test_bad_sampler_spec_and_cli_values():
+    with pytest.raises(ValueError, match="SamplerSpec.severity"):
+        mc.SamplerSpec(severity=(0.5, 1.5))
+    with pytest.raises(ValueError, match="SamplerSpec.onset"):
+        mc.SamplerSpec(onset=(50.0, 10.0))
+    proc = subprocess.run([sys.executable, "-m", "uasnn_jax", "montecarlo", "--n", "-3"], capture_output=True,
+                          text=True)
+    assert proc.returncode == 2 and "positive integer" in proc.stderr and "Traceback" not in proc.stderr
