@@ -1,0 +1,70 @@
+"""Gain tuning: the parameterisation's guarantees, descent, resume, forward = reverse."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import uasnn_jax as u
+from tuning import TuneConfig, from_gains, to_gains, train
+from tuning.objective import ObjectiveWeights, objective
+from tuning.params import Margins, RawParams
+from tuning.train import gradient_fn
+from uasnn_jax.lyapunov import kappa1_static, kappa3
+from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_parameterisation_guarantees_static_conditions(seed):
+    keys = jax.random.split(jax.random.PRNGKey(seed), 6)
+    scale = 10.0 ** jax.random.uniform(keys[0], (), minval=-1, maxval=1)
+    raw = RawParams(*(scale * jax.random.normal(k, (6,)) for k in keys))
+    m = Margins(kappa1_static=0.03, kappa3=0.05)
+    g = to_gains(raw, m)
+    for name in ("lam", "P", "K1", "K2", "K3"):
+        assert np.all(np.asarray(getattr(g, name)) > 0)
+    assert np.all(np.asarray(g.K4) >= 0)
+    assert float(kappa3(g)) >= 0.05 - 1e-12
+    assert float(kappa1_static(g)) >= 0.03 - 1e-12
+    back = to_gains(from_gains(g, m), m)  # round trip
+    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-8)
+
+
+def test_from_gains_refuses_gains_outside_the_margins():
+    with pytest.raises(ValueError, match="static conditions"):
+        from_gains(u.make_gains(K3=0.4))
+
+
+TINY = TuneConfig(iterations=4, batch=3, duration=1.0, checkpoint_every=10, save_every=2, learning_rate=0.05,
+                  fixed_batch=True)
+
+
+def test_objective_decreases_on_a_tiny_batch(tmp_path):
+    _, history = train(TINY, tmp_path, log=lambda *_: None)
+    losses = [h["loss"] for h in history]
+    assert losses[-1] < losses[0], losses
+    assert all(np.isfinite(losses))
+
+
+def test_checkpoint_resume_equals_uninterrupted(tmp_path):
+    _, full = train(TINY, tmp_path / "a", log=lambda *_: None)
+    train(TINY, tmp_path / "b", stop_after=2, log=lambda *_: None)
+    _, resumed = train(TINY, tmp_path / "b", resume=True, log=lambda *_: None)
+    assert len(resumed) == len(full)
+    for a, b in zip(full, resumed):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-10)
+
+
+def test_forward_and_reverse_gradients_agree():
+    spec = SamplerSpec(duration=1.0, current_amplitude=(0.0, 0.6))
+    scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), 2, spec)
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1e4}
+    raw = from_gains(u.paper_gains())
+    rev = gradient_fn(TuneConfig(mode="reverse", checkpoint_every=10, duration=1.0), reference,
+                      ObjectiveWeights(), Margins())(raw, scenarios)
+    fwd = gradient_fn(TuneConfig(mode="forward", duration=1.0), reference, ObjectiveWeights(), Margins())(raw, scenarios)
+    assert float(rev[0][0]) == pytest.approx(float(fwd[0][0]), rel=1e-12)
+    for a, b in zip(jax.tree_util.tree_leaves(rev[1]), jax.tree_util.tree_leaves(fwd[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)
+    assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree_util.tree_leaves(rev[1]))

@@ -1,0 +1,87 @@
+"""The tuning objective over a batch of scenarios (each term normalised by its value under
+the paper's gains, so the weights are dimensionless).
+
+Per scenario j:
+  L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat ∫‖u − u_c‖²/ref
+        + w_barrier (−log(1 − max|e|/ρ))                     the envelope barrier
+        + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
+        + w_stiff relu(stiffness − s_max)²                     keeps RK4 at dt stable
+Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from uasnn_jax import replace, simulate
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveWeights:
+    track: float = 1.0  # ∫‖ε‖² dt (the transformed error: what the controller sees)
+    effort: float = 0.3  # ∫‖u_c‖² dt
+    saturation: float = 0.1  # ∫‖u − u_c‖² dt
+    barrier: float = 0.5  # −log(1 − max|e|/ρ)
+    kappa: float = 100.0  # dynamic parts of (26)
+    kappa_margin: float = 0.01
+    stiffness: float = 100.0
+    stiffness_max: float = 1.8  # SPEC §4: keep below about 2
+    cvar: float = 0.5
+    cvar_alpha: float = 0.25
+    mu2: float = 10.0
+
+
+def with_envelope(scenarios, raw):
+    """Scenarios with the envelope's k and t_f from ``raw`` when those are trained."""
+    if raw.log_k is None:
+        return scenarios
+    env = scenarios.envelope
+    env = replace(env, k=jnp.broadcast_to(jnp.exp(raw.log_k), env.k.shape),
+                  tf=jnp.broadcast_to(jnp.exp(raw.log_tf), env.tf.shape))
+    return replace(scenarios, envelope=env)
+
+
+def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):
+    return jax.vmap(lambda sc: simulate(sc, gains, metrics_only=True, checkpoint_every=checkpoint_every,
+                                        mu2=mu2).metrics)(scenarios)
+
+
+def scenario_losses(metrics, reference, w: ObjectiveWeights = ObjectiveWeights()):
+    """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum."""
+    ratio = jnp.clip(metrics.max_ratio, 0.0, 0.999)
+    terms = {
+        "track": metrics.int_epsilon2 / reference["int_epsilon2"],
+        "effort": metrics.int_uc2 / reference["int_uc2"],
+        "saturation": metrics.int_du2 / reference["int_uc2"],
+        "barrier": -jnp.log1p(-ratio),
+        "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
+        + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
+        "stiffness": jax.nn.relu(metrics.stiffness - w.stiffness_max) ** 2,
+    }
+    total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
+             + w.barrier * terms["barrier"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
+    return terms, total
+
+
+def aggregate(losses, w: ObjectiveWeights = ObjectiveWeights()):
+    n = losses.shape[0]
+    k = max(1, int(round(w.cvar_alpha * n)))
+    worst = jax.lax.top_k(losses, k)[0]
+    return jnp.mean(losses) + w.cvar * jnp.mean(worst)
+
+
+def objective(raw, scenarios, reference, to_gains, w: ObjectiveWeights = ObjectiveWeights(),
+              checkpoint_every=None):
+    """The scalar objective and its per-scenario terms (aux)."""
+    gains = to_gains(raw)
+    metrics = batch_metrics(with_envelope(scenarios, raw), gains, checkpoint_every, w.mu2)
+    terms, total = scenario_losses(metrics, reference, w)
+    return aggregate(total, w), (terms, total, metrics)
+
+
+def reference_values(metrics):
+    """Per-scenario normalisers from a rollout under the reference (paper) gains."""
+    return {"int_epsilon2": jnp.maximum(metrics.int_epsilon2, 1e-9), "int_uc2": jnp.maximum(metrics.int_uc2, 1e-9)}
