@@ -17,7 +17,7 @@ import optax
 from uasnn_jax import paper_gains
 from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
 
-from .objective import ObjectiveWeights, batch_metrics, objective, reference_values
+from .objective import ObjectiveWeights, batch_metrics, objective, reference_values, with_envelope
 from .params import Margins, RawParams, initial_raw, to_gains
 
 
@@ -163,14 +163,11 @@ def write_history(path, history):
         writer.writerows(history)
 
 
-def evaluate(gains, cfg: TuneConfig, weights=ObjectiveWeights(), reference=None, raw: RawParams | None = None,
-             chunk_size=128):
-    """Held-out metrics (numpy columns) for ``gains`` on ``cfg.heldout`` scenarios."""
-    from uasnn_jax.montecarlo import run
-
+def evaluate_scenarios(cfg: TuneConfig, raw: RawParams | None = None):
+    """The held-out scenarios (``cfg.heldout`` of them, from the held-out key) and their parameters;
+    with a trained envelope, the tuned k and t_f are applied."""
     _, held_key = keys(cfg)
     scenarios, params = sample_scenarios(held_key, cfg.heldout, cfg.spec())
     if raw is not None and raw.log_k is not None:
-        from .objective import with_envelope
         scenarios = with_envelope(scenarios, raw)
-    return run(scenarios, gains, chunk_size=chunk_size), params
+    return scenarios, params

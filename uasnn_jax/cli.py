@@ -81,6 +81,17 @@ def cmd_montecarlo(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    from tuning.report import tune_study
+    from tuning.train import TuneConfig
+
+    cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
+                     learning_rate=args.lr, duration=args.duration, mode=args.mode,
+                     tune_envelope=args.tune_envelope)
+    tune_study(cfg, out=args.out, resume=args.resume)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -117,6 +128,20 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--u-max", type=float, default=60.0)
     m.add_argument("--float32", action="store_true")
     m.set_defaults(func=cmd_montecarlo)
+
+    t = sub.add_parser("tune", help="gradient gain tuning under the Lyapunov conditions (26)")
+    t.add_argument("--iterations", type=_positive_int, default=200)
+    t.add_argument("--batch", type=_positive_int, default=32)
+    t.add_argument("--heldout", type=_positive_int, default=256)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--lr", type=float, default=0.05)
+    t.add_argument("--duration", type=float, default=100.0)
+    t.add_argument("--mode", default="reverse", choices=["reverse", "forward"])
+    t.add_argument("--tune-envelope", action="store_true", help="also train k and t_f of (5)")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--out", default="results/tuning")
+    t.add_argument("--float32", action="store_true")
+    t.set_defaults(func=cmd_tune)
     return p
 
 

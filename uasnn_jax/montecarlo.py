@@ -204,7 +204,13 @@ _batched_metrics = jax.jit(jax.vmap(lambda sc, g: simulate(sc, g, metrics_only=T
 
 
 def run(scenarios, gains, *, chunk_size=512, devices=None, progress=None):
-    """Per-scenario metrics (a dict of numpy arrays) of a batched Scenario.
+    """Per-scenario metrics (a dict of numpy arrays, ``metric_columns``) of a batched Scenario."""
+    return metric_columns(run_rollouts(scenarios, gains, chunk_size=chunk_size, devices=devices,
+                                       progress=progress))
+
+
+def run_rollouts(scenarios, gains, *, chunk_size=512, devices=None, progress=None):
+    """The metrics-only rollouts of a batched Scenario, concatenated on the host.
 
     The batch runs in chunks of ``chunk_size`` (the last one padded), each chunk sharded
     across ``devices`` (default all). ``progress(done, total, seconds)`` is called per chunk.
@@ -216,17 +222,16 @@ def run(scenarios, gains, *, chunk_size=512, devices=None, progress=None):
     chunk = min(chunk_size, n)
     chunk = int(math.ceil(chunk / len(devices)) * len(devices))  # divisible by the mesh
     sharding = batch_sharding(devices)
-    columns = []
+    parts = []
     start = time.perf_counter()
     for lo in range(0, n, chunk):
         hi = min(lo + chunk, n)
         part = jax.device_put(_pad(take(scenarios, lo, hi), chunk), sharding)
-        rollout = _batched_metrics(part, gains)
-        cols = metric_columns(rollout)
-        columns.append({k: v[: hi - lo] for k, v in cols.items()})
+        rollout = jax.device_get(_batched_metrics(part, gains))
+        parts.append(take(rollout, 0, hi - lo))
         if progress is not None:
             progress(hi, n, time.perf_counter() - start)
-    return {k: np.concatenate([c[k] for c in columns]) for k in columns[0]}
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
 
 
 def wilson_interval(successes, n, z=1.959963984540054):

@@ -1,0 +1,167 @@
+"""``uasnn tune``: train, then compare paper vs tuned gains on the held-out set."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uasnn_jax import paper_gains, paper_scenario, simulate
+from uasnn_jax.envelope import band
+from uasnn_jax.io import pytree_to_dict, run_metadata, write_json
+from uasnn_jax.montecarlo import run_rollouts, success
+from uasnn_jax.summary import metric_columns
+
+from .objective import ObjectiveWeights, aggregate, reference_values, scenario_losses
+from .params import Margins, to_gains
+from .train import TuneConfig, evaluate_scenarios, train, write_history
+
+ACCEPTANCE = {"objective_cut": 0.30, "tracking_cut": 0.30, "effort_rise": 0.20}
+
+
+def _stats(gains, rollouts, reference, weights):
+    cols = metric_columns(rollouts)
+    _, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights)
+    settle = np.where(np.isnan(cols["settling_time"]).any(1), np.nan, np.nanmax(cols["settling_time"], 1))
+    pct = lambda x: {f"p{q}": float(np.nanpercentile(x, q)) if np.isfinite(x).any() else None for q in (50, 90, 99)}
+    ok = success(cols)
+    return {
+        "objective": float(aggregate(jnp.asarray(total), weights)),
+        "mean_int_epsilon2": float(np.mean(cols["int_epsilon2"])),
+        "mean_int_uc2": float(np.mean(cols["int_uc2"])),
+        "envelope_kept_rate": float(ok.mean()),
+        "max_envelope_ratio": pct(cols["max_envelope_ratio"]),
+        "settling_time": pct(settle),
+        "saturation_fraction": pct(cols["saturation_fraction"]),
+        "kappa1_min": float(np.min(cols["kappa1_min"])),
+        "kappa2_min": float(np.min(cols["kappa2_min"])),
+        "kappa3": float(np.min(cols["kappa3"])),
+        "stiffness_max": float(np.max(cols["stiffness"])),
+        "diverged": int(cols["diverged"].sum()),
+        "singular": int(cols["singular"].sum()),
+    }
+
+
+def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=ObjectiveWeights(), margins=Margins()):
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    raw, history = train(cfg, out, weights=weights, margins=margins, resume=resume)
+    train_s = time.perf_counter() - t0
+    tuned = to_gains(raw, margins)
+    paper = paper_gains()
+    write_json(out / "tuned_gains.json", {**pytree_to_dict(tuned), **(
+        {"envelope_k": np.exp(np.asarray(raw.log_k)), "envelope_tf": np.exp(np.asarray(raw.log_tf))}
+        if raw.log_k is not None else {})})
+    write_history(out / "history.csv", history)
+
+    print(f"evaluating paper and tuned gains on {cfg.heldout} held-out scenarios", flush=True)
+    held, _ = evaluate_scenarios(cfg, raw)
+    ro_paper = run_rollouts(held, paper, chunk_size=128)
+    ro_tuned = run_rollouts(held, tuned, chunk_size=128)
+    reference = {k: float(np.mean(v)) for k, v in reference_values(ro_paper.metrics).items()}
+    stats = {"paper": _stats(paper, ro_paper, reference, weights), "tuned": _stats(tuned, ro_tuned, reference, weights)}
+    p, t = stats["paper"], stats["tuned"]
+    checks = {
+        "objective cut ≥ 30 %": 1 - t["objective"] / p["objective"],
+        "mean ∫‖ε‖² cut ≥ 30 %": 1 - t["mean_int_epsilon2"] / p["mean_int_epsilon2"],
+        "effort ∫‖u_c‖² rise ≤ 20 %": t["mean_int_uc2"] / p["mean_int_uc2"] - 1,
+        "envelope kept at least as often": t["envelope_kept_rate"] - p["envelope_kept_rate"],
+        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": min(t["kappa1_min"], t["kappa2_min"], t["kappa3"]),
+        "no held-out rollout diverged or singular": t["diverged"] + t["singular"],
+    }
+    verdicts = {
+        "objective cut ≥ 30 %": checks["objective cut ≥ 30 %"] >= ACCEPTANCE["objective_cut"],
+        "mean ∫‖ε‖² cut ≥ 30 %": checks["mean ∫‖ε‖² cut ≥ 30 %"] >= ACCEPTANCE["tracking_cut"],
+        "effort ∫‖u_c‖² rise ≤ 20 %": checks["effort ∫‖u_c‖² rise ≤ 20 %"] <= ACCEPTANCE["effort_rise"],
+        "envelope kept at least as often": checks["envelope kept at least as often"] >= 0,
+        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": checks["κ₁, κ₂, κ₃ > 0 on every held-out rollout"] > 0,
+        "no held-out rollout diverged or singular": checks["no held-out rollout diverged or singular"] == 0,
+    }
+    result = {"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+              "weights": {k: getattr(weights, k) for k in weights.__dataclass_fields__},
+              "heldout": stats, "acceptance": {k: {"value": checks[k], "holds": verdicts[k]} for k in checks},
+              "train_seconds": train_s, "seconds_per_iteration": train_s / max(1, len(history)),
+              "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
+    write_json(out / "comparison.json", result)
+    (out / "comparison.md").write_text(_markdown(result))
+    write_json(out / "config.json", run_metadata("uasnn tune", config=result["config"], weights=result["weights"]))
+    _figures(out, history, paper, tuned, cfg)
+    print(f"wrote {out}/tuned_gains.json, history.csv, comparison.md/json, loss_curve.png, before_after.png "
+          f"in {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+def _markdown(r):
+    rows = [("objective (held-out, CVaR-aggregated)", "objective"), ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
+            ("mean ∫‖u_c‖² dt", "mean_int_uc2"), ("envelope-kept rate", "envelope_kept_rate"),
+            ("κ₁ min", "kappa1_min"), ("κ₂ min", "kappa2_min"), ("κ₃", "kappa3"),
+            ("stiffness max", "stiffness_max"), ("diverged", "diverged"), ("singular", "singular")]
+    f = lambda v: "—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+    lines = ["# Paper gains vs tuned gains (held-out set)", "",
+             f"{r['config']['heldout']} held-out scenarios (a key disjoint from training); training: "
+             f"{r['config']['iterations']} iterations × batch {r['config']['batch']}, "
+             f"{r['config']['duration']:g} s rollouts, {r['seconds_per_iteration']:.1f} s per iteration.", "",
+             "| quantity | paper (Table 4) | tuned |", "|---|---|---|"]
+    for label, key in rows:
+        lines.append(f"| {label} | {f(r['heldout']['paper'][key])} | {f(r['heldout']['tuned'][key])} |")
+    for key, label in (("max_envelope_ratio", "max \\|e\\|/ρ"), ("settling_time", "settling time (s)"),
+                       ("saturation_fraction", "saturation fraction")):
+        for q in ("p50", "p90", "p99"):
+            lines.append(f"| {label} {q} | {f(r['heldout']['paper'][key][q])} | {f(r['heldout']['tuned'][key][q])} |")
+    lines += ["", "## Acceptance", "", "| criterion | value | verdict |", "|---|---|---|"]
+    for k, v in r["acceptance"].items():
+        lines.append(f"| {k} | {f(v['value'])} | **{'holds' if v['holds'] else 'fails'}** |")
+    g = r["gains"]
+    lines += ["", "## Gains (per-axis diagonals x, y, z, φ, θ, ψ)", "", "| gain | paper | tuned |", "|---|---|---|"]
+    for k in ("lam", "P", "K1", "K2", "K3", "K4"):
+        lines.append(f"| {k} | {g['paper'][k][0]:g} I | {', '.join(f'{x:.3g}' for x in g['tuned'][k])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _figures(out, history, paper, tuned, cfg):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = [h["iteration"] for h in history]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    axes[0].plot(it, [h["loss"] for h in history], label="objective (training batch)")
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("objective")
+    axes[0].grid(alpha=0.3)
+    for key in ("kappa1_min", "kappa2_min", "kappa3"):
+        axes[1].plot(it, [h[key] for h in history], label=key)
+    axes[1].plot(it, [h["stiffness_max"] / 10 for h in history], label="stiffness / 10")
+    axes[1].axhline(0, color="k", lw=0.8)
+    axes[1].set_xlabel("iteration")
+    axes[1].legend()
+    axes[1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "loss_curve.png", dpi=110)
+    plt.close(fig)
+
+    sc = paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=cfg.duration)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
+    for label, g, c in (("paper gains", paper, "C0"), ("tuned gains", tuned, "C1")):
+        r = simulate(sc, g, save_every=10)
+        t, e, rho = np.asarray(r.t), np.asarray(r.e), np.asarray(r.rho)
+        lo, hi = (np.asarray(v) for v in band(sc.envelope, r.e[0]))
+        for i, ax in enumerate(axes.flat):
+            ax.plot(t, e[:, i], c, label=label)
+            ax.plot(t, hi[i] * rho[:, i], "k--", lw=0.6)
+            ax.plot(t, lo[i] * rho[:, i], "k--", lw=0.6)
+            ax.set_title(f"e_{'xyzφθψ'[i]}")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend()
+    for ax in axes[1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle("Straight line, abrupt fault, A = 0.25 m/s: paper vs tuned gains")
+    fig.tight_layout()
+    fig.savefig(out / "before_after.png", dpi=110)
+    plt.close(fig)
