@@ -121,6 +121,7 @@ def test_gradient_matches_central_differences():
     assert abs(float(g.K2[0]) - numeric) / abs(numeric) < 1e-4
 
 
+@pytest.mark.slow  # the tuning tests cover remat too: forward mode (no remat) = reverse with remat
 def test_checkpointed_gradient_equals_plain():
     sc = u.paper_scenario("spiral", "none", current_amplitude=0.25, duration=2.0)
     loss = lambda gains, k: u.simulate(sc, gains, metrics_only=True, checkpoint_every=k).metrics.int_epsilon2

@@ -2,10 +2,10 @@
 the paper's gains, so the weights are dimensionless).
 
 Per scenario j:
-  L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat ∫‖u − u_c‖²/ref
+  L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat log(1 + ∫‖u − u_c‖²/ref)
         + w_barrier (−log(1 − max|e|/ρ))                     the envelope barrier
         + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
-        + w_stiff relu(stiffness − s_max)²                     keeps RK4 at dt stable
+        + w_stiff relu(dt · (2/ρ_∞) · max(K₁, K₂, λ) − s_max)²     keeps RK4 at dt stable
 Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
 """
 
@@ -49,17 +49,29 @@ def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):
                                         mu2=mu2).metrics)(scenarios)
 
 
-def scenario_losses(metrics, reference, w: ObjectiveWeights = ObjectiveWeights()):
-    """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum."""
+def nominal_stiffness(gains, scenarios):
+    """dt · r_ss · max(K₁, K₂, λ) with r_ss = 2/ρ_∞, the value of r at the band's centre once the
+    envelope has converged: the steady-state stiffness of SPEC §4. (The rollout's own maximum is
+    dominated by the moments before a violation, where r → ∞ whatever the gains.)"""
+    r_ss = 2.0 / jnp.min(scenarios.envelope.rho_inf)
+    return jnp.max(scenarios.dt) * r_ss * jnp.max(jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
+
+
+def scenario_losses(metrics, reference, w: ObjectiveWeights = ObjectiveWeights(), stiffness=None):
+    """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum.
+
+    ``stiffness``: the nominal stiffness of the gains (default: each rollout's own maximum)."""
+    stiffness = metrics.stiffness if stiffness is None else stiffness * jnp.ones_like(metrics.stiffness)
     ratio = jnp.clip(metrics.max_ratio, 0.0, 0.999)
     terms = {
         "track": metrics.int_epsilon2 / reference["int_epsilon2"],
         "effort": metrics.int_uc2 / reference["int_uc2"],
-        "saturation": metrics.int_du2 / reference["int_uc2"],
+        # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit
+        "saturation": jnp.log1p(metrics.int_du2 / reference["int_uc2"]),
         "barrier": -jnp.log1p(-ratio),
         "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
         + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
-        "stiffness": jax.nn.relu(metrics.stiffness - w.stiffness_max) ** 2,
+        "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
     }
     total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
              + w.barrier * terms["barrier"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
@@ -78,7 +90,7 @@ def objective(raw, scenarios, reference, to_gains, w: ObjectiveWeights = Objecti
     """The scalar objective and its per-scenario terms (aux)."""
     gains = to_gains(raw)
     metrics = batch_metrics(with_envelope(scenarios, raw), gains, checkpoint_every, w.mu2)
-    terms, total = scenario_losses(metrics, reference, w)
+    terms, total = scenario_losses(metrics, reference, w, nominal_stiffness(gains, scenarios))
     return aggregate(total, w), (terms, total, metrics)
 
 

@@ -16,16 +16,17 @@ from uasnn_jax.io import pytree_to_dict, run_metadata, write_json
 from uasnn_jax.montecarlo import run_rollouts, success
 from uasnn_jax.summary import metric_columns
 
-from .objective import ObjectiveWeights, aggregate, reference_values, scenario_losses
+from .objective import ObjectiveWeights, aggregate, nominal_stiffness, reference_values, scenario_losses
 from .params import Margins, to_gains
 from .train import TuneConfig, evaluate_scenarios, train, write_history
 
 ACCEPTANCE = {"objective_cut": 0.30, "tracking_cut": 0.30, "effort_rise": 0.20}
 
 
-def _stats(gains, rollouts, reference, weights):
+def _stats(gains, rollouts, scenarios, reference, weights):
     cols = metric_columns(rollouts)
-    _, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights)
+    _, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights,
+                               nominal_stiffness(gains, scenarios))
     settle = np.where(np.isnan(cols["settling_time"]).any(1), np.nan, np.nanmax(cols["settling_time"], 1))
     pct = lambda x: {f"p{q}": float(np.nanpercentile(x, q)) if np.isfinite(x).any() else None for q in (50, 90, 99)}
     ok = success(cols)
@@ -41,6 +42,7 @@ def _stats(gains, rollouts, reference, weights):
         "kappa2_min": float(np.min(cols["kappa2_min"])),
         "kappa3": float(np.min(cols["kappa3"])),
         "stiffness_max": float(np.max(cols["stiffness"])),
+        "stiffness_nominal": float(nominal_stiffness(gains, scenarios)),
         "diverged": int(cols["diverged"].sum()),
         "singular": int(cols["singular"].sum()),
     }
@@ -64,7 +66,8 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     ro_paper = run_rollouts(held, paper, chunk_size=128)
     ro_tuned = run_rollouts(held, tuned, chunk_size=128)
     reference = {k: float(np.mean(v)) for k, v in reference_values(ro_paper.metrics).items()}
-    stats = {"paper": _stats(paper, ro_paper, reference, weights), "tuned": _stats(tuned, ro_tuned, reference, weights)}
+    stats = {"paper": _stats(paper, ro_paper, held, reference, weights),
+             "tuned": _stats(tuned, ro_tuned, held, reference, weights)}
     p, t = stats["paper"], stats["tuned"]
     checks = {
         "objective cut ≥ 30 %": 1 - t["objective"] / p["objective"],
@@ -100,7 +103,8 @@ def _markdown(r):
     rows = [("objective (held-out, CVaR-aggregated)", "objective"), ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
             ("mean ∫‖u_c‖² dt", "mean_int_uc2"), ("envelope-kept rate", "envelope_kept_rate"),
             ("κ₁ min", "kappa1_min"), ("κ₂ min", "kappa2_min"), ("κ₃", "kappa3"),
-            ("stiffness max", "stiffness_max"), ("diverged", "diverged"), ("singular", "singular")]
+            ("stiffness, steady state dt·(2/ρ_∞)·max gain", "stiffness_nominal"),
+            ("stiffness, max along the rollouts", "stiffness_max"), ("diverged", "diverged"), ("singular", "singular")]
     f = lambda v: "—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
     lines = ["# Paper gains vs tuned gains (held-out set)", "",
              f"{r['config']['heldout']} held-out scenarios (a key disjoint from training); training: "

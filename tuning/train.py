@@ -35,6 +35,7 @@ class TuneConfig:
     tune_envelope: bool = False  # also train k and t_f of (5)
     save_every: int = 10  # iterations between checkpoints
     current_amplitude: tuple = (0.0, 0.6)  # training/held-out currents (feasible range)
+    initial_error: tuple = (0.3, 0.85)  # |e(0)|/ρ₀: clear of the band's edge, where r (and stiffness) explodes
     fixed_batch: bool = False  # True: the same training batch every iteration
 
     def __post_init__(self):
@@ -47,7 +48,8 @@ class TuneConfig:
             raise ValueError("learning_rate, clip and duration must be > 0")
 
     def spec(self) -> SamplerSpec:
-        return SamplerSpec(duration=self.duration, current_amplitude=self.current_amplitude)
+        return SamplerSpec(duration=self.duration, current_amplitude=self.current_amplitude,
+                           initial_error=self.initial_error)
 
 
 def keys(cfg: TuneConfig):
