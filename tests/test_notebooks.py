@@ -1,6 +1,5 @@
 """Every notebook runs top to bottom at a small size (so they never rot)."""
 
-import os
 from pathlib import Path
 
 import nbformat

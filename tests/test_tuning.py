@@ -7,7 +7,7 @@ import pytest
 
 import uasnn_jax as u
 from tuning import TuneConfig, from_gains, to_gains, train
-from tuning.objective import ObjectiveWeights, objective
+from tuning.objective import ObjectiveWeights
 from tuning.params import Margins, RawParams
 from tuning.train import gradient_fn
 from uasnn_jax.lyapunov import kappa1_static, kappa3

@@ -14,7 +14,7 @@ from .budget import thrust_budget
 from .claims import THRESHOLDS, aux_claim, comparison_claim, group_claims
 from .current import FEASIBLE_AMPLITUDE, PAPER_AMPLITUDE, inertial_current
 from .envelope import band
-from .experiments import case, run_cases, scenarios_of
+from .experiments import case, run_cases
 from .gains import paper_gains
 from .io import pytree_to_dict, run_metadata, signature_defaults, write_json
 from .scenario import PPC_U_MAX, paper_scenario
