@@ -12,7 +12,7 @@ import numpy as np
 from . import plots
 from .budget import thrust_budget
 from .claims import THRESHOLDS, aux_claim, comparison_claim, group_claims
-from .current import FEASIBLE_AMPLITUDE, PAPER_AMPLITUDE, inertial_current
+from .current import FEASIBLE_AMPLITUDE, PAPER_AMPLITUDE, PAPER_OMEGA, inertial_current
 from .envelope import band
 from .experiments import case, run_cases
 from .gains import paper_gains
@@ -126,14 +126,14 @@ def reproduce(out="results/paper", duration=100.0, dt=0.01, save_every=10):
     budget = thrust_budget(literal_sc)
     lim = {(l["u_max"], l["k_thruster1"]): l for l in budget["limits"]}
     v_sust = lim[(60.0, 0.0)]["sustainable_speed"]
-    # V_c = A (1 − cos 0.1t) first exceeds the sustainable speed at this time
-    budget["literal_exceeds_budget_at"] = math.acos(1.0 - v_sust / PAPER_AMPLITUDE) / 0.1
+    # V_c = A (1 − cos ωt) first exceeds the sustainable speed at this time
+    budget["literal_exceeds_budget_at"] = math.acos(1.0 - v_sust / PAPER_AMPLITUDE) / PAPER_OMEGA
     literal = []
     for tr in TRAJECTORIES:
         for f in FAULTS:
             s = by_name[f"{tr}_{f}_table3_A{PAPER_AMPLITUDE:g}"][1]
             tv = s["t_violation"]
-            speed = None if tv is None else PAPER_AMPLITUDE * math.sin(0.1 * tv - math.pi / 2) + PAPER_AMPLITUDE
+            speed = None if tv is None else float(inertial_current(literal_sc.current, tv)[0][0])
             literal.append({"case": f"{tr}/{f}", "t_violation": tv, "axes_out": s["axes_out"],
                             "current_speed_at_violation": speed,
                             "saturation_fraction_before": s["saturation_fraction"]})
