@@ -24,13 +24,17 @@ ACCEPTANCE = {"objective_cut": 0.30, "tracking_cut": 0.30, "effort_rise": 0.20}
 
 def _stats(gains, rollouts, scenarios, reference, weights):
     cols = metric_columns(rollouts)
-    _, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights,
-                               nominal_stiffness(gains, scenarios))
+    terms, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights,
+                                   nominal_stiffness(gains, scenarios))
+    weight = {"track": weights.track, "effort": weights.effort, "saturation": weights.saturation,
+              "barrier": weights.barrier, "kappa": weights.kappa, "stiffness": weights.stiffness}
     settle = np.where(np.isnan(cols["settling_time"]).any(1), np.nan, np.nanmax(cols["settling_time"], 1))
     pct = lambda x: {f"p{q}": float(np.nanpercentile(x, q)) if np.isfinite(x).any() else None for q in (50, 90, 99)}
     ok = success(cols)
     return {
         "objective": float(aggregate(jnp.asarray(total), weights)),
+        "objective_mean": float(jnp.mean(total)),
+        "weighted_terms_mean": {k: float(weight[k] * jnp.mean(v)) for k, v in terms.items()},
         "mean_int_epsilon2": float(np.mean(cols["int_epsilon2"])),
         "mean_int_uc2": float(np.mean(cols["int_uc2"])),
         "envelope_kept_rate": float(ok.mean()),
@@ -87,7 +91,8 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     result = {"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
               "weights": {k: getattr(weights, k) for k in weights.__dataclass_fields__},
               "heldout": stats, "acceptance": {k: {"value": checks[k], "holds": verdicts[k]} for k in checks},
-              "train_seconds": train_s, "seconds_per_iteration": train_s / max(1, len(history)),
+              "train_seconds": history[-1]["seconds"],
+              "seconds_per_iteration": history[-1]["seconds"] / max(1, len(history)),
               "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
     write_json(out / "comparison.json", result)
     (out / "comparison.md").write_text(_markdown(result))
@@ -116,6 +121,9 @@ def _markdown(r):
                        ("saturation_fraction", "saturation fraction")):
         for q in ("p50", "p90", "p99"):
             lines.append(f"| {label} {q} | {f(r['heldout']['paper'][key][q])} | {f(r['heldout']['tuned'][key][q])} |")
+    for term in r["heldout"]["paper"]["weighted_terms_mean"]:
+        lines.append(f"| objective term: {term} (weighted, mean) | {f(r['heldout']['paper']['weighted_terms_mean'][term])} "
+                     f"| {f(r['heldout']['tuned']['weighted_terms_mean'][term])} |")
     lines += ["", "## Acceptance", "", "| criterion | value | verdict |", "|---|---|---|"]
     for k, v in r["acceptance"].items():
         lines.append(f"| {k} | {f(v['value'])} | **{'holds' if v['holds'] else 'fails'}** |")
