@@ -68,3 +68,17 @@ def test_forward_and_reverse_gradients_agree():
     for a, b in zip(jax.tree_util.tree_leaves(rev[1]), jax.tree_util.tree_leaves(fwd[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree_util.tree_leaves(rev[1]))
+
+
+def test_tune_cli_writes_every_output(tmp_path):
+    import json
+
+    from uasnn_jax.cli import main
+    out = tmp_path / "tuning"
+    assert main(["tune", "--iterations", "1", "--batch", "2", "--heldout", "2", "--duration", "1",
+                 "--out", str(out)]) == 0
+    for name in ("tuned_gains.json", "history.csv", "loss_curve.png", "before_after.png", "comparison.md",
+                 "comparison.json", "config.json", "checkpoint.npz"):
+        assert (out / name).exists(), name
+    result = json.loads((out / "comparison.json").read_text())
+    assert set(result["heldout"]) == {"paper", "tuned"} and len(result["acceptance"]) == 6

@@ -59,8 +59,9 @@ def keys(cfg: TuneConfig):
 
 
 def make_optimizer(cfg: TuneConfig):
-    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, max(1, cfg.iterations // 20),
-                                                  cfg.iterations, cfg.learning_rate * 0.05)
+    warmup = max(1, cfg.iterations // 20)
+    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, warmup,
+                                                  max(cfg.iterations, warmup + 1), cfg.learning_rate * 0.05)
     return optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(schedule))
 
 
