@@ -43,10 +43,6 @@ class Scenario:
     dt: jnp.ndarray  # () s
     n_steps: int = static_field()
 
-    @property
-    def duration(self) -> float:
-        return float(self.n_steps * float(jnp.asarray(self.dt).reshape(-1)[0]))
-
 
 def paper_scenario(
     trajectory="straight",

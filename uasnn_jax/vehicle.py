@@ -84,16 +84,6 @@ def mass_diagonal(vehicle: VehicleParams):
     return rigid_body_mass_diagonal(vehicle) + vehicle.added_mass
 
 
-def rigid_body_mass(vehicle: VehicleParams):
-    """M_RB as a 6×6 matrix."""
-    return jnp.diag(rigid_body_mass_diagonal(vehicle))
-
-
-def added_mass(vehicle: VehicleParams):
-    """M_A = diag(X_u̇, Y_v̇, Z_ẇ, K_ṗ, M_q̇, N_ṙ)."""
-    return jnp.diag(vehicle.added_mass)
-
-
 def coriolis(M, nu):
     """C(ν) from a 6×6 mass matrix M (Fossen 2021, eq 3.63; PythonVehicleSimulator m2c).
 
