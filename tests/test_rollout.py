@@ -176,3 +176,11 @@ def test_new_scenario_of_same_shapes_does_not_retrace():
     assert rollout_module._trace_count == before
     u.simulate(a, GAINS, metrics_only=True, save_every=1)
     assert rollout_module._trace_count == before
+
+
+def test_sign_branch_with_positive_delta():
+    """With δ > 0 the band of a negative e(0) is (−1, δ): its hi > 0 must not flip the branch."""
+    sc = u.paper_scenario("straight", "none", current_amplitude=0.25, duration=0.5)
+    sc = u.replace(sc, envelope=u.replace(sc.envelope, delta=jnp.full((6,), 0.5)))
+    s = u.summarize(u.simulate(sc, GAINS, metrics_only=True))
+    assert all(s["no_sign_change"])  # e(0) = (−1.5, −1.5, −1.5, 1.5, 1.5, 1.5): no crossing in 0.5 s

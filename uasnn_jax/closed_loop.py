@@ -12,7 +12,7 @@ from ._pytree import pytree_dataclass
 from .controller import (apply_input_matrix, control_law, input_matrix, nominal_drift, observer_estimate,
                          observer_rhs)
 from .current import body_current
-from .envelope import band, envelope
+from .envelope import band, branch, envelope
 from .kinematics import kinematics_apply
 from .linalg import matvec
 from .thrusters import fault_effectiveness, saturate
@@ -29,17 +29,20 @@ class LoopConstants:
     B0_pinv: jnp.ndarray  # B₀ᵀ (B₀ B₀ᵀ)⁻¹
     lo: jnp.ndarray  # (6,) band of z = e/ρ, (4)
     hi: jnp.ndarray
+    sign0: jnp.ndarray  # (6,) branch of (4): the sign of e(0)
 
 
 def loop_constants(sc) -> LoopConstants:
     B0 = sc.B0
     t0 = jnp.zeros_like(sc.dt)
-    lo, hi = band(sc.envelope, sc.eta0 - desired_pose(sc.trajectory, t0))
+    e0 = sc.eta0 - desired_pose(sc.trajectory, t0)
+    lo, hi = band(sc.envelope, e0)
     return LoopConstants(
         m0=mass_diagonal(sc.nominal),
         B0_pinv=B0.T @ jnp.linalg.inv(B0 @ B0.T),
         lo=lo,
         hi=hi,
+        sign0=branch(e0),
     )
 
 

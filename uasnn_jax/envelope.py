@@ -83,9 +83,14 @@ def envelope(env: Envelope, t):
     return rho, rho_dot, rho_ddot
 
 
+def branch(e0):
+    """The branch of (4) for each axis: +1 if e_i(0) ≥ 0, −1 otherwise."""
+    return jnp.where(e0 >= 0, 1.0, -1.0)
+
+
 def band(env: Envelope, e0):
     """Bounds (lo, hi) of z = e/ρ from (4), the branch fixed by the sign of e(0):
     (−δ, 1) if e_i(0) ≥ 0, (−1, δ) otherwise."""
-    positive = e0 >= 0
+    positive = branch(e0) > 0
     one = jnp.ones_like(env.delta)
     return jnp.where(positive, -env.delta, -one), jnp.where(positive, one, env.delta)

@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .linalg import matmul, matvec
+
+AXES = ("x", "y", "z", "phi", "theta", "psi")  # names of the six components of η
+
 
 def skew(a):
     """S(a) with S(a) b = a × b."""
@@ -78,8 +82,6 @@ def kinematics(eta):
 
 def kinematics_apply(eta, x):
     """J(η) x block by block, for x of shape (6,) or (6, k)."""
-    from .linalg import matmul, matvec
-
     att = eta[3:6]
     prod = matvec if x.ndim == 1 else matmul
     return jnp.concatenate([prod(rotation_matrix(att), x[:3]), prod(attitude_transform(att), x[3:])])
@@ -87,8 +89,6 @@ def kinematics_apply(eta, x):
 
 def kinematics_inv_apply(eta, x):
     """J(η)⁻¹ x block by block (closed-form T⁻¹), for x of shape (6,)."""
-    from .linalg import matvec
-
     att = eta[3:6]
     return jnp.concatenate([matvec(rotation_matrix(att).T, x[:3]), matvec(attitude_transform_inv(att), x[3:])])
 
@@ -98,5 +98,3 @@ def kinematics_inv(eta):
     att = eta[3:6]
     return _blockdiag(rotation_matrix(att).T, attitude_transform_inv(att))
 
-
-AXES = ("x", "y", "z", "phi", "theta", "psi")  # names of the six components of η

@@ -191,13 +191,12 @@ def reproduce(out="results/paper", duration=100.0, dt=0.01, save_every=10):
     plots.literal_current(figs / "literal_current_straight.png", t, r.e, r.rho, lo, hi, r.alive, v_c,
                           lim[(60.0, 0.0)]["sustainable_speed"],
                           "The paper's literal current A = 2 m/s, straight line, 60 N")
-    for env_pair in (("table3", "tf20"),):
-        series = {}
-        for env in env_pair:
-            r, _, lo, hi = case_arrays(f"straight_abrupt_{env}_A{FEASIBLE_AMPLITUDE:g}")
-            series[f"TSPPC, {env}"] = (r.e[:, 0], hi[0] * r.rho[:, 0], lo[0] * r.rho[:, 0], r.alive)
-        plots.comparison(figs / "envelope_presets_surge.png", t, series, 0,
-                         "Surge error under the two envelope presets (t_f = 80 s and 20 s)")
+    series = {}
+    for env in ENVELOPES:
+        r, _, lo, hi = case_arrays(f"straight_abrupt_{env}_A{FEASIBLE_AMPLITUDE:g}")
+        series[f"TSPPC, {env}"] = (r.e[:, 0], hi[0] * r.rho[:, 0], lo[0] * r.rho[:, 0], r.alive)
+    plots.comparison(figs / "envelope_presets_surge.png", t, series, 0,
+                     "Surge error under the two envelope presets (t_f = 80 s and 20 s)")
     plots.current_sweep(figs / "current_sweep.png", amps, sweep_curves,
                         {f"budget limit {u:g} N": thresholds[u]["budget_amplitude_no_fault"] for u in thresholds},
                         "Straight line, abrupt fault: envelope ratio against the current amplitude")

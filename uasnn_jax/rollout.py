@@ -129,7 +129,6 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
-    sign0 = jnp.where(const.hi > 0, 1.0, -1.0)  # positive branch ⇔ hi = 1
     abs_e = jnp.abs(obs.e)
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max)
     stiff = dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
@@ -140,7 +139,7 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
         n_valid=m.n_valid + w,
         t_last=keep(obs.t, m.t_last),
         max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio)), m.max_ratio),
-        min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, sign0 * z), m.min_signed_ratio),
+        min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
         final_abs_error=keep(abs_e, m.final_abs_error),
         saturated_steps=m.saturated_steps + w * saturated,

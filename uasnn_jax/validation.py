@@ -11,7 +11,7 @@ import math
 import jax
 import numpy as np
 
-from .envelope import finite_time_coefficients
+from .envelope import band, finite_time_coefficients
 from .kinematics import AXES
 from .trajectory import desired_pose
 
@@ -139,9 +139,7 @@ def _check_scenario(sc):
     eta_d0 = np.asarray(jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(traj_flat)).reshape(eta0.shape)
     e0 = eta0 - eta_d0
     z0 = e0 / rho0
-    positive = e0 >= 0
-    lo = np.where(positive, -delta, -1.0)
-    hi = np.where(positive, 1.0, delta)
+    lo, hi = (np.asarray(v) for v in band(sc.envelope, e0))
     singular = (e0 == 0) & (delta == 0)
     outside = ~((z0 > lo) & (z0 < hi)) & ~singular
     bad = singular | outside
