@@ -70,6 +70,7 @@ def test_forward_and_reverse_gradients_agree():
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree_util.tree_leaves(rev[1]))
 
 
+@pytest.mark.slow  # ≈ 1 min; keeps the default run well under 10 min on 2 cores
 def test_tune_cli_writes_every_output(tmp_path):
     import json
 
