@@ -31,7 +31,7 @@ PEAK_FP64_GFLOPS = 118.0  # this 2-core machine's fp64 matrix-product peak (issu
 
 
 def batched_fn(gains):
-    return jax.jit(jax.vmap(lambda s: u.simulate(s, gains, metrics_only=True).metrics.max_ratio))
+    return jax.jit(lambda s: u.simulate_batch(s, gains, metrics_only=True).metrics.max_ratio)
 
 
 def time_batch(B, dtype, duration=10.0, repeats=2):

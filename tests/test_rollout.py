@@ -94,6 +94,27 @@ def test_vmap_equals_python_loop():
         assert u.summarize(batched)[i]["max_envelope_ratio"] == pytest.approx(u.summarize(single)["max_envelope_ratio"])
 
 
+@pytest.mark.parametrize("n", [6, 8])
+def test_structure_of_arrays_batch_equals_vmap(n):
+    """simulate_batch (batch axis last inside) equals vmap(simulate) field by field. Batches of
+    6 and 8 are the sizes where a (6,)- or (8,)-shaped array mistaken for a batch would
+    broadcast silently instead of failing."""
+    key = jax.random.PRNGKey(n)
+    batch, _ = u.montecarlo.sample_scenarios(key, n, u.montecarlo.SamplerSpec(duration=5.0))
+    soa = u.simulate_batch(batch, GAINS, save_every=50)
+    ref = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=50)))(batch)
+    for path, a in jax.tree_util.tree_leaves_with_path(soa):
+        b = _at(ref, path)
+        assert a.shape == b.shape, path
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12, err_msg=str(path))
+
+
+def _at(tree, path):
+    for key in path:
+        tree = getattr(tree, key.name)
+    return tree
+
+
 def _loss(gains, sc):
     m = u.simulate(sc, gains, metrics_only=True).metrics
     return m.int_e2 + 1e-4 * m.int_uc2 + m.int_epsilon2

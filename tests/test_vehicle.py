@@ -146,8 +146,12 @@ def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
 def test_coriolis_force_equals_matrix_product():
     from uasnn_jax.vehicle import coriolis_force
     k1, k2 = jax.random.split(jax.random.PRNGKey(7))
-    M, nu = random_spd(k1), jax.random.normal(k2, (6,))
-    np.testing.assert_allclose(np.asarray(coriolis_force(M, nu)), np.asarray(coriolis(M, nu) @ nu), atol=1e-12)
-    d = jnp.arange(1.0, 7.0)  # the diagonal form used in the hot path
+    d, nu = jax.random.uniform(k1, (6,), minval=1.0, maxval=5.0), jax.random.normal(k2, (6,))
     np.testing.assert_allclose(np.asarray(coriolis_force(d, nu)), np.asarray(coriolis(jnp.diag(d), nu) @ nu),
                                atol=1e-12)
+    # components first, batch last: column b of the batched result is the b-th single result
+    D, NU = jax.random.uniform(k1, (6, 5), minval=1.0, maxval=5.0), jax.random.normal(k2, (6, 5))
+    batched = np.asarray(coriolis_force(D, NU))
+    for b in range(5):
+        np.testing.assert_allclose(batched[:, b], np.asarray(coriolis(jnp.diag(D[:, b]), NU[:, b]) @ NU[:, b]),
+                                   atol=1e-12)

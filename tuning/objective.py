@@ -16,7 +16,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import replace, simulate
+from uasnn_jax import replace, simulate_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,8 +45,7 @@ def with_envelope(scenarios, raw):
 
 
 def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):
-    return jax.vmap(lambda sc: simulate(sc, gains, metrics_only=True, checkpoint_every=checkpoint_every,
-                                        mu2=mu2).metrics)(scenarios)
+    return simulate_batch(scenarios, gains, metrics_only=True, checkpoint_every=checkpoint_every, mu2=mu2).metrics
 
 
 def nominal_stiffness(gains, scenarios):

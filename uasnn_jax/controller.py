@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .kinematics import kinematics_apply, kinematics_inv_apply
+from .kinematics import kinematics_apply, kinematics_apply_matrix, kinematics_inv_apply
 from .linalg import matvec
 from .vehicle import passive_force
 
@@ -23,7 +23,7 @@ def nominal_drift(nominal, m0, eta, nu, J_dot_nu, eta_d_ddot):
 
 def input_matrix(B0, m0, eta):
     """H of (20): H = J M₀⁻¹ B₀ (6×8)."""
-    return kinematics_apply(eta, B0 / m0[:, None])
+    return kinematics_apply_matrix(eta, B0 / m0[:, None])
 
 
 def apply_input_matrix(B0, m0, eta, u):
@@ -55,11 +55,11 @@ def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
     ‖z_a‖ < σ:  unchanged (the paper), or z_a ← z_a − dt HΔu (the documented variant).
     ‖H‖ is the Frobenius norm. H, Δu, z_a are taken at the start of the step.
     """
-    norm2 = jnp.sum(z_a**2)
+    norm2 = jnp.sum(z_a**2, axis=0)
     active = norm2 >= sigma**2
     safe_norm2 = jnp.where(active, norm2, 1.0)
     H_du = matvec(H, delta_u)
-    c = jnp.sum(H**2) * jnp.sum(delta_u**2) / (2.0 * safe_norm2)
+    c = jnp.sum(H**2, axis=(0, 1)) * jnp.sum(delta_u**2, axis=0) / (2.0 * safe_norm2)
     implicit = (z_a - dt * H_du) / (1.0 + dt * (K3 + c))
     below = jnp.where(aux_variant > 0.5, z_a - dt * H_du, z_a)
     updated = jnp.where(active, implicit, below)

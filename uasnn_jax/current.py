@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
 from .kinematics import rotation_matrix
-from .linalg import matvec
+from .linalg import cross, matvec, transpose
 
 PAPER_AMPLITUDE = 2.0  # m/s, the paper's literal (infeasible) current
 FEASIBLE_AMPLITUDE = 0.25  # m/s, SPEC §2
@@ -48,8 +48,8 @@ def inertial_current(current: OceanCurrent, t):
 def body_current(current: OceanCurrent, t, eta, nu):
     """ν_c and ν̇_c (6-vectors) at the vehicle's attitude and angular rate."""
     v_c, v_c_dot = inertial_current(current, t)
-    Rt = rotation_matrix(eta[3:6]).T
+    Rt = transpose(rotation_matrix(eta[3:6]))
     lin = matvec(Rt, v_c)
-    lin_dot = matvec(Rt, v_c_dot) - jnp.cross(nu[3:6], lin)
+    lin_dot = matvec(Rt, v_c_dot) - cross(nu[3:6], lin)
     zero = jnp.zeros_like(lin)
     return jnp.concatenate([lin, zero]), jnp.concatenate([lin_dot, zero])

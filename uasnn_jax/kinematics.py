@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .linalg import matmul, matvec
+from .linalg import matmul, matvec, transpose
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")  # names of the six components of η
 
@@ -81,20 +81,25 @@ def kinematics(eta):
 
 
 def kinematics_apply(eta, x):
-    """J(η) x block by block, for x of shape (6,) or (6, k)."""
+    """J(η) x block by block, for a 6-vector x."""
     att = eta[3:6]
-    prod = matvec if x.ndim == 1 else matmul
-    return jnp.concatenate([prod(rotation_matrix(att), x[:3]), prod(attitude_transform(att), x[3:])])
+    return jnp.concatenate([matvec(rotation_matrix(att), x[:3]), matvec(attitude_transform(att), x[3:])])
+
+
+def kinematics_apply_matrix(eta, X):
+    """J(η) X block by block, for a 6×k matrix X."""
+    att = eta[3:6]
+    return jnp.concatenate([matmul(rotation_matrix(att), X[:3]), matmul(attitude_transform(att), X[3:])])
 
 
 def kinematics_inv_apply(eta, x):
-    """J(η)⁻¹ x block by block (closed-form T⁻¹), for x of shape (6,)."""
+    """J(η)⁻¹ x block by block (closed-form T⁻¹), for a 6-vector x."""
     att = eta[3:6]
-    return jnp.concatenate([matvec(rotation_matrix(att).T, x[:3]), matvec(attitude_transform_inv(att), x[3:])])
+    return jnp.concatenate([matvec(transpose(rotation_matrix(att)), x[:3]), matvec(attitude_transform_inv(att), x[3:])])
 
 
 def kinematics_inv(eta):
     """J(η)⁻¹ = blockdiag(R(Θ)ᵀ, T(Θ)⁻¹), closed form."""
     att = eta[3:6]
-    return _blockdiag(rotation_matrix(att).T, attitude_transform_inv(att))
+    return _blockdiag(transpose(rotation_matrix(att)), attitude_transform_inv(att))
 

@@ -1,7 +1,10 @@
-"""Small dense products written as broadcast-multiply-and-sum.
+"""Small dense products written as broadcast-multiply-and-sum, batch axes trailing.
 
-Under ``vmap`` XLA on CPU lowers batched 6×6 ``dot``s to slow per-element calls; the
-elementwise forms below fuse with their neighbours instead. Same numbers as ``@``.
+Every array in the closed loop is "components first, batch last": a 6-vector is (6,) for
+one scenario and (6, B) for a batch of B, a 6×8 matrix (6, 8) or (6, 8, B). These products
+contract over the leading (component) axes and broadcast over any trailing ones, so the
+same code runs one scenario or a structure-of-arrays batch whose contiguous axis is the
+batch (what XLA:CPU vectorises well). Same numbers as ``@``.
 """
 
 from __future__ import annotations
@@ -10,10 +13,20 @@ import jax.numpy as jnp
 
 
 def matvec(A, x):
-    """A @ x for A (m, n), x (n,)."""
-    return jnp.sum(A * x[None, :], axis=-1)
+    """A @ x for A (m, n, *batch), x (n, *batch)."""
+    return jnp.sum(A * x[None], axis=1)
 
 
 def matmul(A, B):
-    """A @ B for A (m, k), B (k, n)."""
-    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+    """A @ B for A (m, k, *batch), B (k, n, *batch)."""
+    return jnp.sum(A[:, :, None] * B[None], axis=1)
+
+
+def transpose(A):
+    """Aᵀ of a matrix A (m, n, *batch)."""
+    return jnp.swapaxes(A, 0, 1)
+
+
+def cross(a, b):
+    """a × b for 3-vectors a, b (3, *batch)."""
+    return jnp.cross(a, b, axis=0)

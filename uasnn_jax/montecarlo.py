@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .current import OceanCurrent
 from .envelope import paper_envelope
-from .rollout import simulate
+from .rollout import simulate_batch
 from .scenario import DT, PAPER_NU0, Scenario
 from .summary import metric_columns
 from .thrusters import N_FAULT_SLOTS, N_THRUSTERS, FaultProfile, thruster_matrix
@@ -199,8 +199,8 @@ def batch_sharding(devices=None):
     return NamedSharding(Mesh(devices, ("batch",)), PartitionSpec("batch"))
 
 
-# one compiled, vmapped metrics-only rollout, shared by every chunk
-_batched_metrics = jax.jit(jax.vmap(lambda sc, g: simulate(sc, g, metrics_only=True), in_axes=(0, None)))
+# one compiled, structure-of-arrays metrics-only rollout, shared by every chunk
+_batched_metrics = jax.jit(lambda sc, g: simulate_batch(sc, g, metrics_only=True))
 
 
 def run(scenarios, gains, *, chunk_size=512, devices=None, progress=None):

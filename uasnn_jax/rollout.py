@@ -112,15 +112,15 @@ def envelope_ratio(z, lo, hi):
 
 
 def _initial_metrics(like, gains):
-    zero = jnp.zeros((), like.dtype)
+    """Zeroed reductions; ``like`` (the scenario's dt) carries the batch shape, () or (B,)."""
+    zero = jnp.zeros(like.shape, like.dtype)
+    vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
         n_valid=zero, t_last=zero, max_ratio=zero,
-        min_signed_ratio=jnp.full((6,), jnp.inf, like.dtype),
-        last_unsettled=jnp.zeros((6,), like.dtype), final_abs_error=jnp.zeros((6,), like.dtype),
-        saturated_steps=zero, observer_sq=jnp.zeros((6,), like.dtype),
-        disturbance_sq=jnp.zeros((6,), like.dtype), observer_n=zero,
-        kappa1_min=jnp.asarray(jnp.inf, like.dtype), kappa2_min=jnp.asarray(jnp.inf, like.dtype),
-        kappa3=kappa3(gains), stiffness=zero, za_norm_max=zero,
+        min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), final_abs_error=vec(0.0),
+        saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
+        kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
+        kappa3=kappa3(gains) + zero, stiffness=zero, za_norm_max=zero,
         int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
     )
 
@@ -130,15 +130,15 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
     abs_e = jnp.abs(obs.e)
-    saturated = jnp.any(jnp.abs(obs.u) > sc.u_max)
-    stiff = dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
+    saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
+    stiff = dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
     past_t0 = obs.t >= cfg.observer_t0
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
     keep = lambda new, old: jnp.where(valid, new, old)
     return Metrics(
         n_valid=m.n_valid + w,
         t_last=keep(obs.t, m.t_last),
-        max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio)), m.max_ratio),
+        max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio, axis=0)), m.max_ratio),
         min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
         final_abs_error=keep(abs_e, m.final_abs_error),
@@ -150,22 +150,22 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
         kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
         kappa3=m.kappa3,
         stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
-        za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.linalg.norm(obs.z_a)), m.za_norm_max),
-        int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2),
-        int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2),
-        int_uc2=m.int_uc2 + w * dt * jnp.sum(obs.u_c**2),
-        int_du2=m.int_du2 + w * dt * jnp.sum((obs.u - obs.u_c) ** 2),
+        za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
+        int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
+        int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
+        int_uc2=m.int_uc2 + w * dt * jnp.sum(obs.u_c**2, axis=0),
+        int_du2=m.int_du2 + w * dt * jnp.sum((obs.u - obs.u_c) ** 2, axis=0),
     )
 
 
 def _end_of_rollout(status: Status, x_new, t_new, sc, const):
     """Checks on a step's result (SPEC §4); returns the new status."""
     eta = unpack(x_new)[0]
-    finite = jnp.all(jnp.isfinite(x_new))
+    finite = jnp.all(jnp.isfinite(x_new), axis=0)
     eta_safe = jnp.where(finite, eta, sc.eta0)
     z = (eta_safe - desired_pose(sc.trajectory, t_new)) / envelope_value(sc.envelope, t_new)
     inside = (z > const.lo) & (z < const.hi)
-    in_band = jnp.all(inside)
+    in_band = jnp.all(inside, axis=0)
     regular = jnp.abs(eta_safe[4]) < (math.pi / 2 - SINGULAR_MARGIN)
     ok = finite & in_band & regular
     ends = status.alive & ~ok
@@ -179,15 +179,16 @@ def _end_of_rollout(status: Status, x_new, t_new, sc, const):
     )
 
 
-def _rollout(sc, gains, cfg, save_every, metrics_only, checkpoint_every):
+def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
+    """The scan. Every array is components first, batch last (see ``linalg``): ``sc.dt`` is
+    () for one scenario or (B,) for a structure-of-arrays batch."""
     global _trace_count
     _trace_count += 1
-    const = loop_constants(sc)
     dt = sc.dt
     x0 = initial_state(sc, gains, const)
     z_a0 = initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0)
-    status0 = Status(jnp.asarray(True), jnp.asarray(False), jnp.asarray(False),
-                     jnp.asarray(False), jnp.asarray(jnp.inf, dt.dtype), jnp.zeros((6,), bool))
+    no = jnp.zeros(dt.shape, bool)
+    status0 = Status(~no, no, no, no, jnp.full(dt.shape, jnp.inf, dt.dtype), jnp.zeros((6,) + dt.shape, bool))
 
     def step(carry, i):
         x, z_a, status, metrics = carry[:4]
@@ -240,7 +241,41 @@ def _rollout(sc, gains, cfg, save_every, metrics_only, checkpoint_every):
                    save_every=1 if metrics_only else save_every)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("save_every", "metrics_only", "checkpoint_every"))
+def _rollout_single(sc, gains, cfg, save_every, metrics_only, checkpoint_every):
+    return _rollout(sc, gains, loop_constants(sc), cfg, save_every, metrics_only, checkpoint_every)
+
+
+def _batch_last(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
+def _batch_first(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), tree)
+
+
+def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every):
+    """The same scan over a structure-of-arrays batch: the leading batch axis of every leaf
+    moved last (shared gains get a trailing axis of 1), and moved back in the result."""
+    const = jax.vmap(loop_constants)(scenarios)
+    shared = jax.tree_util.tree_map(lambda g: g[..., None], gains)
+    rollout = _rollout(_batch_last(scenarios), shared, _batch_last(const), cfg, save_every, metrics_only,
+                       checkpoint_every)
+    return _batch_first(rollout)
+
+
+_STATIC = ("save_every", "metrics_only", "checkpoint_every")
+_rollout_jit = jax.jit(_rollout_single, static_argnames=_STATIC)
+_rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC)
+
+
+def _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0):
+    """Validate the rollout options; returns the MetricsConfig."""
+    n = scenario.n_steps
+    for name, k in (("save_every", save_every), ("checkpoint_every", checkpoint_every)):
+        if k is not None and (not isinstance(k, int) or k < 1 or n % k):
+            raise ValueError(f"{name}: must be a positive integer dividing n_steps = {n}, got {k!r}")
+    dtype = jnp.asarray(scenario.dt).dtype
+    return MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0)))
 
 
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
@@ -256,20 +291,20 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
     """
     check_scenario(scenario)
     check_gains(gains)
-    n = scenario.n_steps
-    for name, k in (("save_every", save_every), ("checkpoint_every", checkpoint_every)):
-        if k is not None and (not isinstance(k, int) or k < 1 or n % k):
-            raise ValueError(f"{name}: must be a positive integer dividing n_steps = {n}, got {k!r}")
-    dtype = jnp.asarray(scenario.dt).dtype
-    cfg = MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0)))
+    cfg = _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
     return _rollout_jit(scenario, gains, cfg, save_every, metrics_only, checkpoint_every)
 
 
-def simulate_batch(scenarios, gains, **kwargs) -> Rollout:
-    """``simulate`` vmapped over a batched Scenario (leading axis), shared gains.
+def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
+                   mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+    """``simulate`` over a batched Scenario (leading axis, ``stack_scenarios``), shared gains.
 
-    The whole batch is validated once, then one compiled ``vmap`` runs it.
+    Equal to ``jax.vmap(simulate)`` (a test checks it) but faster: the scan runs on a
+    structure-of-arrays batch (batch axis last, contiguous), which XLA:CPU vectorises,
+    where ``vmap`` would put the batch first and leave 3- and 6-long minor axes.
+    Outputs have the batch axis first. The whole batch is validated once.
     """
     check_scenario(scenarios)
     check_gains(gains)
-    return jax.vmap(lambda sc: simulate(sc, gains, **kwargs))(scenarios)
+    cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
+    return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every)

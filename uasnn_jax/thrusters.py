@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
@@ -130,6 +129,7 @@ def fault_effectiveness(fault: FaultProfile, t):
     on = (fault.off_time <= 0) | (jnp.mod(jnp.maximum(tau, 0.0), period_safe) < fault.on_time)
     on = on | (t >= fault.permanent_after)
     k_slot = jnp.clip(level + ripple, 0.0, 1.0) * (on & (tau >= 0)).astype(level.dtype)
-    onehot = jax.nn.one_hot(fault.thruster, N_THRUSTERS, dtype=level.dtype)  # (slots, 8)
+    thrusters = jnp.arange(N_THRUSTERS).reshape((1, N_THRUSTERS) + (1,) * (k_slot.ndim - 1))
+    onehot = (fault.thruster[:, None] == thrusters).astype(level.dtype)  # (slots, 8, *batch)
     # Two slots on one thruster compose multiplicatively: 1 − k = Π (1 − k_j).
     return 1.0 - jnp.prod(1.0 - onehot * k_slot[:, None], axis=0)

@@ -45,7 +45,7 @@ def desired_pose(traj: Trajectory, t):
     """η_d(t)."""
     wt = traj.omega * t
     circle = jnp.stack([jnp.sin(wt), jnp.cos(wt)])
-    circle = jnp.concatenate([circle, jnp.zeros((4,), dtype=circle.dtype)])
+    circle = jnp.concatenate([circle, jnp.zeros((4,) + circle.shape[1:], dtype=circle.dtype)])
     return traj.offset + traj.velocity * t + traj.radius * circle
 
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass, replace
 from .kinematics import skew
-from .linalg import matvec
+from .linalg import cross, matvec, transpose
 
 # Table 1 and Table 2 of the paper, rows mapped to (u, v, w, p, q, r) as SPEC §2 says:
 # the table lists surge, lateral, heave, yaw, roll, pitch.
@@ -99,18 +99,18 @@ def coriolis(M, nu):
 
 
 def _momenta(M, nu):
-    """a = M₁₁ν₁ + M₁₂ν₂, b = M₂₁ν₁ + M₂₂ν₂ of the symmetrised M (or of diag(M) if M is (6,))."""
-    p = M * nu if M.ndim == 1 else matvec(0.5 * (M + M.T), nu)
+    """a = M₁₁ν₁ + M₁₂ν₂, b = M₂₁ν₁ + M₂₂ν₂ of the symmetrised 6×6 M."""
+    p = matvec(0.5 * (M + transpose(M)), nu)
     return p[:3], p[3:]
 
 
-def coriolis_force(M, nu):
-    """C(ν) ν without forming C: [ν₂ × a; ν₁ × a + ν₂ × b] (same a, b as ``coriolis``).
-
-    ``M`` is a 6×6 mass matrix or the 6-vector diagonal of one."""
-    a, b = _momenta(M, nu)
+def coriolis_force(m_diag, nu):
+    """C(ν) ν without forming C, for a diagonal mass matrix diag(m_diag):
+    [ν₂ × a; ν₁ × a + ν₂ × b] with a, b the momenta of ``coriolis``."""
+    p = m_diag * nu
+    a, b = p[:3], p[3:]
     nu1, nu2 = nu[:3], nu[3:]
-    return jnp.concatenate([jnp.cross(nu2, a), jnp.cross(nu1, a) + jnp.cross(nu2, b)])
+    return jnp.concatenate([cross(nu2, a), cross(nu1, a) + cross(nu2, b)])
 
 
 def damping_force(vehicle: VehicleParams, nu_r):
