@@ -3,10 +3,15 @@ the paper's gains, so the weights are dimensionless).
 
 Per scenario j:
   L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat log(1 + ∫‖u − u_c‖²/ref)
-        + w_barrier (−log(1 − max|e|/ρ))                     the envelope barrier
+        + w_barrier (−log(1 − x)),  x = (max|e|/ρ − r₀)₊/(1 − r₀)     the envelope barrier
         + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
         + w_stiff relu(dt · (2/ρ_∞) · max(K₁, K₂, λ) − s_max)²     keeps RK4 at dt stable
 Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
+
+r₀ = |e(0)|/ρ(0) is where the error starts: the barrier measures how much of the remaining
+margin 1 − r₀ the rollout uses up, so it is 0 for a rollout that never comes closer to the
+envelope than its start and → ∞ as max|e|/ρ → 1. (A barrier on max|e|/ρ itself is floored
+by r₀, up to 0.85 for the sampled starts, whatever the gains.)
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from uasnn_jax import replace, simulate_batch
+from uasnn_jax.rollout import initial_envelope_ratio
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +30,7 @@ class ObjectiveWeights:
     track: float = 1.0  # ∫‖ε‖² dt (the transformed error: what the controller sees)
     effort: float = 0.3  # ∫‖u_c‖² dt
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
-    barrier: float = 0.5  # −log(1 − max|e|/ρ)
+    barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
     kappa: float = 100.0  # dynamic parts of (26)
     kappa_margin: float = 0.01
     stiffness: float = 100.0
@@ -56,18 +62,24 @@ def nominal_stiffness(gains, scenarios):
     return jnp.max(scenarios.dt) * r_ss * jnp.max(jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
 
 
-def scenario_losses(metrics, reference, w: ObjectiveWeights = ObjectiveWeights(), stiffness=None):
+def envelope_excess(max_ratio, start_ratio):
+    """x = (max|e|/ρ − r₀)₊ / (1 − r₀) ∈ [0, 1]: the share of the start's margin used up."""
+    return jax.nn.relu(max_ratio - start_ratio) / (1.0 - start_ratio)
+
+
+def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = ObjectiveWeights(), stiffness=None):
     """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum.
 
+    ``start_ratio``: r₀ of each scenario (``initial_envelope_ratio``).
     ``stiffness``: the nominal stiffness of the gains (default: each rollout's own maximum)."""
     stiffness = metrics.stiffness if stiffness is None else stiffness * jnp.ones_like(metrics.stiffness)
-    ratio = jnp.clip(metrics.max_ratio, 0.0, 0.999)
+    excess = jnp.clip(envelope_excess(metrics.max_ratio, start_ratio), 0.0, 0.999)
     terms = {
         "track": metrics.int_epsilon2 / reference["int_epsilon2"],
         "effort": metrics.int_uc2 / reference["int_uc2"],
         # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit
         "saturation": jnp.log1p(metrics.int_du2 / reference["int_uc2"]),
-        "barrier": -jnp.log1p(-ratio),
+        "barrier": -jnp.log1p(-excess),
         "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
         + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
         "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
@@ -88,8 +100,10 @@ def objective(raw, scenarios, reference, to_gains, w: ObjectiveWeights = Objecti
               checkpoint_every=None):
     """The scalar objective and its per-scenario terms (aux)."""
     gains = to_gains(raw)
-    metrics = batch_metrics(with_envelope(scenarios, raw), gains, checkpoint_every, w.mu2)
-    terms, total = scenario_losses(metrics, reference, w, nominal_stiffness(gains, scenarios))
+    scenarios = with_envelope(scenarios, raw)
+    metrics = batch_metrics(scenarios, gains, checkpoint_every, w.mu2)
+    start = jax.vmap(initial_envelope_ratio)(scenarios)
+    terms, total = scenario_losses(metrics, reference, start, w, nominal_stiffness(gains, scenarios))
     return aggregate(total, w), (terms, total, metrics)
 
 

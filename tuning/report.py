@@ -13,6 +13,7 @@ from uasnn_jax import paper_gains, paper_scenario, simulate
 from uasnn_jax.envelope import band
 from uasnn_jax.io import pytree_to_dict, run_metadata, write_json
 from uasnn_jax.montecarlo import run_rollouts, success
+from uasnn_jax.rollout import initial_envelope_ratio
 from uasnn_jax.summary import metric_columns
 
 from .objective import ObjectiveWeights, aggregate, nominal_stiffness, reference_values, scenario_losses
@@ -22,9 +23,10 @@ from .train import TuneConfig, evaluate_scenarios, train, write_history
 ACCEPTANCE = {"objective_cut": 0.30, "tracking_cut": 0.30, "effort_rise": 0.20}
 
 
-def _stats(gains, rollouts, scenarios, reference, weights):
+def _stats(gains, rollouts, scenarios, reference, weights, lost_by_both):
     cols = metric_columns(rollouts)
-    terms, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, weights,
+    start = jax.vmap(initial_envelope_ratio)(scenarios)
+    terms, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, start, weights,
                                    nominal_stiffness(gains, scenarios))
     weight = {"track": weights.track, "effort": weights.effort, "saturation": weights.saturation,
               "barrier": weights.barrier, "kappa": weights.kappa, "stiffness": weights.stiffness}
@@ -34,6 +36,8 @@ def _stats(gains, rollouts, scenarios, reference, weights):
     return {
         "objective": float(aggregate(jnp.asarray(total), weights)),
         "objective_mean": float(jnp.mean(total)),
+        # the same objective without the held-out scenarios that both gain sets lose
+        "objective_without_lost_by_both": float(aggregate(jnp.asarray(total)[~lost_by_both], weights)),
         "weighted_terms_mean": {k: float(weight[k] * jnp.mean(v)) for k, v in terms.items()},
         "mean_int_epsilon2": float(np.mean(cols["int_epsilon2"])),
         "mean_int_uc2": float(np.mean(cols["int_uc2"])),
@@ -69,8 +73,9 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     ro_paper = run_rollouts(held, paper, chunk_size=128)
     ro_tuned = run_rollouts(held, tuned, chunk_size=128)
     reference = {k: float(np.mean(v)) for k, v in reference_values(ro_paper.metrics).items()}
-    stats = {"paper": _stats(paper, ro_paper, held, reference, weights),
-             "tuned": _stats(tuned, ro_tuned, held, reference, weights)}
+    lost_by_both = ~success(metric_columns(ro_paper)) & ~success(metric_columns(ro_tuned))
+    stats = {"paper": _stats(paper, ro_paper, held, reference, weights, lost_by_both),
+             "tuned": _stats(tuned, ro_tuned, held, reference, weights, lost_by_both)}
     p, t = stats["paper"], stats["tuned"]
     checks = {
         "objective cut ≥ 30 %": 1 - t["objective"] / p["objective"],
@@ -92,6 +97,8 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
               "weights": {k: getattr(weights, k) for k in weights.__dataclass_fields__},
               "heldout": stats, "acceptance": {k: {"value": checks[k], "holds": verdicts[k]} for k in checks},
               "train_seconds": history[-1]["seconds"],
+              "train_wall_seconds": train_s,  # with compilation and the reference rollouts
+              "lost_by_both": int(lost_by_both.sum()),
               "seconds_per_iteration": history[-1]["seconds"] / max(1, len(history)),
               "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
     write_json(out / "comparison.json", result)
@@ -104,7 +111,9 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
 
 
 def _markdown(r):
-    rows = [("objective (held-out, CVaR-aggregated)", "objective"), ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
+    rows = [("objective (held-out, CVaR-aggregated)", "objective"),
+            (f"objective without the {r['lost_by_both']} scenarios both gain sets lose", "objective_without_lost_by_both"),
+            ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
             ("mean ∫‖u_c‖² dt", "mean_int_uc2"), ("envelope-kept rate", "envelope_kept_rate"),
             ("κ₁ min", "kappa1_min"), ("κ₂ min", "kappa2_min"), ("κ₃", "kappa3"),
             ("stiffness, steady state dt·(2/ρ_∞)·max gain", "stiffness_nominal"),

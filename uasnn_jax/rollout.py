@@ -111,6 +111,15 @@ def envelope_ratio(z, lo, hi):
     return jnp.where(z >= 0, up, down)
 
 
+def initial_envelope_ratio(sc):
+    """max_i |e_i(0)|/ρ_i(0) on the bound's side, for one scenario: the floor of the rollout's
+    ``max_ratio`` that no gain can lower (the error starts there)."""
+    const = loop_constants(sc)
+    t0 = jnp.zeros_like(sc.dt)
+    z0 = (sc.eta0 - desired_pose(sc.trajectory, t0)) / envelope_value(sc.envelope, t0)
+    return jnp.max(envelope_ratio(z0, const.lo, const.hi), axis=0)
+
+
 def _initial_metrics(like, gains):
     """Zeroed reductions; ``like`` (the scenario's dt) carries the batch shape, () or (B,)."""
     zero = jnp.zeros(like.shape, like.dtype)
