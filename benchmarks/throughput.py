@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -30,15 +31,19 @@ import uasnn_jax as u  # noqa: E402
 PEAK_FP64_GFLOPS = 118.0  # this 2-core machine's fp64 matrix-product peak (issue 4)
 
 
-def batched_fn(gains):
+def batched_fn(gains, layout="soa"):
+    """The batched metrics-only rollout: ``simulate_batch`` (structure of arrays, the library's
+    path) or ``jax.vmap(simulate)`` (batch axis first), for the layout comparison."""
+    if layout == "vmap":
+        return jax.jit(jax.vmap(lambda s: u.simulate(s, gains, metrics_only=True).metrics.max_ratio))
     return jax.jit(lambda s: u.simulate_batch(s, gains, metrics_only=True).metrics.max_ratio)
 
 
-def time_batch(B, dtype, duration=10.0, repeats=2):
+def time_batch(B, dtype, duration=10.0, repeats=2, layout="soa"):
     gains = u.paper_gains(dtype)
     sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=duration, dtype=dtype)
     batch = u.stack_scenarios([sc] * B)
-    fn = batched_fn(gains)
+    fn = batched_fn(gains, layout)
     t0 = time.perf_counter()
     compiled = fn.lower(batch).compile()
     compile_s = time.perf_counter() - t0
@@ -46,11 +51,23 @@ def time_batch(B, dtype, duration=10.0, repeats=2):
     best = min(_timed(lambda: jax.block_until_ready(compiled(batch))) for _ in range(repeats))
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    return {"batch": B, "dtype": jnp.dtype(dtype).name, "compile_s": compile_s, "run_s": best,
+    return {"batch": B, "dtype": jnp.dtype(dtype).name, "layout": layout, "compile_s": compile_s, "run_s": best,
+            "loop_body_fusions": _loop_body_fusions(compiled.as_text()),
             "scenario_steps_per_s": B * sc.n_steps / best,
             "flops_per_step": float(cost.get("flops", float("nan"))),  # XLA counts the loop body once
             "bytes_per_step": float(cost.get("bytes accessed", float("nan"))),
             "transcendentals_per_step": float(cost.get("transcendentals", float("nan")))}
+
+
+def _loop_body_fusions(hlo):
+    """Fusions in the largest while-loop body of the optimised HLO (the scan of RK4 steps)."""
+    bodies = re.findall(r"body=%([\w.\-]+)", hlo)
+    counts = []
+    for name in bodies:
+        m = re.search(r"\n%" + re.escape(name) + r" .*?\n}\n", hlo, re.S)
+        if m:
+            counts.append(m.group(0).count(" fusion("))
+    return max(counts, default=0)
 
 
 def _timed(f):
@@ -71,6 +88,11 @@ def main():
             row = time_batch(B, dtype)
             rows.append(row)
             print(json.dumps(row), flush=True)
+    layouts = []  # the same rollout with the batch axis first (vmap), in the same run
+    for B in ((64,) if args.quick else (64, 256, 1024)):
+        row = time_batch(B, jnp.float64, layout="vmap")
+        layouts.append(row)
+        print(json.dumps(row), flush=True)
 
     gains = u.paper_gains()
     sc100 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25)
@@ -93,6 +115,7 @@ def main():
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
                     "devices": [str(d) for d in jax.devices()]},
         "batched": rows,
+        "layout_vmap": layouts,
         "single_100s_rollout": {"first_call_s": t_first, "metrics_only_run_s": t_run, "full_trace_run_s": t_trace,
                                 "steps": sc100.n_steps},
         "numpy_baseline": {"steps": n_np, "seconds": t_np, "scenario_steps_per_s": numpy_rate,

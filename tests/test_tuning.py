@@ -56,6 +56,28 @@ def test_checkpoint_resume_equals_uninterrupted(tmp_path):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-10)
 
 
+def test_barrier_is_measured_from_the_starting_ratio():
+    """r₀ of the paper start is |e(0)|/ρ₀ = 1.5/1.8 on every axis (δ = 0: the bound on e's side is ρ);
+    the barrier is 0 for a rollout that never exceeds r₀ and grows without bound towards 1."""
+    from tuning.objective import envelope_excess, scenario_losses
+    from uasnn_jax.rollout import initial_envelope_ratio
+
+    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=1.0)
+    r0 = float(initial_envelope_ratio(sc))
+    assert r0 == pytest.approx(1.5 / 1.8, rel=1e-12)
+    sc2 = u.paper_scenario("spiral", "abrupt", current_amplitude=0.25, duration=1.0,
+                           initial_error=(-0.2, 0.9, 0.3, -0.1, 0.05, 0.4))
+    assert float(initial_envelope_ratio(sc2)) == pytest.approx(0.9 / 1.8, rel=1e-12)
+    excess = envelope_excess(jnp.array([0.5, r0, 0.9, 0.999]), r0)
+    np.testing.assert_allclose(np.asarray(excess), [0.0, 0.0, (0.9 - r0) / (1 - r0), (0.999 - r0) / (1 - r0)],
+                               rtol=1e-12)
+    metrics = u.simulate_batch(u.stack_scenarios([sc, sc]), u.paper_gains(), metrics_only=True).metrics
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1.0}
+    at_start, _ = scenario_losses(metrics, reference, jnp.array([metrics.max_ratio[0], 0.0]))
+    assert float(at_start["barrier"][0]) == 0.0
+    assert float(at_start["barrier"][1]) == pytest.approx(-np.log1p(-float(metrics.max_ratio[1])), rel=1e-12)
+
+
 def test_forward_and_reverse_gradients_agree():
     spec = SamplerSpec(duration=1.0, current_amplitude=(0.0, 0.6))
     scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), 2, spec)
