@@ -7,6 +7,7 @@ import pytest
 
 import uasnn_jax as u
 from uasnn_jax import rollout as rollout_module
+from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
 
 GAINS = u.paper_gains()
 
@@ -100,7 +101,7 @@ def test_structure_of_arrays_batch_equals_vmap(n):
     6 and 8 are the sizes where a (6,)- or (8,)-shaped array mistaken for a batch would
     broadcast silently instead of failing."""
     key = jax.random.PRNGKey(n)
-    batch, _ = u.montecarlo.sample_scenarios(key, n, u.montecarlo.SamplerSpec(duration=5.0))
+    batch, _ = sample_scenarios(key, n, SamplerSpec(duration=5.0))
     soa = u.simulate_batch(batch, GAINS, save_every=50)
     ref = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=50)))(batch)
     for path, a in jax.tree_util.tree_leaves_with_path(soa):
