@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -104,3 +105,10 @@ def test_batched_scenarios_name_the_bad_one():
     bad = u.replace(good, eta0=good.eta0.at[1].set(good.eta0[1] - 0.5))  # e_y(0) = −2.0
     with pytest.raises(ValueError, match=r"scenario 1\): axis y"):
         u.simulate_batch(u.stack_scenarios([good, bad]), GAINS)
+
+
+def test_simulate_batch_refuses_per_scenario_gains():
+    batch = u.stack_scenarios([short(), short()])
+    stacked = jax.tree_util.tree_map(lambda g: jnp.stack([g, g]), GAINS)
+    with pytest.raises(ValueError, match=r"gains.lam: simulate_batch shares one gain set, shape \(6,\)"):
+        u.simulate_batch(batch, stacked)

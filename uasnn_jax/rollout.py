@@ -315,5 +315,9 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     """
     check_scenario(scenarios)
     check_gains(gains)
+    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+        if jnp.ndim(getattr(gains, name)) != 1:
+            raise ValueError(f"gains.{name}: simulate_batch shares one gain set, shape (6,), got "
+                             f"{jnp.shape(getattr(gains, name))}; for per-scenario gains use jax.vmap(simulate)")
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
     return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every)
