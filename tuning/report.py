@@ -59,6 +59,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    started = run_metadata("uasnn tune")  # the revision and time the run started from
     raw, history = train(cfg, out, weights=weights, margins=margins, resume=resume)
     train_s = time.perf_counter() - t0
     tuned = to_gains(raw, margins)
@@ -103,7 +104,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
               "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
     write_json(out / "comparison.json", result)
     (out / "comparison.md").write_text(_markdown(result))
-    write_json(out / "config.json", run_metadata("uasnn tune", config=result["config"], weights=result["weights"]))
+    write_json(out / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
     _figures(out, history, paper, tuned, cfg)
     print(f"wrote {out}/tuned_gains.json, history.csv, comparison.md/json, loss_curve.png, before_after.png "
           f"in {time.perf_counter() - t0:.0f} s")
