@@ -9,7 +9,9 @@ lines = ["# Benchmarks", "",
          f"Machine: {b['machine']['platform']}, {b['machine']['cpus']} CPUs, JAX {b['machine']['jax']}, "
          f"devices {b['machine']['devices']}. Produced by `python benchmarks/throughput.py`, "
          "`benchmarks/profile_step.py` and `benchmarks/gradient_modes.py`; every ratio below comes from one run "
-         "of one script.", "",
+         "of one script. This is a shared virtual machine: the same code measured 20–35 % faster or slower "
+         "at other times of the same day (the NumPy baseline below ranged from 494 to 656 steps/s), so compare "
+         "ratios within a table, not absolute rates across tables or days.", "",
          "## Batched rollout (`simulate_batch`, metrics only, straight line, abrupt fault, 1000-step horizon)", "",
          "| dtype | batch | compile (s) | run (s) | scenario-steps/s | XLA bytes / scenario-step | loop-body fusions |",
          "|---|---|---|---|---|---|---|"]
@@ -52,7 +54,7 @@ if prof.exists():
     lines += [f"| {r['piece']} | {r['ns_per_scenario']:.0f} | {r['fusions']} |" for r in q["pieces"]]
     lines += [f"| the whole rollout step (RK4, z_a update, metrics, checks) | {q['full_step_ns_per_scenario']:.0f} | |",
               "",
-              f"- Transcendentals dominate and are recomputed. On this CPU XLA's float64 sin and cos cost "
+              f"- Transcendentals are a large share, and they are recomputed. On this CPU XLA's float64 sin and cos cost "
               f"{e['sin']:.1f} and {e['cos']:.1f} ns per element against {e['multiply-add']:.2f} ns for a "
               f"multiply-add and {e['exp']:.2f} ns for exp (sin/cos are not vectorised). The pieces that "
               "build R(Θ) and T(Θ) are the expensive ones: J(η)ν "
