@@ -46,13 +46,18 @@ def _time(f, x0, dt):
     def run(x):
         return jax.lax.scan(lambda x, i: (f(x, i * dt), None), x, jnp.arange(N))[0]
     compiled = jax.jit(run).lower(x0).compile()
-    jax.block_until_ready(compiled(x0))
+    return _best_of(compiled, x0, 3) / N, compiled.as_text().count(" fusion(")
+
+
+def _best_of(fn, arg, repeats):
+    """The shortest of ``repeats`` timed calls, after one untimed warm-up call."""
+    jax.block_until_ready(fn(arg))
     best = float("inf")
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(x0))
+        jax.block_until_ready(fn(arg))
         best = min(best, time.perf_counter() - t0)
-    return best / N, compiled.as_text().count(" fusion(")
+    return best
 
 
 def _explicit_kinematics(eta, x):
@@ -137,14 +142,7 @@ def main():
     xs = jnp.linspace(0.0, 3.0, 4_000_000)
     for name, op in (("multiply-add", lambda v: v * 1.0001 + 0.3), ("exp", jnp.exp), ("sin", jnp.sin),
                      ("cos", jnp.cos), ("divide", lambda v: 1.0 / (v + 1.0))):
-        fn = jax.jit(op)
-        jax.block_until_ready(fn(xs))
-        best = float("inf")
-        for _ in range(5):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(xs))
-            best = min(best, time.perf_counter() - t0)
-        elementwise[name] = best / xs.size * 1e9
+        elementwise[name] = _best_of(jax.jit(op), xs, 5) / xs.size * 1e9
     result = {
         "batch": B, "dtype": "float64", "pieces": rows,
         "full_step_ns_per_scenario": step_s / B * 1e9,
