@@ -81,7 +81,11 @@ def test_vmap_equals_python_loop():
         u.paper_scenario("straight", "intermittent", current_amplitude=1.0, faulty_thruster=6, **kw),
         u.paper_scenario("straight", "none", controller="ppc", u_max=85.0,
                          initial_error=(-1.0, 0.5, -1.2, 1.0, -0.7, 0.3), **kw),
-    ]
+        u.paper_scenario("spiral", "incipient", envelope="tf20", current_amplitude=0.0, faulty_thruster=7, **kw),
+        u.paper_scenario("straight", "abrupt", aux="variant", current_amplitude=0.75, faulty_thruster=1, **kw),
+        u.paper_scenario("spiral", "intermittent", controller="ppc", current_amplitude=0.3, **kw),
+        u.paper_scenario("straight", "none", aux="off", model_error=-0.1, **kw),
+    ]  # 8 scenarios: a batch the size of the thruster axis (see also the structure-of-arrays test)
     batch = u.stack_scenarios(scenarios)
     batched = u.simulate_batch(batch, GAINS, save_every=10)
     jitted = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=10)))(batch)
@@ -95,11 +99,10 @@ def test_vmap_equals_python_loop():
         assert u.summarize(batched)[i]["max_envelope_ratio"] == pytest.approx(u.summarize(single)["max_envelope_ratio"])
 
 
-@pytest.mark.parametrize("n", [6, 8])
-def test_structure_of_arrays_batch_equals_vmap(n):
-    """simulate_batch (batch axis last inside) equals vmap(simulate) field by field. Batches of
-    6 and 8 are the sizes where a (6,)- or (8,)-shaped array mistaken for a batch would
-    broadcast silently instead of failing."""
+def test_structure_of_arrays_batch_equals_vmap(n=6):
+    """simulate_batch (batch axis last inside) equals vmap(simulate) field by field. A batch of 6
+    is the size where a (6,)-shaped array mistaken for a batch would broadcast silently instead
+    of failing (a batch of 8, the thruster axis, is in test_vmap_equals_python_loop)."""
     key = jax.random.PRNGKey(n)
     batch, _ = sample_scenarios(key, n, SamplerSpec(duration=5.0))
     soa = u.simulate_batch(batch, GAINS, save_every=50)
