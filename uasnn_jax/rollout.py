@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from ._pytree import pytree_dataclass, static_field
 from .closed_loop import closed_loop_rhs, initial_state, loop_constants, unpack
 from .controller import auxiliary_update, initial_aux_state
-from .envelope import envelope_value
+from .envelope import band, envelope_value
 from .integrator import rk4_step
 from .lyapunov import MU2, kappa1, kappa2, kappa3
 from .trajectory import desired_pose
@@ -114,10 +114,10 @@ def envelope_ratio(z, lo, hi):
 def initial_envelope_ratio(sc):
     """max_i |e_i(0)|/ρ_i(0) on the bound's side, for one scenario: the floor of the rollout's
     ``max_ratio`` that no gain can lower (the error starts there)."""
-    const = loop_constants(sc)
     t0 = jnp.zeros_like(sc.dt)
-    z0 = (sc.eta0 - desired_pose(sc.trajectory, t0)) / envelope_value(sc.envelope, t0)
-    return jnp.max(envelope_ratio(z0, const.lo, const.hi), axis=0)
+    e0 = sc.eta0 - desired_pose(sc.trajectory, t0)
+    lo, hi = band(sc.envelope, e0)
+    return jnp.max(envelope_ratio(e0 / envelope_value(sc.envelope, t0), lo, hi), axis=0)
 
 
 def _initial_metrics(like, gains):
@@ -314,10 +314,6 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     Outputs have the batch axis first. The whole batch is validated once.
     """
     check_scenario(scenarios)
-    check_gains(gains)
-    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
-        if jnp.ndim(getattr(gains, name)) != 1:
-            raise ValueError(f"gains.{name}: simulate_batch shares one gain set, shape (6,), got "
-                             f"{jnp.shape(getattr(gains, name))}; for per-scenario gains use jax.vmap(simulate)")
+    check_gains(gains, shared=True)
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
     return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every)

@@ -65,8 +65,14 @@ def _finite(prefix, tree, allow_inf=()):
             raise ValueError(f"{name}: non-finite value {arr[bad].ravel()[0]} (must be a finite number)")
 
 
-def check_gains(gains):
-    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors."""
+def check_gains(gains, shared=False):
+    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors (exactly (6,) if ``shared``:
+    one gain set for a whole batch, as ``simulate_batch`` takes)."""
+    if shared:
+        for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+            if np.ndim(getattr(gains, name)) != 1:
+                raise ValueError(f"gains.{name}: simulate_batch shares one gain set, shape (6,), got "
+                                 f"{np.shape(getattr(gains, name))}; for per-scenario gains use jax.vmap(simulate)")
     if not is_concrete(gains):
         return
     _finite("gains", gains)
