@@ -10,7 +10,7 @@ from uasnn_jax.cli import main
 def test_simulate_prints_a_summary(capsys):
     assert main(["simulate", "--case", "straight", "--fault", "incipient", "--duration", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["violated"] is False and 0 < out["max_envelope_ratio"] < 1
+    assert out["violated"] is False and 0 < out["max_ratio"] < 1
     assert out["valid_duration"] == 2.0
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from uasnn_jax import kinematics, paper_gains, paper_scenario, simulate
-from uasnn_jax.closed_loop import closed_loop_rhs, loop_constants, pack
-from uasnn_jax.controller import apply_input_matrix, auxiliary_update, input_matrix
-from uasnn_jax.vehicle import mass_matrix
+from uasnn_jax.sim.closed_loop import LoopState, closed_loop_rhs, loop_constants
+from uasnn_jax.control.controller import apply_input_matrix, auxiliary_update, input_matrix
+from uasnn_jax.physics.vehicle import mass_matrix
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -22,14 +22,14 @@ def test_aux_update_never_grows_za(seed):
         k1, k2, key = jax.random.split(key, 3)
         H = jax.random.normal(k1, (6, 8)) * 0.05
         delta_u = jax.random.normal(k2, (8,)) * 10.0 ** jax.random.uniform(k2, (), minval=-2, maxval=3)
-        new = auxiliary_update(z_a, H, delta_u, K3, sigma, dt, 1.0, 0.0)
+        new = auxiliary_update(z_a, H, delta_u, K3, sigma, dt, True, False)
         assert float(jnp.linalg.norm(new)) <= float(jnp.linalg.norm(z_a)) * (1 + 1e-12)
         z_a = new
     # the worst case c = ½ with K₃ = ½ exactly: still no growth
     H = jnp.eye(6, 8)
     z_a = jnp.full((6,), 0.01)
     du = jnp.zeros(8).at[0].set(1.0) * jnp.linalg.norm(z_a) / jnp.sqrt(6.0) * 1.0
-    new = auxiliary_update(z_a, H, du, jnp.full((6,), 0.5), sigma, dt, 1.0, 0.0)
+    new = auxiliary_update(z_a, H, du, jnp.full((6,), 0.5), sigma, dt, True, False)
     assert float(jnp.linalg.norm(new)) <= float(jnp.linalg.norm(z_a))
 
 
@@ -38,10 +38,10 @@ def test_aux_frozen_below_sigma_and_off_switch():
     z_a = jnp.full((6,), 0.3 * sigma)
     H = jnp.ones((6, 8))
     du = jnp.ones(8)
-    assert np.allclose(np.asarray(auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, 1.0, 0.0)), np.asarray(z_a))
-    variant = auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, 1.0, 1.0)
+    assert np.allclose(np.asarray(auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, True, False)), np.asarray(z_a))
+    variant = auxiliary_update(z_a, H, du, jnp.full(6, 0.6), sigma, 0.01, True, True)
     np.testing.assert_allclose(np.asarray(variant), np.asarray(z_a - 0.01 * H @ du))
-    off = auxiliary_update(jnp.zeros(6), H, du, jnp.full(6, 0.6), sigma, 0.01, 0.0, 0.0)
+    off = auxiliary_update(jnp.zeros(6), H, du, jnp.full(6, 0.6), sigma, 0.01, False, False)
     assert np.all(np.isfinite(np.asarray(off))) and np.allclose(np.asarray(off), 0.0)
 
 
@@ -64,7 +64,7 @@ def test_observer_identity_along_a_rollout(trajectory, fault):
     """D̂̇ = L (D − D̂) + P s, with D̂̇ the exact derivative along the closed-loop vector field."""
     sc = paper_scenario(trajectory, fault, current_amplitude=0.25, duration=60.0)
     gains = paper_gains()
-    ro = simulate(sc, gains, save_every=100)
+    ro = simulate(sc, gains, save_every=100).trace
     const = loop_constants(sc)
     for k in (1, 10, 25, 55):
         t = ro.t[k]
@@ -73,7 +73,7 @@ def test_observer_identity_along_a_rollout(trajectory, fault):
         # the identity holds at every state: use the recorded (η, ν) with probe observer states
         z_D = jnp.linspace(-0.3, 0.4, 6)
         I_s = jnp.linspace(0.2, -0.1, 6)
-        x = pack(ro.eta[k], nu, z_D, I_s)
+        x = LoopState(ro.eta[k], nu, z_D, I_s)
         f = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
         x_dot, out = f(t, x)
         D_hat_of = lambda tt, xx: f(tt, xx)[1].D_hat

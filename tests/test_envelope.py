@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from uasnn_jax import exponential_envelope, finite_time_envelope, paper_envelope
-from uasnn_jax.envelope import envelope, finite_time_coefficients
-from uasnn_jax.transform import error_state, transform, transform_inv
+from uasnn_jax.control.envelope import envelope, finite_time_coefficients
+from uasnn_jax.control.transform import error_state, transform, transform_inv
 
 RHO0, RHO_INF, K = 1.8, 0.011, 0.08
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from uasnn_jax import abrupt_fault, fault_effectiveness, incipient_fault, intermittent_fault, no_fault
-from uasnn_jax.thrusters import FaultProfile
+from uasnn_jax.physics.thrusters import FaultProfile
 
 
 def k35(t):

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import uasnn_jax as u
-from uasnn_jax import montecarlo as mc
-from uasnn_jax.summary import metric_columns
+from helpers import GAINS, SHORT, assert_trees_close
+from uasnn_jax import sim as mc
+from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
-SPEC = mc.SamplerSpec(duration=2.0)
-GAINS = u.paper_gains()
+SPEC = mc.SamplerSpec(duration=SHORT)
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +37,11 @@ def test_sampler_respects_ranges(sampled):
     second = np.asarray(p["second_fault_thruster"])
     has_second = second >= 0
     assert 0.15 < has_second.mean() < 0.35 and np.all(second[has_second] != thr[has_second])
+    # an absent second fault acts on no thruster at all (no stray ripple): k = 0 beside the first fault
+    k = np.asarray(jax.vmap(u.fault_effectiveness, in_axes=(0, None))(sc.fault, 90.0))
+    others = np.ones_like(k, dtype=bool)
+    others[np.arange(len(thr)), thr] = False
+    assert np.all(k[~has_second][others[~has_second]] == 0.0)
     A = np.asarray(p["current_amplitude"])
     assert A.min() >= 0 and A.max() <= 1.0
     e0 = np.abs(np.asarray(p["initial_error"])) / 1.8
@@ -65,15 +70,13 @@ def test_sampler_is_reproducible_and_common_across_controllers(sampled):
 
 def test_chunked_equals_unchunked_and_simulate(sampled):
     sc, _ = sampled
-    sub = mc.take(sc, 0, 10)
-    whole = mc.run(sub, GAINS, chunk_size=10)
-    chunked = mc.run(sub, GAINS, chunk_size=4)  # 4 + 4 + 2 (padded)
-    for k in whole:
-        np.testing.assert_allclose(whole[k].astype(float), chunked[k].astype(float), rtol=1e-12, equal_nan=True)
-    one = jax.tree_util.tree_map(lambda x: x[7], sub)
-    single = metric_columns(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 7 alone
-    for k in ("max_envelope_ratio", "int_e2", "kappa1_min", "final_abs_error"):
-        np.testing.assert_allclose(whole[k][7], single[k][0], rtol=1e-10)
+    sub = mc.take(sc, 0, 6)
+    whole = mc.run_rollouts(sub, GAINS, chunk_size=6)
+    chunked = mc.run_rollouts(sub, GAINS, chunk_size=4)  # 4 + 2 (padded to 4)
+    assert_trees_close(whole, chunked)
+    one = jax.tree_util.tree_map(lambda x: x[5], sub)
+    single = Summary.of(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 5 alone
+    assert_trees_close(Summary.of(whole)[5].metrics, single.metrics, rtol=1e-10)
 
 
 def test_sharded_equals_unsharded():
@@ -82,15 +85,15 @@ def test_sharded_equals_unsharded():
         import jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         import uasnn_jax as u
-        from uasnn_jax import montecarlo as mc
+        from uasnn_jax import sim as mc
         assert len(jax.devices()) == 2, jax.devices()
-        sc, _ = mc.sample_scenarios(jax.random.PRNGKey(0), 6, mc.SamplerSpec(duration=1.0))
-        a = mc.run(sc, u.paper_gains(), chunk_size=6)
-        b = mc.run(sc, u.paper_gains(), chunk_size=6, devices=jax.devices()[:1])
-        for k in a:
-            np.testing.assert_allclose(a[k].astype(float), b[k].astype(float), rtol=1e-12, equal_nan=True)
+        sc, _ = mc.sample_scenarios(jax.random.PRNGKey(0), 6, mc.SamplerSpec(duration=%r))
+        a = mc.run_rollouts(sc, u.paper_gains(), chunk_size=6)
+        b = mc.run_rollouts(sc, u.paper_gains(), chunk_size=6, devices=jax.devices()[:1])
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-12, atol=1e-12)
         print("OK", mc.batch_sharding().mesh.shape)
-    """)
+    """ % SHORT)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -98,23 +101,41 @@ def test_sharded_equals_unsharded():
 
 
 def test_wilson_interval():
-    lo, hi = mc.wilson_interval(50, 100)
+    lo, hi = wilson_interval(50, 100)
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
-    lo, hi = mc.wilson_interval(100, 100)
+    lo, hi = wilson_interval(100, 100)
     assert hi == 1.0 and lo == pytest.approx(0.963, abs=1e-3)
+
+
+def test_exact_mcnemar_against_the_binomial_tail():
+    """p = 2 P(X ≤ min(b, c)), X ~ Bin(b + c, ½), written out from the binomial pmf."""
+    from math import comb
+    for b, c in ((4, 17), (0, 5), (10, 10), (1, 0)):
+        n, k = b + c, min(b, c)
+        tail = sum(comb(n, i) for i in range(k + 1)) * 0.5**n
+        assert mcnemar_exact(b, c) == pytest.approx(min(1.0, 2 * tail), rel=1e-12)
+    assert mcnemar_exact(4, 17) == pytest.approx(0.0072, abs=1e-4)  # the issue's paired counts
+    counts = paired(np.array([1, 1, 0, 0, 1], bool), np.array([1, 0, 1, 0, 0], bool))
+    assert (counts["both"], counts["only_first"], counts["only_second"], counts["neither"]) == (1, 2, 1, 1)
 
 
 def test_tiny_cli_run(tmp_path):
     from uasnn_jax.cli import main
     out = tmp_path / "mc"
-    assert main(["montecarlo", "--n", "8", "--chunk", "4", "--duration", "1", "--out", str(out)]) == 0
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f"duration = {SHORT}\ncurrent_amplitude = [0.0, 0.5]\n")
+    assert main(["montecarlo", "--n", "6", "--chunk", "4", "--spec", str(spec), "--out", str(out)]) == 0
     for name in ("metrics.npz", "summary.json", "config.json", "histograms.png", "success_severity_onset.png",
                  "success_current.png"):
         assert (out / name).exists(), name
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["controllers"]) == {"tsppc", "ppc"} and s["controllers"]["tsppc"]["n"] == 8
+    assert set(s["flights"]) == {"tsppc", "ppc"} and s["flights"]["tsppc"]["n"] == 6
+    assert set(s["paired"]["tsppc vs ppc"]) == {"both", "only_first", "only_second", "neither", "mcnemar_p"}
+    config = json.loads((out / "config.json").read_text())
+    assert config["spec"]["current_amplitude"] == [0.0, 0.5] and config["spec"]["duration"] == SHORT
     data = np.load(out / "metrics.npz")
-    assert data["tsppc_max_envelope_ratio"].shape == (8,) and data["param_fault_severity"].shape == (8,)
+    assert data["tsppc_max_ratio"].shape == (6,) and data["param_fault_severity"].shape == (6,)
+    assert data["param_current_amplitude"].max() <= 0.5
 
 
 def test_bad_sampler_spec_and_cli_values():
@@ -122,6 +143,12 @@ def test_bad_sampler_spec_and_cli_values():
         mc.SamplerSpec(severity=(0.5, 1.5))
     with pytest.raises(ValueError, match="SamplerSpec.onset"):
         mc.SamplerSpec(onset=(50.0, 10.0))
+    with pytest.raises(ValueError, match=r"SamplerSpec.current_period: must be > 0"):
+        mc.SamplerSpec(current_period=(0.0, 10.0))
+    with pytest.raises(ValueError, match=r"SamplerSpec.model_error"):
+        mc.SamplerSpec(model_error=1.5)
+    with pytest.raises(ValueError, match=r"unknown SamplerSpec field\(s\) \['severty'\]"):
+        mc.SamplerSpec.from_dict({"severty": [0.1, 0.2]})
     proc = subprocess.run([sys.executable, "-m", "uasnn_jax", "montecarlo", "--n", "-3"], capture_output=True,
                           text=True)
     assert proc.returncode == 2 and "positive integer" in proc.stderr and "Traceback" not in proc.stderr

@@ -4,13 +4,14 @@ import json
 
 import pytest
 
-from uasnn_jax.reproduce import FIGURE_NUMBERS, reproduce
+from uasnn_jax.cli import main
+from uasnn_jax.studies.paper import FIGURE_NUMBERS
 
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paper")
-    reproduce(out=out, duration=2.0, save_every=10)
+    out = tmp_path_factory.mktemp("paper") / "out"
+    assert main(["reproduce", "--duration", "2", "--save-every", "10", "--out", str(out)]) == 0
     return out
 
 
@@ -18,16 +19,16 @@ def recompute(key, metrics):
     """The verdict rules, written again from the claim texts (independent of claims.py)."""
     ran = [not (m["violated"] or m["singular"] or m["diverged"]) for m in metrics]
     if key == "envelope_kept":
-        return all(r and m["max_envelope_ratio"] < 1 for r, m in zip(ran, metrics))
+        return all(r and m["max_ratio"] < 1 for r, m in zip(ran, metrics))
     if key == "steady_state_error":
         return all(r and max(m["final_abs_error"]) < 0.01 for r, m in zip(ran, metrics))
-    if key == "settling_within_20s":
-        return all(None not in m["settling_time"] and max(m["settling_time"]) <= 20 for m in metrics)
+    if key == "settling_within_20s":  # a settled axis has a last time above 0.01 before the end
+        return all(r and all(t < m["t_last"] for t in m["last_unsettled"]) and max(m["last_unsettled"]) <= 20
+                   for r, m in zip(ran, metrics))
     if key == "no_overshoot":
         return all(r and all(m["no_sign_change"]) for r, m in zip(ran, metrics))
     if key == "observer_small":
-        return all(m["observer_rms"] is not None and m["disturbance_rms"]
-                   and m["observer_rms"] < 0.1 * m["disturbance_rms"] for m in metrics)
+        return all(m["observer_n"] > 0 and sum(m["observer_sq"]) < 0.01 * sum(m["disturbance_sq"]) for m in metrics)
     a, b = metrics
     if key == "tsppc_beats_ppc":
         return (not a["violated"]) and (not b["violated"]) and a["int_e2"] < b["int_e2"]
@@ -71,3 +72,45 @@ def test_thrust_budget_numbers(short_run):
     assert lim[(60.0, 0.0)]["max_surge_force"] == pytest.approx(4 * 60 / 2**0.5)
     assert lim[(60.0, 0.6)]["max_surge_force"] == pytest.approx(2**0.5 * (24 + 60))  # a1 = a2, a3 = a4
     assert lim[(60.0, 0.0)]["sustainable_speed"] == pytest.approx(1.9, abs=0.01)
+
+
+def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, disturbance_sq):
+    """A Summary of hand-set numbers (no simulation): three cases, t_last = 99.99 s."""
+    import numpy as np
+
+    from uasnn_jax import Metrics, Status, Summary
+
+    n = len(max_ratio)
+    vec = lambda v: np.broadcast_to(np.asarray(v, float), (n, 6)).copy()
+    metrics = Metrics(
+        n_valid=np.full(n, 10000.0), t_last=np.full(n, 99.99), max_ratio=np.asarray(max_ratio, float),
+        min_signed_ratio=vec([[0.1]]), last_unsettled=vec(last_unsettled), final_abs_error=vec(final),
+        saturated_steps=np.zeros(n), observer_sq=vec(observer_sq), disturbance_sq=vec(disturbance_sq),
+        observer_n=np.full(n, 8000.0), kappa1_min=np.full(n, 0.05), kappa2_min=np.full(n, 0.5),
+        kappa3=np.full(n, 0.095), stiffness=np.full(n, 1.4), za_norm_max=np.full(n, 0.002),
+        int_epsilon2=np.ones(n), int_e2=np.ones(n), int_uc2=np.ones(n), int_du2=np.zeros(n))
+    violated = np.asarray(violated, bool)
+    status = Status(alive=~violated, violated=violated, singular=np.zeros(n, bool), diverged=np.zeros(n, bool),
+                    t_end=np.where(violated, 50.0, np.inf), axis_out=np.zeros((n, 6), bool))
+    return Summary(metrics, status, np.full(n, 0.01))
+
+
+def test_group_claims_from_hand_set_numbers():
+    """The claims are decided from a Summary alone: hand-set numbers give known verdicts."""
+    from uasnn_jax.analysis import group_claims
+
+    ok = _synthetic_summary([0.8, 0.9, 0.7], [False] * 3, [[54.0], [19.0], [12.0]], [[0.005]] * 3,
+                            [[1.0]] * 3, [[400.0]] * 3)
+    claims = {c.key: c for c in group_claims(ok, ["a", "b", "c"], "synthetic")}
+    assert claims["envelope_kept"].holds and claims["envelope_kept"].deciding_value == 0.9
+    assert claims["steady_state_error"].holds
+    assert not claims["settling_within_20s"].holds and claims["settling_within_20s"].deciding_value == 54.0
+    assert claims["settling_within_20s"].cases_holding == 2
+    assert claims["observer_small"].holds and claims["observer_small"].deciding_value == 0.05  # √(1/400)
+    lost = _synthetic_summary([0.8, 0.95, 0.7], [False, True, False], [[10.0]] * 3, [[0.005], [0.3], [0.005]],
+                              [[1.0]] * 3, [[400.0]] * 3)
+    claims = {c.key: c for c in group_claims(lost, ["a", "b", "c"], "synthetic")}
+    assert not claims["envelope_kept"].holds and claims["envelope_kept"].cases_holding == 2
+    assert not claims["steady_state_error"].holds and not claims["no_overshoot"].holds
+    import math
+    assert math.isnan(claims["settling_within_20s"].deciding_value)  # an ended rollout never settled

@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 
 import uasnn_jax as u
-from uasnn_jax import rollout as rollout_module
-from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
-
-GAINS = u.paper_gains()
+from helpers import GAINS, SHORT, assert_trees_close, short_scenario
+from uasnn_jax import SamplerSpec, sample_scenarios
+from uasnn_jax.sim import rollout as rollout_module
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +22,7 @@ def test_reference_numbers_of_spec_section_9(straight_incipient):
     _, ro = straight_incipient
     s = u.summarize(ro)
     assert not (s["violated"] or s["singular"] or s["diverged"])
-    assert s["max_envelope_ratio"] == pytest.approx(0.89, abs=0.01)
+    assert s["max_ratio"] == pytest.approx(0.89, abs=0.01)
     assert all(53.0 < t < 55.0 for t in s["settling_time"])
     np.testing.assert_allclose(s["final_abs_error"], 0.0055, atol=2e-4)
     assert s["kappa1_min"] >= 0.053 and s["kappa2_min"] == pytest.approx(0.578, abs=2e-3)
@@ -34,7 +33,8 @@ def test_reference_numbers_of_spec_section_9(straight_incipient):
 
 
 def test_trace_fields_and_za_never_grows(straight_incipient):
-    sc, ro = straight_incipient
+    sc, rollout = straight_incipient
+    ro = rollout.trace
     n = sc.n_steps
     for name in ("t", "eta", "nu", "eta_d", "e", "rho", "u", "u_c", "D", "D_hat", "z_a", "k_fault"):
         arr = np.asarray(getattr(ro, name))
@@ -48,33 +48,34 @@ def test_trace_fields_and_za_never_grows(straight_incipient):
 
 def test_literal_current_fails_cleanly():
     """A = 2 m/s exceeds the thrusters (SPEC §2): the x-axis leaves its envelope at ≈ 17.85 s."""
-    sc = u.paper_scenario("straight", "incipient", current_amplitude=2.0, duration=30.0)
-    ro = u.simulate(sc, GAINS)
-    s = u.summarize(ro)
+    sc = short_scenario("straight", "incipient", current_amplitude=2.0)
+    rollout = u.simulate(sc, GAINS)
+    ro = rollout.trace
+    s = u.summarize(rollout)
     assert s["violated"] and not s["diverged"]
-    assert s["t_violation"] == pytest.approx(17.85, abs=0.1)
-    assert s["max_envelope_ratio"] < 1.0  # metrics come from the valid part only
+    assert s["t_end"] == pytest.approx(17.85, abs=0.1)
+    assert s["max_ratio"] < 1.0  # metrics come from the valid part only
     eta = np.asarray(ro.eta)
     assert np.all(np.isfinite(eta))
-    held = np.asarray(ro.t) >= s["t_violation"]
+    held = np.asarray(ro.t) >= s["t_end"]
     assert np.all(eta[held] == eta[held][0])  # the last valid state is held
     assert not np.asarray(ro.alive)[held].any()
 
 
 def test_save_every_and_metrics_only_agree(straight_incipient):
-    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=20.0)
+    sc = short_scenario("straight", "abrupt")
     full = u.simulate(sc, GAINS)
-    sparse = u.simulate(sc, GAINS, save_every=50)
+    sparse = u.simulate(sc, GAINS, save_every=10)
     lean = u.simulate(sc, GAINS, metrics_only=True)
-    np.testing.assert_allclose(np.asarray(sparse.eta), np.asarray(full.eta)[::50], rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(sparse.u_c), np.asarray(full.u_c)[::50], rtol=1e-12)
-    assert lean.eta is None
-    for a, b in zip(jax.tree_util.tree_leaves(full.metrics), jax.tree_util.tree_leaves(lean.metrics)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    every_10th = jax.tree_util.tree_map(lambda x: x[::10], full.trace)
+    assert_trees_close(sparse.trace, every_10th)
+    assert lean.trace is None
+    assert_trees_close(full.metrics, lean.metrics)
+    assert_trees_close(full.status, lean.status)
 
 
 def test_vmap_equals_python_loop():
-    kw = dict(duration=10.0)
+    kw = dict(duration=SHORT)
     scenarios = [
         u.paper_scenario("straight", "incipient", current_amplitude=0.25, **kw),
         u.paper_scenario("spiral", "abrupt", current_amplitude=0.5, faulty_thruster=3, **kw),
@@ -82,9 +83,10 @@ def test_vmap_equals_python_loop():
         u.paper_scenario("straight", "none", controller="ppc", u_max=85.0,
                          initial_error=(-1.0, 0.5, -1.2, 1.0, -0.7, 0.3), **kw),
         u.paper_scenario("spiral", "incipient", envelope="tf20", current_amplitude=0.0, faulty_thruster=7, **kw),
-        u.paper_scenario("straight", "abrupt", aux="variant", current_amplitude=0.75, faulty_thruster=1, **kw),
+        u.paper_scenario("straight", "abrupt", controller="tsppc_variant", current_amplitude=0.75, faulty_thruster=1,
+                         **kw),
         u.paper_scenario("spiral", "intermittent", controller="ppc", current_amplitude=0.3, **kw),
-        u.paper_scenario("straight", "none", aux="off", model_error=-0.1, **kw),
+        u.paper_scenario("straight", "none", controller="tsppc_no_aux", model_error=-0.1, **kw),
     ]  # 8 scenarios: a batch the size of the thruster axis (see also the structure-of-arrays test)
     batch = u.stack_scenarios(scenarios)
     batched = u.simulate_batch(batch, GAINS, save_every=10)
@@ -92,11 +94,11 @@ def test_vmap_equals_python_loop():
     for i, sc in enumerate(scenarios):
         single = u.simulate(sc, GAINS, save_every=10)
         for name in ("eta", "u_c", "D_hat", "z_a"):
-            np.testing.assert_allclose(np.asarray(getattr(batched, name)[i]), np.asarray(getattr(single, name)),
-                                       rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(np.asarray(getattr(jitted, name)[i]), np.asarray(getattr(single, name)),
-                                       rtol=1e-9, atol=1e-12)
-        assert u.summarize(batched)[i]["max_envelope_ratio"] == pytest.approx(u.summarize(single)["max_envelope_ratio"])
+            np.testing.assert_allclose(np.asarray(getattr(batched.trace, name)[i]),
+                                       np.asarray(getattr(single.trace, name)), rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(getattr(jitted.trace, name)[i]),
+                                       np.asarray(getattr(single.trace, name)), rtol=1e-9, atol=1e-12)
+        assert u.summarize(batched)[i]["max_ratio"] == pytest.approx(u.summarize(single)["max_ratio"])
 
 
 def test_structure_of_arrays_batch_equals_vmap(n=6):
@@ -104,19 +106,10 @@ def test_structure_of_arrays_batch_equals_vmap(n=6):
     is the size where a (6,)-shaped array mistaken for a batch would broadcast silently instead
     of failing (a batch of 8, the thruster axis, is in test_vmap_equals_python_loop)."""
     key = jax.random.PRNGKey(n)
-    batch, _ = sample_scenarios(key, n, SamplerSpec(duration=5.0))
+    batch, _ = sample_scenarios(key, n, SamplerSpec(duration=SHORT))
     soa = u.simulate_batch(batch, GAINS, save_every=50)
     ref = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=50)))(batch)
-    for path, a in jax.tree_util.tree_leaves_with_path(soa):
-        b = _at(ref, path)
-        assert a.shape == b.shape, path
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12, err_msg=str(path))
-
-
-def _at(tree, path):
-    for key in path:
-        tree = getattr(tree, key.name)
-    return tree
+    assert_trees_close(soa, ref, rtol=1e-10, atol=1e-12)
 
 
 def _loss(gains, sc):
@@ -125,7 +118,7 @@ def _loss(gains, sc):
 
 
 def test_gradient_matches_central_differences():
-    sc = u.paper_scenario("straight", "incipient", current_amplitude=0.25, duration=5.0)
+    sc = short_scenario("straight", "incipient")
     g = jax.jit(jax.grad(_loss))(GAINS, sc)
     leaves = jax.tree_util.tree_leaves(g)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
@@ -157,22 +150,24 @@ def test_checkpointed_gradient_equals_plain():
 
 
 def test_no_nan_in_values_or_gradients_for_every_paper_case():
-    """All trajectories × faults × both currents, TSPPC and PPC, through vmap and grad (25 s)."""
-    cases = [u.paper_scenario(tr, f, current_amplitude=a, controller=c, u_max=85.0 if c == "ppc" else 60.0,
-                              duration=25.0)
+    """All trajectories × faults × both currents, TSPPC and PPC, through the batched rollout and
+    grad (25 s: every literal-current case has ended by then)."""
+    cases = [short_scenario(tr, f, current_amplitude=a, controller=c, u_max=85.0 if c == "ppc" else 60.0,
+                            duration=25.0)
              for tr in ("straight", "spiral") for f in ("none", "incipient", "intermittent", "abrupt")
              for a in (0.25, 2.0) for c in ("tsppc", "ppc")]
     batch = u.stack_scenarios(cases)
 
     def loss(gains):
-        m = jax.vmap(lambda sc: u.simulate(sc, gains, metrics_only=True).metrics)(batch)
-        return jnp.sum(m.int_e2 + m.int_epsilon2 + 1e-4 * m.int_uc2 + m.max_ratio)
+        ro = u.simulate_batch(batch, gains, metrics_only=True)
+        m = ro.metrics
+        return jnp.sum(m.int_e2 + m.int_epsilon2 + 1e-4 * m.int_uc2 + m.max_ratio), ro
 
-    value, grad = jax.jit(jax.value_and_grad(loss))(GAINS)
+    (value, rollout), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(GAINS)
     assert np.isfinite(float(value))
     for leaf in jax.tree_util.tree_leaves(grad):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    summaries = u.summarize(u.simulate_batch(batch, GAINS, metrics_only=True))
+    summaries = u.summarize(rollout)
     literal = [s for s, sc in zip(summaries, cases) if float(sc.current.amplitude) == 2.0]
     assert all(s["violated"] for s in literal)  # infeasible, as SPEC §2 predicts
 
@@ -182,30 +177,31 @@ def test_float32_close_to_float64():
     sc32 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0, dtype=jnp.float32)
     r64 = u.simulate(sc64, GAINS, save_every=100)
     r32 = u.simulate(sc32, u.paper_gains(jnp.float32), save_every=100)
-    assert r32.eta.dtype == jnp.float32 and r32.metrics.max_ratio.dtype == jnp.float32
+    assert r32.trace.eta.dtype == jnp.float32 and r32.metrics.max_ratio.dtype == jnp.float32
     s32, s64 = u.summarize(r32), u.summarize(r64)
     assert not s32["violated"] and not s32["diverged"]
-    assert s32["max_envelope_ratio"] == pytest.approx(s64["max_envelope_ratio"], rel=1e-3)
-    np.testing.assert_allclose(np.asarray(r32.e), np.asarray(r64.e), atol=2e-4)
+    assert s32["max_ratio"] == pytest.approx(s64["max_ratio"], rel=1e-3)
+    np.testing.assert_allclose(np.asarray(r32.trace.e), np.asarray(r64.trace.e), atol=2e-4)
     np.testing.assert_allclose(s32["settling_time"], s64["settling_time"], atol=0.05)
 
 
 def test_new_scenario_of_same_shapes_does_not_retrace():
-    a = u.paper_scenario("straight", "incipient", current_amplitude=0.25, duration=3.0)
-    b = u.paper_scenario("spiral", "abrupt", current_amplitude=0.7, faulty_thruster=5, duration=3.0,
-                         u_max=85.0, controller="ppc")
+    """Scenarios, controllers and gains are data: a new one of the same shapes reuses the
+    compiled rollout (the jit cache does not grow)."""
+    a = short_scenario("straight", "incipient")
+    b = short_scenario("spiral", "abrupt", current_amplitude=0.7, faulty_thruster=5, u_max=85.0, controller="ppc")
     u.simulate(a, GAINS, metrics_only=True)
-    before = rollout_module._trace_count
-    r = u.simulate(b, u.make_gains(K2=0.9), metrics_only=True)
-    jax.block_until_ready(r)
-    assert rollout_module._trace_count == before
-    u.simulate(a, GAINS, metrics_only=True, save_every=1)
-    assert rollout_module._trace_count == before
+    before = rollout_module._rollout_jit._cache_size()
+    jax.block_until_ready(u.simulate(b, u.make_gains(K2=0.9), metrics_only=True))
+    assert rollout_module._rollout_jit._cache_size() == before
+    u.simulate(short_scenario(duration=SHORT / 2), GAINS, metrics_only=True)  # a new horizon is a new shape
+    assert rollout_module._rollout_jit._cache_size() == before + 1
 
 
 def test_sign_branch_with_positive_delta():
     """With δ > 0 the band of a negative e(0) is (−1, δ): its hi > 0 must not flip the branch."""
-    sc = u.paper_scenario("straight", "none", current_amplitude=0.25, duration=0.5)
+    sc = short_scenario("straight", "none")
     sc = u.replace(sc, envelope=u.replace(sc.envelope, delta=jnp.full((6,), 0.5)))
     s = u.summarize(u.simulate(sc, GAINS, metrics_only=True))
-    assert all(s["no_sign_change"])  # e(0) = (−1.5, −1.5, −1.5, 1.5, 1.5, 1.5): no crossing in 0.5 s
+    assert not s["violated"]
+    assert all(s["no_sign_change"])  # e(0) = (−1.5, −1.5, −1.5, 1.5, 1.5, 1.5): e keeps its sign

@@ -1,17 +1,20 @@
 """Gain tuning: the parameterisation's guarantees, descent, resume, forward = reverse."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import uasnn_jax as u
+from helpers import SHORT
 from tuning import TuneConfig, from_gains, to_gains, train
 from tuning.objective import ObjectiveWeights
 from tuning.params import Margins, RawParams
 from tuning.train import gradient_fn
-from uasnn_jax.lyapunov import kappa1_static, kappa3
-from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
+from uasnn_jax.control.lyapunov import kappa1_static, kappa3
+from uasnn_jax import SamplerSpec, sample_scenarios
 
 
 @pytest.mark.parametrize("seed", range(20))
@@ -36,7 +39,8 @@ def test_from_gains_refuses_gains_outside_the_margins():
         from_gains(u.make_gains(K3=0.4))
 
 
-TINY = TuneConfig(iterations=4, batch=3, duration=1.0, checkpoint_every=10, save_every=2, learning_rate=0.05,
+# the notebook 03 runs the same program (batch 3, the tests' horizon, remat every 10 steps)
+TINY = TuneConfig(iterations=4, batch=3, duration=SHORT, checkpoint_every=10, save_every=2, learning_rate=0.05,
                   fixed_batch=True)
 
 
@@ -60,12 +64,12 @@ def test_barrier_is_measured_from_the_starting_ratio():
     """r₀ of the paper start is |e(0)|/ρ₀ = 1.5/1.8 on every axis (δ = 0: the bound on e's side is ρ);
     the barrier is 0 for a rollout that never exceeds r₀ and grows without bound towards 1."""
     from tuning.objective import envelope_excess, scenario_losses
-    from uasnn_jax.rollout import initial_envelope_ratio
+    from uasnn_jax import initial_envelope_ratio
 
-    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=1.0)
+    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=SHORT)
     r0 = float(initial_envelope_ratio(sc))
     assert r0 == pytest.approx(1.5 / 1.8, rel=1e-12)
-    sc2 = u.paper_scenario("spiral", "abrupt", current_amplitude=0.25, duration=1.0,
+    sc2 = u.paper_scenario("spiral", "abrupt", current_amplitude=0.25, duration=SHORT,
                            initial_error=(-0.2, 0.9, 0.3, -0.1, 0.05, 0.4))
     assert float(initial_envelope_ratio(sc2)) == pytest.approx(0.9 / 1.8, rel=1e-12)
     excess = envelope_excess(jnp.array([0.5, r0, 0.9, 0.999]), r0)
@@ -79,13 +83,12 @@ def test_barrier_is_measured_from_the_starting_ratio():
 
 
 def test_forward_and_reverse_gradients_agree():
-    spec = SamplerSpec(duration=1.0, current_amplitude=(0.0, 0.6))
-    scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), 2, spec)
+    scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), TINY.batch, TINY.spec())
     reference = {"int_epsilon2": 1.0, "int_uc2": 1e4}
     raw = from_gains(u.paper_gains())
-    rev = gradient_fn(TuneConfig(mode="reverse", checkpoint_every=10, duration=1.0), reference,
-                      ObjectiveWeights(), Margins())(raw, scenarios)
-    fwd = gradient_fn(TuneConfig(mode="forward", duration=1.0), reference, ObjectiveWeights(), Margins())(raw, scenarios)
+    rev = gradient_fn(TINY, ObjectiveWeights(), Margins())(raw, scenarios, reference)
+    fwd = gradient_fn(dataclasses.replace(TINY, mode="forward"), ObjectiveWeights(), Margins())(raw, scenarios,
+                                                                                                  reference)
     assert float(rev[0][0]) == pytest.approx(float(fwd[0][0]), rel=1e-12)
     for a, b in zip(jax.tree_util.tree_leaves(rev[1]), jax.tree_util.tree_leaves(fwd[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)

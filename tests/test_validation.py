@@ -74,6 +74,10 @@ def test_bad_time_settings():
         u.simulate(short(), GAINS, save_every=7)
     with pytest.raises(ValueError, match=r"dt.*non-finite|dt: must be a finite"):
         short(dt=math.nan)
+    with pytest.raises(ValueError, match=r"duration: 2.015 s is not a whole number of steps.*2.01 s or 2.02 s"):
+        short(duration=2.015)
+    with pytest.raises(ValueError, match=r"duration: 1e\+12 s at dt = 0.01 s is 1e\+14 steps"):
+        short(duration=1e12)
 
 
 def test_bad_faults():
@@ -82,8 +86,10 @@ def test_bad_faults():
         u.simulate(u.replace(sc, fault=u.replace(sc.fault, thruster=sc.fault.thruster.at[0].set(8))), GAINS)
     with pytest.raises(ValueError, match=r"fault.severity.*0 ≤ k ≤ 1"):
         u.simulate(u.replace(sc, fault=u.replace(sc.fault, severity=sc.fault.severity.at[0].set(1.2))), GAINS)
-    with pytest.raises(ValueError, match=r"fault.thruster"):
+    with pytest.raises(ValueError, match=r"faulty_thruster: must be an integer 0 ≤ index ≤ 7"):
         short(faulty_thruster=-1)
+    with pytest.raises(ValueError, match=r"faulty_thruster: must be an integer.*got 2.5"):
+        short(faulty_thruster=2.5)  # never truncated to 2
 
 
 def test_nan_and_shapes_and_choices():

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from uasnn_jax import coriolis, kinematics, kinematics_inv, nominal_vehicle, perturb, thruster_matrix
-from uasnn_jax.current import body_current, paper_current
-from uasnn_jax.integrator import rk4_step
-from uasnn_jax.kinematics import attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply
-from uasnn_jax.vehicle import acceleration, restoring_force
+from uasnn_jax.physics.current import body_current, paper_current
+from uasnn_jax.sim.integrator import rk4_step
+from uasnn_jax.physics.kinematics import attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply
+from uasnn_jax.physics.vehicle import acceleration, restoring_force
 
 
 def random_spd(key):
@@ -144,7 +144,7 @@ def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
 
 
 def test_coriolis_force_equals_matrix_product():
-    from uasnn_jax.vehicle import coriolis_force
+    from uasnn_jax.physics.vehicle import coriolis_force
     k1, k2 = jax.random.split(jax.random.PRNGKey(7))
     d, nu = jax.random.uniform(k1, (6,), minval=1.0, maxval=5.0), jax.random.normal(k2, (6,))
     np.testing.assert_allclose(np.asarray(coriolis_force(d, nu)), np.asarray(coriolis(jnp.diag(d), nu) @ nu),

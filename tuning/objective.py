@@ -21,8 +21,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import replace, simulate_batch
-from uasnn_jax.rollout import initial_envelope_ratio
+from uasnn_jax import initial_envelope_ratio, replace, simulate_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +33,7 @@ class ObjectiveWeights:
     kappa: float = 100.0  # dynamic parts of (26)
     kappa_margin: float = 0.01
     stiffness: float = 100.0
-    stiffness_max: float = 1.8  # SPEC §4: keep below about 2
+    stiffness_max: float = 1.8  # docs/model.md §4: keep below about 2
     cvar: float = 0.5
     cvar_alpha: float = 0.25
     mu2: float = 10.0
@@ -56,7 +55,7 @@ def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):
 
 def nominal_stiffness(gains, scenarios):
     """dt · r_ss · max(K₁, K₂, λ) with r_ss = 2/ρ_∞, the value of r at the band's centre once the
-    envelope has converged: the steady-state stiffness of SPEC §4. (The rollout's own maximum is
+    envelope has converged: the steady-state stiffness of docs/model.md §4. (The rollout's own maximum is
     dominated by the moments before a violation, where r → ∞ whatever the gains.)"""
     r_ss = 2.0 / jnp.min(scenarios.envelope.rho_inf)
     return jnp.max(scenarios.dt) * r_ss * jnp.max(jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))

@@ -13,8 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import Gains
-from uasnn_jax._pytree import pytree_dataclass
+from uasnn_jax import Gains, pytree_dataclass
 
 FLOOR = 1e-3  # smallest λ, P, K₁
 

@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uasnn_jax import paper_gains, paper_scenario, simulate
-from uasnn_jax.envelope import band
-from uasnn_jax.io import pytree_to_dict, run_metadata, write_json
-from uasnn_jax.montecarlo import run_rollouts, success
-from uasnn_jax.rollout import initial_envelope_ratio
-from uasnn_jax.summary import metric_columns
+from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, run_rollouts, simulate
+from uasnn_jax.analysis import percentiles
+from uasnn_jax.output import prepare_output, pytree_to_dict, run_metadata, save_gains, write_json
+from uasnn_jax.output.records import write_text_atomic
 
 from .objective import ObjectiveWeights, aggregate, nominal_stiffness, reference_values, scenario_losses
 from .params import Margins, to_gains
@@ -24,39 +21,39 @@ ACCEPTANCE = {"objective_cut": 0.30, "tracking_cut": 0.30, "effort_rise": 0.20}
 
 
 def _stats(gains, rollouts, scenarios, reference, weights, lost_by_both):
-    cols = metric_columns(rollouts)
+    summary = Summary.of(rollouts)
     start = jax.vmap(initial_envelope_ratio)(scenarios)
     terms, total = scenario_losses(jax.tree_util.tree_map(jnp.asarray, rollouts.metrics), reference, start, weights,
                                    nominal_stiffness(gains, scenarios))
     weight = {"track": weights.track, "effort": weights.effort, "saturation": weights.saturation,
               "barrier": weights.barrier, "kappa": weights.kappa, "stiffness": weights.stiffness}
-    settle = np.where(np.isnan(cols["settling_time"]).any(1), np.nan, np.nanmax(cols["settling_time"], 1))
-    pct = lambda x: {f"p{q}": float(np.nanpercentile(x, q)) if np.isfinite(x).any() else None for q in (50, 90, 99)}
-    ok = success(cols)
+    pct = lambda x: percentiles(x, (50, 90, 99))
+    m = summary.metrics
     return {
         "objective": float(aggregate(jnp.asarray(total), weights)),
         "objective_mean": float(jnp.mean(total)),
         # the same objective without the held-out scenarios that both gain sets lose
         "objective_without_lost_by_both": float(aggregate(jnp.asarray(total)[~lost_by_both], weights)),
         "weighted_terms_mean": {k: float(weight[k] * jnp.mean(v)) for k, v in terms.items()},
-        "mean_int_epsilon2": float(np.mean(cols["int_epsilon2"])),
-        "mean_int_uc2": float(np.mean(cols["int_uc2"])),
-        "envelope_kept_rate": float(ok.mean()),
-        "max_envelope_ratio": pct(cols["max_envelope_ratio"]),
-        "settling_time": pct(settle),
-        "saturation_fraction": pct(cols["saturation_fraction"]),
-        "kappa1_min": float(np.min(cols["kappa1_min"])),
-        "kappa2_min": float(np.min(cols["kappa2_min"])),
-        "kappa3": float(np.min(cols["kappa3"])),
-        "stiffness_max": float(np.max(cols["stiffness"])),
+        "mean_int_epsilon2": float(np.mean(m.int_epsilon2)),
+        "mean_int_uc2": float(np.mean(m.int_uc2)),
+        "envelope_kept_rate": float(summary.success.mean()),
+        "max_ratio": pct(m.max_ratio),
+        "settling_time_max": pct(summary.settling_time_max),
+        "saturation_fraction": pct(summary.saturation_fraction),
+        "kappa1_min": float(np.min(m.kappa1_min)),
+        "kappa2_min": float(np.min(m.kappa2_min)),
+        "kappa3": float(np.min(m.kappa3)),
+        "stiffness_max": float(np.max(m.stiffness)),
         "stiffness_nominal": float(nominal_stiffness(gains, scenarios)),
-        "diverged": int(cols["diverged"].sum()),
-        "singular": int(cols["singular"].sum()),
+        "diverged": int(np.sum(summary.status.diverged)),
+        "singular": int(np.sum(summary.status.singular)),
     }
 
 
-def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=ObjectiveWeights(), margins=Margins()):
-    out = Path(out)
+def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=ObjectiveWeights(), margins=Margins(),
+               force=False):
+    out = prepare_output(out, force=force or resume)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     started = run_metadata("uasnn tune")  # the revision and time the run started from
@@ -64,9 +61,12 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     train_s = time.perf_counter() - t0
     tuned = to_gains(raw, margins)
     paper = paper_gains()
-    write_json(out / "tuned_gains.json", {**pytree_to_dict(tuned), **(
-        {"envelope_k": np.exp(np.asarray(raw.log_k)), "envelope_tf": np.exp(np.asarray(raw.log_tf))}
-        if raw.log_k is not None else {})})
+    envelope = ({"k": np.exp(np.asarray(raw.log_k)), "tf": np.exp(np.asarray(raw.log_tf))}
+                if raw.log_k is not None else None)
+    save_gains(out / "tuned_gains.json", tuned, envelope, command="uasnn tune", seed=cfg.seed,
+               git_revision=started["git_revision"], config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+               spec=cfg.spec().to_dict(), weights={k: getattr(weights, k) for k in weights.__dataclass_fields__},
+               final_training_objective=history[-1]["loss"])
     write_history(out / "history.csv", history)
 
     print(f"evaluating paper and tuned gains on {cfg.heldout} held-out scenarios", flush=True)
@@ -74,7 +74,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     ro_paper = run_rollouts(held, paper, chunk_size=128)
     ro_tuned = run_rollouts(held, tuned, chunk_size=128)
     reference = {k: float(np.mean(v)) for k, v in reference_values(ro_paper.metrics).items()}
-    lost_by_both = ~success(metric_columns(ro_paper)) & ~success(metric_columns(ro_tuned))
+    lost_by_both = ~Summary.of(ro_paper).success & ~Summary.of(ro_tuned).success
     stats = {"paper": _stats(paper, ro_paper, held, reference, weights, lost_by_both),
              "tuned": _stats(tuned, ro_tuned, held, reference, weights, lost_by_both)}
     p, t = stats["paper"], stats["tuned"]
@@ -103,7 +103,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
               "seconds_per_iteration": history[-1]["seconds"] / max(1, len(history)),
               "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
     write_json(out / "comparison.json", result)
-    (out / "comparison.md").write_text(_markdown(result))
+    write_text_atomic(out / "comparison.md", _markdown(result))
     write_json(out / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
     _figures(out, history, paper, tuned, cfg)
     print(f"wrote {out}/tuned_gains.json, history.csv, comparison.md/json, loss_curve.png, before_after.png "
@@ -127,7 +127,7 @@ def _markdown(r):
              "| quantity | paper (Table 4) | tuned |", "|---|---|---|"]
     for label, key in rows:
         lines.append(f"| {label} | {f(r['heldout']['paper'][key])} | {f(r['heldout']['tuned'][key])} |")
-    for key, label in (("max_envelope_ratio", "max \\|e\\|/ρ"), ("settling_time", "settling time (s)"),
+    for key, label in (("max_ratio", "max \\|e\\|/ρ"), ("settling_time_max", "settling time, worst axis (s)"),
                        ("saturation_fraction", "saturation fraction")):
         for q in ("p50", "p90", "p99"):
             lines.append(f"| {label} {q} | {f(r['heldout']['paper'][key][q])} | {f(r['heldout']['tuned'][key][q])} |")
@@ -171,8 +171,8 @@ def _figures(out, history, paper, tuned, cfg):
     fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
     for label, g, c in (("paper gains", paper, "C0"), ("tuned gains", tuned, "C1")):
         r = simulate(sc, g, save_every=10)
-        t, e, rho = np.asarray(r.t), np.asarray(r.e), np.asarray(r.rho)
-        lo, hi = (np.asarray(v) for v in band(sc.envelope, r.e[0]))
+        t, e, rho = np.asarray(r.trace.t), np.asarray(r.trace.e), np.asarray(r.trace.rho)
+        lo, hi = (np.asarray(v) for v in band(sc.envelope, e[0]))
         for i, ax in enumerate(axes.flat):
             ax.plot(t, e[:, i], c, label=label)
             ax.plot(t, hi[i] * rho[:, i], "k--", lw=0.6)

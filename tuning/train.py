@@ -14,8 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from uasnn_jax import paper_gains
-from uasnn_jax.montecarlo import SamplerSpec, sample_scenarios
+from uasnn_jax import SamplerSpec, paper_gains, sample_scenarios
 
 from .objective import ObjectiveWeights, batch_metrics, objective, reference_values, with_envelope
 from .params import Margins, RawParams, initial_raw, to_gains
@@ -65,30 +64,31 @@ def make_optimizer(cfg: TuneConfig):
     return optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(schedule))
 
 
-def gradient_fn(cfg: TuneConfig, reference, weights, margins):
-    """jit-compiled (value, aux), gradient of the objective; cached, so runs with the same
-    configuration (a resume, a test) share one compilation."""
-    return _gradient_fn(cfg, tuple(sorted(reference.items())), weights, margins)
+def gradient_fn(cfg: TuneConfig, weights, margins):
+    """jit-compiled ``f(raw, scenarios, reference) -> ((value, aux), gradient)`` of the objective.
+    Cached on what changes the program (mode, remat chunk, weights, margins): a resume, a test
+    and a notebook with the same settings share one compilation; the reference normalisers
+    are an argument, not a constant."""
+    return _gradient_fn(cfg.mode, cfg.checkpoint_every, weights, margins)
 
 
 @functools.lru_cache(maxsize=8)
-def _gradient_fn(cfg: TuneConfig, reference_items, weights, margins):
-    reference = dict(reference_items)
+def _gradient_fn(mode, checkpoint_every, weights, margins):
     gains_of = lambda raw: to_gains(raw, margins)
 
-    def loss(raw, scenarios):
+    def loss(raw, scenarios, reference):
         return objective(raw, scenarios, reference, gains_of, weights,
-                         checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else None)
+                         checkpoint_every=checkpoint_every if mode == "reverse" else None)
 
-    if cfg.mode == "reverse":
+    if mode == "reverse":
         return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
     # forward mode: 36 jvp directions; the value comes with the aux of the same pass
-    def forward_value_and_grad(raw, scenarios):
-        def with_value(r, s):
-            value, aux = loss(r, s)
+    def forward_value_and_grad(raw, scenarios, reference):
+        def with_value(r):
+            value, aux = loss(r, scenarios, reference)
             return value, (value, aux)
-        grads, (value, aux) = jax.jacfwd(with_value, has_aux=True)(raw, scenarios)
+        grads, (value, aux) = jax.jacfwd(with_value, has_aux=True)(raw)
         return (value, aux), grads
     return jax.jit(forward_value_and_grad)
 
@@ -124,9 +124,9 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
     opt = make_optimizer(cfg)
     opt_state = opt.init(raw)
     ref_batch, _ = sample_scenarios(jax.random.fold_in(train_key, 2**31 - 1), cfg.batch, spec)
-    ref_metrics = jax.jit(batch_metrics)(ref_batch, start_gains)
+    ref_metrics = batch_metrics(ref_batch, start_gains)
     reference = {k: float(jnp.mean(v)) for k, v in reference_values(ref_metrics).items()}
-    grad = gradient_fn(cfg, reference, weights, margins)
+    grad = gradient_fn(cfg, weights, margins)
     sample = jax.jit(sample_scenarios, static_argnums=(1, 2))
     history, first = [], 0
     if resume and (out / "checkpoint.json").exists():
@@ -135,7 +135,7 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
     t0 = time.perf_counter()
     for it in range(first, cfg.iterations):
         scenarios, _ = sample(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch, spec)
-        (value, (terms, total, metrics)), g = grad(raw, scenarios)
+        (value, (terms, total, metrics)), g = grad(raw, scenarios, reference)
         updates, opt_state = opt.update(g, opt_state, raw)
         record = {
             "iteration": it, "loss": float(value), "mean_loss": float(jnp.mean(total)),

@@ -1,63 +1,35 @@
 """uasnn_jax: a differentiable JAX simulator of an underwater acoustic sensor network node
-under the fault-tolerant prescribed-performance controller (TSPPC) of Qin et al."""
+under the fault-tolerant prescribed-performance controller (TSPPC) of Qin et al.
 
-from ._pytree import replace
-from .controller import SIGMA
-from .current import OceanCurrent, paper_current
-from .envelope import Envelope, exponential_envelope, finite_time_envelope, paper_envelope
-from .gains import Gains, make_gains, paper_gains
-from .kinematics import AXES, kinematics, kinematics_inv
-from .lyapunov import kappa1, kappa2, kappa3
-from .rollout import Metrics, Observation, Rollout, Status, simulate, simulate_batch
-from .scenario import Scenario, paper_scenario, stack_scenarios
-from .summary import summarize
-from .thrusters import (FaultProfile, abrupt_fault, fault_effectiveness, incipient_fault,
-                        intermittent_fault, no_fault, thruster_matrix)
-from .trajectory import Trajectory, spiral, straight_line
-from .vehicle import VehicleParams, coriolis, nominal_vehicle, perturb
+Layers (each imports only from the ones before it): ``physics`` → ``control`` → ``sim`` →
+``analysis`` → ``studies`` → ``output`` → ``cli``. The names below are the public API.
+"""
 
-__version__ = "0.1.0"
+from ._pytree import pytree_dataclass, replace, static_field
+from .analysis import Summary, summarize
+from .control import (CONTROLLERS, SIGMA, Envelope, Gains, Trajectory, band, exponential_envelope,
+                      finite_time_envelope, kappa1, kappa2, kappa3, make_gains, paper_envelope, paper_gains,
+                      spiral, straight_line)
+from .physics import (AXES, FAULT_TYPES, FaultProfile, OceanCurrent, VehicleParams, abrupt_fault, coriolis,
+                      fault_effectiveness, fault_profile, fault_slot, incipient_fault, intermittent_fault,
+                      kinematics, kinematics_inv, no_fault, nominal_vehicle, paper_current, paper_fault, perturb,
+                      thruster_matrix)
+from .sim import (Metrics, Observation, Rollout, SamplerSpec, Scenario, Status, build_scenario,
+                  initial_envelope_ratio, paper_scenario, run_rollouts, sample_scenarios, simulate, simulate_batch,
+                  stack_scenarios, take)
+
+__version__ = "0.2.0"
 
 __all__ = [
-    "replace",
-    "SIGMA",
-    "OceanCurrent",
-    "paper_current",
-    "Envelope",
-    "exponential_envelope",
-    "finite_time_envelope",
-    "paper_envelope",
-    "Gains",
-    "make_gains",
-    "paper_gains",
-    "AXES",
-    "kinematics",
-    "kinematics_inv",
-    "kappa1",
-    "kappa2",
-    "kappa3",
-    "Metrics",
-    "Observation",
-    "Rollout",
-    "Status",
-    "simulate",
-    "simulate_batch",
-    "Scenario",
-    "paper_scenario",
-    "stack_scenarios",
-    "summarize",
-    "FaultProfile",
-    "abrupt_fault",
-    "fault_effectiveness",
-    "incipient_fault",
-    "intermittent_fault",
-    "no_fault",
-    "thruster_matrix",
-    "Trajectory",
-    "spiral",
+    "pytree_dataclass", "replace", "static_field",
+    "Summary", "summarize",
+    "CONTROLLERS", "SIGMA", "Envelope", "Gains", "Trajectory", "band", "exponential_envelope",
+    "finite_time_envelope", "kappa1", "kappa2", "kappa3", "make_gains", "paper_envelope", "paper_gains", "spiral",
     "straight_line",
-    "VehicleParams",
-    "coriolis",
-    "nominal_vehicle",
-    "perturb",
+    "AXES", "FAULT_TYPES", "FaultProfile", "OceanCurrent", "VehicleParams", "abrupt_fault", "coriolis",
+    "fault_effectiveness", "fault_profile", "fault_slot", "incipient_fault", "intermittent_fault", "kinematics",
+    "kinematics_inv", "no_fault", "nominal_vehicle", "paper_current", "paper_fault", "perturb", "thruster_matrix",
+    "Metrics", "Observation", "Rollout", "SamplerSpec", "Scenario", "Status", "build_scenario",
+    "initial_envelope_ratio", "paper_scenario", "run_rollouts", "sample_scenarios", "simulate", "simulate_batch",
+    "stack_scenarios", "take",
 ]

@@ -1,11 +1,25 @@
-"""The ``uasnn`` command line: a thin layer over the library."""
+"""The ``uasnn`` command line: a thin layer over the library.
+
+Choices come from the library's registries and defaults from its constants, so the CLI cannot
+drift from the API. Every expected failure is one line on stderr and an exit code:
+2 a bad value or input file, 3 an operating-system error (permission, disk), 130 interrupted
+(Ctrl-C; no partial result folder is left behind).
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
+from pathlib import Path
+
+from .control.controller import CONTROLLERS
+from .control.envelope import ENVELOPE_PRESETS
+from .control.trajectory import PAPER_TRAJECTORIES
+from .physics.thrusters import PAPER_FAULT_PARAMETERS, U_MAX
+from .sim.scenario import DEFAULT_CURRENT, DT, DURATION
+
+EXIT_BAD_INPUT, EXIT_OS_ERROR, EXIT_INTERRUPTED = 2, 3, 130
 
 
 def _enable_precision(args):
@@ -14,20 +28,32 @@ def _enable_precision(args):
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
 
 
+def _gains(args):
+    """The Table 4 gains, or those of ``--gains FILE`` (validated)."""
+    from .control.gains import paper_gains
+    from .output.records import load_gains
+
+    if getattr(args, "gains", None) is None:
+        return paper_gains(), None
+    gains, record = load_gains(args.gains)
+    return gains, record
+
+
 def _format_summary(s: dict) -> str:
-    axes = s["axes"]
-    fmt = lambda v: "—" if v is None else f"{v:.4g}"
+    from .physics.kinematics import AXES
+
+    fmt = lambda v: "—" if v is None or (isinstance(v, float) and v != v) else f"{v:.4g}"
     lines = [
-        f"max |e|/ρ            {fmt(s['max_envelope_ratio'])}",
-        f"violated             {s['violated']}  (t = {fmt(s['t_violation'])} s)",
-        f"singular / diverged  {s['singular']} / {s['diverged']}",
-        "settling time (s)    " + "  ".join(f"{a}:{fmt(v)}" for a, v in zip(axes, s["settling_time"])),
-        "final |e|            " + "  ".join(f"{a}:{fmt(v)}" for a, v in zip(axes, s["final_abs_error"])),
-        f"saturation fraction  {fmt(s['saturation_fraction'])}",
-        f"observer RMS (t≥20)  {fmt(s['observer_rms'])}",
-        f"κ₁ min, κ₂ min, κ₃   {fmt(s['kappa1_min'])}, {fmt(s['kappa2_min'])}, {fmt(s['kappa3'])}",
-        f"stiffness            {fmt(s['stiffness'])}",
-        f"max ‖z_a‖            {fmt(s['za_norm_max'])}",
+        f"max |e|/ρ              {fmt(s['max_ratio'])}",
+        f"violated               {s['violated']}  (rollout ended at t = {fmt(s['t_end'])} s)",
+        f"singular / diverged    {s['singular']} / {s['diverged']}",
+        "settling time (s)      " + "  ".join(f"{a}:{fmt(v)}" for a, v in zip(AXES, s["settling_time"])),
+        "final |e|              " + "  ".join(f"{a}:{fmt(v)}" for a, v in zip(AXES, s["final_abs_error"])),
+        f"saturation fraction    {fmt(s['saturation_fraction'])}",
+        f"observer RMS / D RMS   {fmt(s['observer_relative'])}  (t ≥ 20 s)",
+        f"κ₁ min, κ₂ min, κ₃     {fmt(s['kappa1_min'])}, {fmt(s['kappa2_min'])}, {fmt(s['kappa3'])}",
+        f"stiffness              {fmt(s['stiffness'])}",
+        f"max ‖z_a‖              {fmt(s['za_norm_max'])}",
     ]
     return "\n".join(lines)
 
@@ -35,17 +61,20 @@ def _format_summary(s: dict) -> str:
 def cmd_simulate(args) -> int:
     import jax
 
-    import uasnn_jax as u
+    from .analysis.summary import summarize
+    from .output.records import dumps
+    from .sim.rollout import simulate
+    from .sim.scenario import paper_scenario
 
-    sc = u.paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
-                          u_max=args.u_max, current_amplitude=args.current, dt=args.dt,
-                          duration=args.duration, aux=args.aux)
+    gains, _ = _gains(args)
+    sc = paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
+                        u_max=args.u_max, current_amplitude=args.current, dt=args.dt, duration=args.duration)
     t0 = time.perf_counter()
-    ro = jax.block_until_ready(u.simulate(sc, u.paper_gains(), metrics_only=True))
+    ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))
     wall = time.perf_counter() - t0
-    summary = u.summarize(ro)
+    summary = summarize(ro)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(dumps(summary), end="")
     else:
         print(f"{args.case} / {args.fault} / {args.controller} / envelope {args.envelope} / "
               f"A = {args.current} m/s / u_max = {args.u_max} N / {sc.n_steps} steps ({wall:.2f} s incl. compile)")
@@ -54,9 +83,85 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .reproduce import reproduce
+    from .output.paper import write_paper
+    from .output.records import prepare_output, pytree_to_dict, run_metadata, signature_defaults
+    from .sim.scenario import paper_scenario
+    from .studies.paper import RECORDED_CASES, SWEPT_CASES, run_paper
 
-    reproduce(out=args.out, duration=args.duration, dt=args.dt, save_every=args.save_every)
+    prepare_output(args.out, args.force)
+    from .control.gains import paper_gains
+
+    other = {}
+    if args.gains is not None:
+        other[Path(args.gains).stem] = _gains(args)[0]
+    t0 = time.perf_counter()
+    step = [0]
+
+    def progress(message):
+        step[0] += 1
+        print(f"[{step[0]}/{2 + len(other)}] {message}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+
+    gains = paper_gains()
+    result = run_paper(gains, duration=args.duration, dt=args.dt, save_every=args.save_every, other_gains=other,
+                       progress=progress)
+    config = run_metadata(
+        "uasnn reproduce", out=str(args.out), duration=args.duration, dt=args.dt, save_every=args.save_every,
+        paper_scenario_defaults=signature_defaults(paper_scenario), gains=pytree_to_dict(gains),
+        other_gains={k: pytree_to_dict(v) for k, v in other.items()}, gains_file=args.gains,
+        cases=[{"name": c.name, "case": c} for c in RECORDED_CASES + SWEPT_CASES])
+    write_paper(result, args.out, config, force=args.force)
+    print(f"wrote {args.out}/summary.md, summary.json, config.json and figures/ in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_montecarlo(args) -> int:
+    import dataclasses
+
+    from .output.montecarlo import write_montecarlo
+    from .output.records import load_spec, prepare_output, pytree_to_dict, run_metadata
+    from .sim.sampling import SamplerSpec
+    from .studies.montecarlo import Flight, run_montecarlo
+
+    prepare_output(args.out, args.force)
+    spec = load_spec(args.spec) if args.spec else SamplerSpec()
+    overrides = {k: v for k, v in (("duration", args.duration), ("u_max", args.u_max)) if v is not None}
+    spec = dataclasses.replace(spec, **overrides)
+    gains, record = _gains(args)
+    controllers = ("tsppc", "ppc") if args.controller == "both" else (args.controller,)
+    from .control.gains import paper_gains
+
+    flights = [Flight(c, c, paper_gains()) for c in controllers]
+    if args.gains is not None:
+        flights.append(Flight(f"tsppc_{Path(args.gains).stem}", "tsppc", gains))
+
+    def progress(label, done, total, seconds):
+        rate = done / seconds if seconds > 0 else float("nan")
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        print(f"  {label}: {done}/{total} scenarios, {rate:.1f} scenarios/s, ETA {eta:.0f} s", flush=True)
+
+    print(f"{len(flights)} flights × {args.n} scenarios × {spec.n_steps} steps, chunks of {args.chunk}", flush=True)
+    result = run_montecarlo(args.n, args.seed, spec, flights, chunk_size=args.chunk, progress=progress)
+    config = run_metadata("uasnn montecarlo", n=args.n, seed=args.seed, chunk_size=args.chunk,
+                          spec=spec.to_dict(), spec_file=args.spec, gains_file=args.gains, gains_record=record,
+                          flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains)}
+                                   for f in flights])
+    stats = write_montecarlo(result, args.out, config, force=args.force)
+    for label, st in stats["flights"].items():
+        r = st["success"]
+        print(f"{label}: success {r['rate']:.3f} [{r['interval_95'][0]:.3f}, {r['interval_95'][1]:.3f}] "
+              f"({result.wall_time_s[label]:.1f} s)")
+    print(f"wrote {args.out}/metrics.npz, summary.json, config.json and 3 figures")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from tuning.report import tune_study
+    from tuning.train import TuneConfig
+
+    cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
+                     learning_rate=args.lr, duration=args.duration, mode=args.mode,
+                     tune_envelope=args.tune_envelope)
+    tune_study(cfg, out=args.out, resume=args.resume, force=args.force)
     return 0
 
 
@@ -70,77 +175,69 @@ def _positive_int(text):
     return value
 
 
-def cmd_montecarlo(args) -> int:
-    from .mc_study import montecarlo_study
-    from .montecarlo import SamplerSpec
-
-    controllers = ("tsppc", "ppc") if args.controller == "both" else (args.controller,)
-    spec = SamplerSpec(duration=args.duration, u_max=args.u_max)
-    montecarlo_study(n=args.n, seed=args.seed, controllers=controllers, out=args.out,
-                     chunk_size=args.chunk, spec=spec)
-    return 0
-
-
-def cmd_tune(args) -> int:
-    from tuning.report import tune_study
-    from tuning.train import TuneConfig
-
-    cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
-                     learning_rate=args.lr, duration=args.duration, mode=args.mode,
-                     tune_envelope=args.tune_envelope)
-    tune_study(cfg, out=args.out, resume=args.resume)
-    return 0
+def _add_common(p, out=None):
+    if out is not None:
+        p.add_argument("--out", default=out, help=f"result folder (default {out})")
+        p.add_argument("--force", action="store_true", help="replace an existing non-empty result folder")
+    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uasnn", description=__doc__)
+    p = argparse.ArgumentParser(prog="uasnn", description=__doc__.split("\n\n")[0],
+                                epilog="exit codes: 0 ok, 2 bad value or input file, 3 OS error, 130 interrupted")
     sub = p.add_subparsers(dest="command", required=True)
+    gains_help = "a gains file (the tuned_gains.json that `uasnn tune` writes)"
 
     s = sub.add_parser("simulate", help="run one paper case and print its summary")
-    s.add_argument("--case", default="straight", choices=["straight", "spiral"])
-    s.add_argument("--fault", default="incipient", choices=["none", "incipient", "intermittent", "abrupt"])
-    s.add_argument("--envelope", default="table3", choices=["table3", "tf20"])
-    s.add_argument("--controller", default="tsppc", choices=["tsppc", "ppc"])
-    s.add_argument("--aux", default="faithful", choices=["faithful", "variant", "off"])
-    s.add_argument("--current", type=float, default=0.25, help="current amplitude A in m/s (paper: 2.0)")
-    s.add_argument("--u-max", type=float, default=60.0, help="thrust limit per thruster (N)")
-    s.add_argument("--dt", type=float, default=0.01)
-    s.add_argument("--duration", type=float, default=100.0)
+    s.add_argument("--case", default="straight", choices=list(PAPER_TRAJECTORIES), help="desired trajectory (38)/(39)")
+    s.add_argument("--fault", default="incipient", choices=list(PAPER_FAULT_PARAMETERS),
+                   help="thruster-1 fault profile (35)–(37)")
+    s.add_argument("--envelope", default="table3", choices=list(ENVELOPE_PRESETS), help="envelope preset (t_f)")
+    s.add_argument("--controller", default="tsppc", choices=list(CONTROLLERS),
+                   help="; ".join(f"{k}: {v.description}" for k, v in CONTROLLERS.items()))
+    s.add_argument("--current", type=float, default=DEFAULT_CURRENT,
+                   help=f"current amplitude A in m/s (default {DEFAULT_CURRENT}, within the thrust budget; "
+                        "the paper's literal 2.0 is not)")
+    s.add_argument("--u-max", type=float, default=U_MAX, help=f"thrust limit per thruster in N (default {U_MAX:g})")
+    s.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
+    s.add_argument("--duration", type=float, default=DURATION, help=f"horizon in s (default {DURATION:g})")
+    s.add_argument("--gains", help=gains_help + " (default: Table 4)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
-    s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    _add_common(s)
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("reproduce", help="rerun the paper's Section V: figures, summary.md/json")
-    r.add_argument("--out", default="results/paper")
-    r.add_argument("--duration", type=float, default=100.0, help="seconds per rollout")
-    r.add_argument("--dt", type=float, default=0.01)
-    r.add_argument("--save-every", type=int, default=10, help="record every k-th step for figures")
-    r.add_argument("--float32", action="store_true")
+    r.add_argument("--duration", type=float, default=DURATION, help=f"horizon per rollout in s (default {DURATION:g})")
+    r.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
+    r.add_argument("--save-every", type=_positive_int, default=10, help="record every k-th step for the figures")
+    r.add_argument("--gains", help=gains_help + "; its claims are added as a column beside Table 4's")
+    _add_common(r, "results/paper")
     r.set_defaults(func=cmd_reproduce)
 
     m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
-    m.add_argument("--n", type=_positive_int, default=4096, help="scenarios per controller")
-    m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--controller", default="both", choices=["tsppc", "ppc", "both"])
-    m.add_argument("--out", default="results/mc")
-    m.add_argument("--chunk", type=_positive_int, default=512, help="scenarios per compiled chunk")
-    m.add_argument("--duration", type=float, default=100.0)
-    m.add_argument("--u-max", type=float, default=60.0)
-    m.add_argument("--float32", action="store_true")
+    m.add_argument("--n", type=_positive_int, default=4096, help="scenarios per flight (default 4096)")
+    m.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
+    m.add_argument("--controller", default="both", choices=list(CONTROLLERS) + ["both"],
+                   help="controller(s) flown with the Table 4 gains; both = tsppc and ppc")
+    m.add_argument("--spec", help="sampler ranges, a JSON or TOML file of SamplerSpec fields (default: SamplerSpec())")
+    m.add_argument("--gains", help=gains_help + "; flown by TSPPC as an extra flight on the same draws")
+    m.add_argument("--chunk", type=_positive_int, default=512, help="scenarios per compiled chunk (default 512)")
+    m.add_argument("--duration", type=float, help="override the spec's horizon in s")
+    m.add_argument("--u-max", type=float, help="override the spec's thrust limit in N")
+    _add_common(m, "results/mc")
     m.set_defaults(func=cmd_montecarlo)
 
     t = sub.add_parser("tune", help="gradient gain tuning under the Lyapunov conditions (26)")
-    t.add_argument("--iterations", type=_positive_int, default=200)
-    t.add_argument("--batch", type=_positive_int, default=32)
-    t.add_argument("--heldout", type=_positive_int, default=256)
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--lr", type=float, default=0.05)
-    t.add_argument("--duration", type=float, default=100.0)
-    t.add_argument("--mode", default="reverse", choices=["reverse", "forward"])
+    t.add_argument("--iterations", type=_positive_int, default=200, help="optimiser iterations (default 200)")
+    t.add_argument("--batch", type=_positive_int, default=32, help="training scenarios per iteration (default 32)")
+    t.add_argument("--heldout", type=_positive_int, default=256, help="held-out scenarios (default 256)")
+    t.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    t.add_argument("--lr", type=float, default=0.05, help="peak learning rate of Adam (default 0.05)")
+    t.add_argument("--duration", type=float, default=DURATION, help=f"horizon per rollout in s (default {DURATION:g})")
+    t.add_argument("--mode", default="reverse", choices=["reverse", "forward"], help="autodiff mode of the gradient")
     t.add_argument("--tune-envelope", action="store_true", help="also train k and t_f of (5)")
-    t.add_argument("--resume", action="store_true")
-    t.add_argument("--out", default="results/tuning")
-    t.add_argument("--float32", action="store_true")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    _add_common(t, "results/tuning")
     t.set_defaults(func=cmd_tune)
     return p
 
@@ -148,12 +245,20 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _enable_precision(args)
+    prefix = f"uasnn {args.command}: error:"
     try:
+        _enable_precision(args)
         return args.func(args)
-    except ValueError as exc:  # bad values: a message, not a traceback
-        print(f"uasnn {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:  # bad values and bad input files
+        print(f"{prefix} {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"{prefix} {exc.strerror or exc}{where}", file=sys.stderr)
+        return EXIT_OS_ERROR
+    except KeyboardInterrupt:
+        print(f"uasnn {args.command}: interrupted; no partial result was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

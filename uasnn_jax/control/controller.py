@@ -1,18 +1,39 @@
 """TSPPC (the paper's (20), (23)–(25), SPEC §5) and the PPC baseline (SPEC §6).
 
 The baseline is the same law with the exponential envelope (3) and the auxiliary system
-switched off (``aux_enabled = 0``: K₄ z_a dropped, z_a ≡ 0); both are data, not branches.
+switched off (``aux_enabled`` false: K₄ z_a dropped, z_a ≡ 0); both are data, not branches.
+``CONTROLLERS`` names the four variants a scenario can fly.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 
-from .kinematics import kinematics_apply, kinematics_apply_matrix, kinematics_inv_apply
-from .linalg import matvec
-from .vehicle import passive_force
+from ..physics.kinematics import kinematics_apply, kinematics_apply_matrix, kinematics_inv_apply
+from ..physics.linalg import matvec
+from ..physics.vehicle import passive_force
 
 SIGMA = 1e-3  # σ of (23), SPEC §5 default
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerKind:
+    """Which envelope and which auxiliary system a controller uses (scenario data flags)."""
+
+    finite_time: bool  # envelope (5)–(6); else the traditional (3)
+    aux_enabled: bool  # the auxiliary system (23) and the K₄ z_a term of (25)
+    aux_variant: bool  # below σ, ż_a = −HΔu instead of 0 (SPEC §5's documented variant)
+    description: str
+
+
+CONTROLLERS = {
+    "tsppc": ControllerKind(True, True, False, "TSPPC: envelope (5), auxiliary system (23)"),
+    "tsppc_no_aux": ControllerKind(True, False, False, "TSPPC without (23) (the ablation)"),
+    "tsppc_variant": ControllerKind(True, True, True, "TSPPC with the below-σ variant of (23)"),
+    "ppc": ControllerKind(False, False, False, "traditional PPC: envelope (3), no auxiliary system"),
+}
 
 
 def nominal_drift(nominal, m0, eta, nu, J_dot_nu, eta_d_ddot):
@@ -44,7 +65,7 @@ def observer_rhs(gains, err, z_D, I_s, G, H_u_c):
 
 def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, m0, eta):
     """(25) u = H⁺ (−R⁻¹V − G − K₂ s − K₄ z_a − D̂), H⁺ = B₀⁺ M₀ J⁻¹ (minimum-norm)."""
-    w = -err.V / err.r - G - gains.K2 * err.s - aux_enabled * gains.K4 * z_a - D_hat
+    w = -err.V / err.r - G - gains.K2 * err.s - jnp.where(aux_enabled, gains.K4 * z_a, 0.0) - D_hat
     return matvec(B0_pinv, m0 * kinematics_inv_apply(eta, w))
 
 
@@ -61,11 +82,11 @@ def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
     H_du = matvec(H, delta_u)
     c = jnp.sum(H**2, axis=(0, 1)) * jnp.sum(delta_u**2, axis=0) / (2.0 * safe_norm2)
     implicit = (z_a - dt * H_du) / (1.0 + dt * (K3 + c))
-    below = jnp.where(aux_variant > 0.5, z_a - dt * H_du, z_a)
+    below = jnp.where(aux_variant, z_a - dt * H_du, z_a)
     updated = jnp.where(active, implicit, below)
-    return jnp.where(aux_enabled > 0.5, updated, z_a)
+    return jnp.where(aux_enabled, updated, z_a)
 
 
 def initial_aux_state(sigma, aux_enabled, like):
     """z_a(0) = (2σ/√6)(1, …, 1) (Remark 7), or 0 without the auxiliary system."""
-    return jnp.ones_like(like) * (2.0 * sigma / jnp.sqrt(6.0)) * aux_enabled
+    return jnp.where(aux_enabled, jnp.ones_like(like) * (2.0 * sigma / jnp.sqrt(6.0)), 0.0)

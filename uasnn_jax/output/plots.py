@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..analysis.statistics import wilson_interval  # noqa: E402
+
 AXIS_LABELS = ("x (m)", "y (m)", "z (m)", "φ (rad)", "θ (rad)", "ψ (rad)")
 
 
@@ -190,13 +192,13 @@ def literal_current(path, t, e, rho, lo, hi, alive, current_speed, sustainable, 
     _save(fig, path)
 
 
-def mc_histograms(path, columns_by_controller, title):
-    """Histograms of max |e|/ρ, saturation fraction, observer RMS, stiffness per controller."""
-    keys = (("max_envelope_ratio", "max |e|/ρ"), ("saturation_fraction", "share of steps saturated"),
-            ("observer_rms", "observer RMS (t ≥ 20 s)"), ("stiffness", "stiffness dt·r·max gain"))
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
-    for ax, (key, label) in zip(axes, keys):
-        data = {c: np.asarray(cols[key], dtype=float) for c, cols in columns_by_controller.items()}
+def mc_histograms(path, data_by_run, labels, title):
+    """Histograms of per-scenario quantities, one colour per run.
+
+    data_by_run: {run: {quantity: (n,) array}}; labels: {quantity: axis label}."""
+    fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False)
+    for ax, (key, label) in zip(axes[0], labels.items()):
+        data = {c: np.asarray(d[key], dtype=float) for c, d in data_by_run.items()}
         finite = np.concatenate([d[np.isfinite(d)] for d in data.values()])
         if finite.size == 0:
             continue
@@ -206,7 +208,7 @@ def mc_histograms(path, columns_by_controller, title):
         ax.set_xlabel(label)
         ax.set_ylabel("scenarios")
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    axes[0, 0].legend()
     fig.suptitle(title)
     _save(fig, path)
 
@@ -233,8 +235,6 @@ def mc_success_map(path, x, y, ok_by_controller, xlabel, ylabel, title, bins=8):
 
 def mc_success_curve(path, x, ok_by_controller, xlabel, title, limits=None, bins=10):
     """Success rate (with 95 % Wilson bars) against one sampled parameter."""
-    from .montecarlo import wilson_interval
-
     edges = np.linspace(np.nanmin(x), np.nanmax(x) + 1e-12, bins + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
     fig, ax = plt.subplots(figsize=(8, 4.5))

@@ -11,7 +11,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 from .kinematics import rotation_matrix
 from .linalg import cross, matvec, transpose
 

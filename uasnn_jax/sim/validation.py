@@ -11,9 +11,10 @@ import math
 import jax
 import numpy as np
 
-from .envelope import band, finite_time_coefficients
-from .kinematics import AXES
-from .trajectory import desired_pose
+from ..control.envelope import band, finite_time_coefficients
+from ..control.trajectory import desired_pose
+from ..physics.kinematics import AXES
+from ..physics.thrusters import N_THRUSTERS
 
 SINGULAR_MARGIN = 0.01  # |θ| ≥ π/2 − 0.01 counts as the Euler singularity (SPEC §4)
 
@@ -25,6 +26,13 @@ def is_concrete(tree) -> bool:
 def check_choice(name, value, choices):
     if value not in choices:
         raise ValueError(f"{name}: unknown value {value!r}; choose one of {sorted(choices)}")
+
+
+def check_faulty_thruster(index):
+    """A thruster index is an integer 0 … 7 (thrusters 1–8), not a float that would be truncated."""
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < N_THRUSTERS:
+        raise ValueError(f"faulty_thruster: must be an integer 0 ≤ index ≤ {N_THRUSTERS - 1} "
+                         f"(thrusters 1–{N_THRUSTERS}, 0-based), got {index!r}")
 
 
 def _where(mask, batch_ndim):

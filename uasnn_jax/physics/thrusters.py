@@ -14,7 +14,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 
 N_THRUSTERS = 8
 N_FAULT_SLOTS = 2  # up to two faulty thrusters at once
@@ -69,50 +69,78 @@ class FaultProfile:
     permanent_after: jnp.ndarray  # s, after this time the fault stays on
 
 
-_INACTIVE_SLOT = dict(thruster=0, onset=0.0, severity=0.0, ramp=0.0, amplitude=0.0,
-                      omega_ramp=0.0, omega_hold=0.0, on_time=1.0, off_time=0.0,
-                      permanent_after=math.inf)
+FAULT_TYPES = ("none", "incipient", "intermittent", "abrupt")  # fault type codes 0–3
+RIPPLE_OMEGA_RAMP = math.pi / 5.0  # rad/s, the ripple of (35) during its ramp
+RIPPLE_OMEGA_HOLD = math.pi / 10.0  # rad/s, the ripple of (35) after it
+# (35)–(37) as parameters of ``fault_slot`` (each acts on one thruster)
+PAPER_FAULT_PARAMETERS = {
+    "none": dict(onset=0.0, severity=0.0),
+    "incipient": dict(onset=20.0, severity=0.5, ramp=40.0, amplitude=0.1),  # (35)
+    "intermittent": dict(onset=20.0, severity=0.6, on_time=30.0, off_time=20.0, permanent_after=70.0),  # (36)
+    "abrupt": dict(onset=50.0, severity=0.6),  # (37)
+}
 
 
-def _slots(dtype, **fields):
-    """A FaultProfile whose slot 0 has ``fields`` and whose other slots are inactive."""
+def fault_slot(kind, thruster, onset, severity, ramp=0.0, amplitude=0.0, on_time=1.0, off_time=0.0,
+               permanent_after=math.inf, dtype=None):
+    """The fields of one fault slot (a dict of arrays) from a fault type code (an index of
+    ``FAULT_TYPES``) and its parameters. Each parameter acts only where its type uses it:
+    "none" has severity 0, the ramp and ripple belong to "incipient", the on/off times to
+    "intermittent". Array inputs of any common shape work (``vmap`` batches draws)."""
     dtype = dtype or jnp.result_type(float)
-    slot0 = {**_INACTIVE_SLOT, **fields}
-    return FaultProfile(**{
-        name: jnp.asarray([slot0[name]] + [value] * (N_FAULT_SLOTS - 1),
-                          dtype=jnp.int32 if name == "thruster" else dtype)
-        for name, value in _INACTIVE_SLOT.items()
-    })
+    kind = jnp.asarray(kind)
+    is_ = lambda name: kind == FAULT_TYPES.index(name)
+    f = lambda x: jnp.asarray(x, dtype)
+    zero, one = jnp.zeros_like(f(onset)), jnp.ones_like(f(onset))
+    return dict(
+        thruster=jnp.asarray(thruster, jnp.int32),
+        onset=f(onset),
+        severity=jnp.where(is_("none"), zero, f(severity)),
+        ramp=jnp.where(is_("incipient"), f(ramp), zero),
+        amplitude=jnp.where(is_("incipient"), f(amplitude), zero),
+        omega_ramp=f(RIPPLE_OMEGA_RAMP) * one,
+        omega_hold=f(RIPPLE_OMEGA_HOLD) * one,
+        on_time=jnp.where(is_("intermittent"), f(on_time), one),
+        off_time=jnp.where(is_("intermittent"), f(off_time), zero),
+        permanent_after=jnp.where(is_("intermittent"), f(permanent_after), f(math.inf) * one),
+    )
+
+
+def fault_profile(*slots) -> FaultProfile:
+    """A FaultProfile from up to ``N_FAULT_SLOTS`` slots (``fault_slot``); missing slots are
+    inactive. The slot axis is the first axis of every field."""
+    if not 1 <= len(slots) <= N_FAULT_SLOTS:
+        raise ValueError(f"fault_profile: 1 to {N_FAULT_SLOTS} slots, got {len(slots)}")
+    inactive = fault_slot(FAULT_TYPES.index("none"), 0, 0.0, 0.0, dtype=slots[0]["onset"].dtype)
+    inactive = {k: jnp.broadcast_to(v, jnp.shape(slots[0][k])) for k, v in inactive.items()}
+    slots = list(slots) + [inactive] * (N_FAULT_SLOTS - len(slots))
+    return FaultProfile(**{name: jnp.stack([s[name] for s in slots]) for name in slots[0]})
+
+
+def paper_fault(name="incipient", thruster=0, dtype=None) -> FaultProfile:
+    """(35) incipient, (36) intermittent, (37) abrupt or no fault, on one thruster (0-based)."""
+    params = PAPER_FAULT_PARAMETERS[name]
+    return fault_profile(fault_slot(FAULT_TYPES.index(name), thruster, dtype=dtype, **params))
 
 
 def no_fault(thruster=0, dtype=None) -> FaultProfile:
     """k(t) ≡ 0 (``thruster`` is accepted for a uniform signature and ignored)."""
-    return _slots(dtype, thruster=thruster)
+    return paper_fault("none", thruster, dtype)
 
 
 def incipient_fault(thruster=0, dtype=None) -> FaultProfile:
     """(35): 0 for t < 20; 0.5/40 t − 0.25 + 0.1 sin(π t/5 − 4π) on [20, 60); 0.5 + 0.1 sin(π t/10 − 6π)."""
-    return _slots(dtype, thruster=thruster, onset=20.0, severity=0.5, ramp=40.0, amplitude=0.1,
-                  omega_ramp=math.pi / 5.0, omega_hold=math.pi / 10.0)
+    return paper_fault("incipient", thruster, dtype)
 
 
 def intermittent_fault(thruster=0, dtype=None) -> FaultProfile:
     """(36): 0.6 on [20, 50), 0 on [50, 70), 0.6 from 70 s on."""
-    return _slots(dtype, thruster=thruster, onset=20.0, severity=0.6, on_time=30.0,
-                  off_time=20.0, permanent_after=70.0)
+    return paper_fault("intermittent", thruster, dtype)
 
 
 def abrupt_fault(thruster=0, dtype=None) -> FaultProfile:
     """(37): 0 for t < 50, 0.6 from 50 s on."""
-    return _slots(dtype, thruster=thruster, onset=50.0, severity=0.6)
-
-
-PAPER_FAULTS = {
-    "none": no_fault,
-    "incipient": incipient_fault,
-    "intermittent": intermittent_fault,
-    "abrupt": abrupt_fault,
-}
+    return paper_fault("abrupt", thruster, dtype)
 
 
 def fault_effectiveness(fault: FaultProfile, t):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass, replace
+from .._pytree import pytree_dataclass, replace
 from .kinematics import skew
 from .linalg import cross, matvec, transpose
 

@@ -14,7 +14,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 
 # Table 3
 RHO0, RHO_INF, RATE, TF_TABLE3, DELTA = 1.8, 0.011, 0.08, 80.0, 0.0
@@ -48,7 +48,7 @@ def finite_time_envelope(t, rho0, rho_inf, k, tf):
 class Envelope:
     """Per-axis envelope parameters (each (6,)) and the kind, as data.
 
-    ``finite_time`` = 1 selects (5), 0 selects (3); ``delta`` is δ of (4).
+    ``finite_time`` (bool) selects (5), else (3); ``delta`` is δ of (4).
     """
 
     rho0: jnp.ndarray
@@ -56,7 +56,7 @@ class Envelope:
     k: jnp.ndarray
     tf: jnp.ndarray
     delta: jnp.ndarray
-    finite_time: jnp.ndarray  # () 0.0 or 1.0
+    finite_time: jnp.ndarray  # () bool
 
 
 def paper_envelope(preset="table3", finite_time=True, dtype=None) -> Envelope:
@@ -65,14 +65,14 @@ def paper_envelope(preset="table3", finite_time=True, dtype=None) -> Envelope:
         raise ValueError(f"envelope: unknown preset {preset!r}; choose one of {sorted(ENVELOPE_PRESETS)}")
     f = lambda x: jnp.full((6,), x, dtype=dtype or jnp.result_type(float))
     return Envelope(f(RHO0), f(RHO_INF), f(RATE), f(ENVELOPE_PRESETS[preset]), f(DELTA),
-                    jnp.asarray(1.0 if finite_time else 0.0, dtype=dtype or jnp.result_type(float)))
+                    jnp.asarray(finite_time, dtype=bool))
 
 
 def envelope_value(env: Envelope, t):
     """ρ(t) (6,)."""
     ft = finite_time_envelope(t, env.rho0, env.rho_inf, env.k, env.tf)
     ex = exponential_envelope(t, env.rho0, env.rho_inf, env.k)
-    return jnp.where(env.finite_time > 0.5, ft, ex)
+    return jnp.where(env.finite_time, ft, ex)
 
 
 def envelope(env: Envelope, t):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 
 # Table 4 (each times I₆)
 PAPER_GAINS = dict(lam=0.125, P=0.1, K1=0.5, K2=0.8, K3=0.6, K4=0.1)

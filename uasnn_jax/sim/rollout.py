@@ -7,24 +7,23 @@ singularity or is non-finite ends the rollout: later steps hold the last valid s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass, static_field
-from .closed_loop import closed_loop_rhs, initial_state, loop_constants, unpack
-from .controller import auxiliary_update, initial_aux_state
-from .envelope import band, envelope_value
+from .._pytree import pytree_dataclass, static_field
+from ..control.controller import auxiliary_update, initial_aux_state
+from ..control.envelope import band, envelope_value
+from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
+from ..control.trajectory import desired_pose
+from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step
-from .lyapunov import MU2, kappa1, kappa2, kappa3
-from .trajectory import desired_pose
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
-
-_trace_count = 0  # incremented each time the rollout is traced (tests check no retrace)
 
 
 @pytree_dataclass
@@ -70,37 +69,39 @@ class Metrics:
 
 
 @pytree_dataclass
-class Observation:
-    """What a rollout records at the start of each saved step."""
+class Observation(StageOutput):
+    """What a rollout records at the start of each saved step: the first RK4 stage's outputs
+    (``StageOutput``) and the state, time, z_a, the κ's of (26) and whether the rollout is alive."""
 
     t: jnp.ndarray
     eta: jnp.ndarray
     nu: jnp.ndarray
-    eta_d: jnp.ndarray
-    e: jnp.ndarray
-    rho: jnp.ndarray
-    epsilon: jnp.ndarray
-    s: jnp.ndarray
-    u: jnp.ndarray
-    u_c: jnp.ndarray
-    D: jnp.ndarray
-    D_hat: jnp.ndarray
     z_a: jnp.ndarray
-    k_fault: jnp.ndarray
     kappa1: jnp.ndarray
     kappa2: jnp.ndarray
-    alive: jnp.ndarray
+    alive: jnp.ndarray  # bool
 
 
 @pytree_dataclass
-class Rollout(Observation):
-    """A rollout: the ``Observation`` fields along time (None in metrics-only mode), the
-    running ``metrics`` and the end-of-rollout ``status``."""
+class Rollout:
+    """A rollout: the recorded ``trace`` along time (an Observation with a leading time axis;
+    None with ``metrics_only``), the running ``metrics`` and the end-of-rollout ``status``."""
 
+    trace: Observation | None
     metrics: Metrics
     status: Status
     dt: jnp.ndarray
     save_every: int = static_field(default=1)
+
+
+@pytree_dataclass
+class Carry:
+    """The scan's carry: the integrated state, z_a, the status and the running metrics."""
+
+    state: LoopState
+    z_a: jnp.ndarray
+    status: Status
+    metrics: Metrics
 
 
 def envelope_ratio(z, lo, hi):
@@ -134,13 +135,13 @@ def _initial_metrics(like, gains):
     )
 
 
-def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid):
+def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
     abs_e = jnp.abs(obs.e)
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
-    stiff = dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
+    stiff = dt * jnp.max(obs.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
     past_t0 = obs.t >= cfg.observer_t0
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
     keep = lambda new, old: jnp.where(valid, new, old)
@@ -167,10 +168,16 @@ def _accumulate(m: Metrics, obs: Observation, out, sc, gains, const, cfg, valid)
     )
 
 
-def _end_of_rollout(status: Status, x_new, t_new, sc, const):
+def _all_finite(x: LoopState):
+    """Per scenario: every number of the state is finite."""
+    leaves = jax.tree_util.tree_leaves(x)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf), axis=0) for leaf in leaves]), axis=0)
+
+
+def _end_of_rollout(status: Status, x_new: LoopState, t_new, sc, const):
     """Checks on a step's result (SPEC §4); returns the new status."""
-    eta = unpack(x_new)[0]
-    finite = jnp.all(jnp.isfinite(x_new), axis=0)
+    eta = x_new.eta
+    finite = _all_finite(x_new)
     eta_safe = jnp.where(finite, eta, sc.eta0)
     z = (eta_safe - desired_pose(sc.trajectory, t_new)) / envelope_value(sc.envelope, t_new)
     inside = (z > const.lo) & (z < const.hi)
@@ -188,44 +195,48 @@ def _end_of_rollout(status: Status, x_new, t_new, sc, const):
     )
 
 
-def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
-    """The scan. Every array is components first, batch last (see ``linalg``): ``sc.dt`` is
-    () for one scenario or (B,) for a structure-of-arrays batch."""
-    global _trace_count
-    _trace_count += 1
-    dt = sc.dt
-    x0 = initial_state(sc, gains, const)
-    z_a0 = initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0)
-    no = jnp.zeros(dt.shape, bool)
-    status0 = Status(~no, no, no, no, jnp.full(dt.shape, jnp.inf, dt.dtype), jnp.zeros((6,) + dt.shape, bool))
+def _hold(alive, new, old):
+    """``new`` where the rollout is alive, ``old`` after it ended (leaf by leaf)."""
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(alive, n, o), new, old)
 
-    def step(carry, i):
-        x, z_a, status, metrics = carry[:4]
+
+def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
+    """The scan. Every array is components first, batch last (see ``physics.linalg``):
+    ``sc.dt`` is () for one scenario or (B,) for a structure-of-arrays batch."""
+    dt = sc.dt
+    no = jnp.zeros(dt.shape, bool)
+    carry0 = Carry(
+        state=initial_state(sc, gains, const),
+        z_a=initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0),
+        status=Status(~no, no, no, no, jnp.full(dt.shape, jnp.inf, dt.dtype), jnp.zeros((6,) + dt.shape, bool)),
+        metrics=_initial_metrics(dt, gains),
+    )
+
+    def step(carry: Carry, i):
         t = i.astype(dt.dtype) * dt
-        rhs = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
-        x_new, out = rk4_step(rhs, t, x, dt)
-        z_a_new = auxiliary_update(z_a, out.H, out.u - out.u_c, gains.K3, sc.sigma, dt,
+        rhs = lambda tt, xx: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const)
+        x_new, out = rk4_step(rhs, t, carry.state, dt)
+        H = aux_input_matrix(sc, const, carry.state)
+        z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)
-        eta, nu = unpack(x)[:2]
-        obs = Observation(
-            t=t, eta=eta, nu=nu, eta_d=out.eta_d, e=out.e, rho=out.rho, epsilon=out.epsilon,
-            s=out.s, u=out.u, u_c=out.u_c, D=out.D, D_hat=out.D_hat, z_a=z_a, k_fault=out.k_fault,
-            kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
-            alive=status.alive,
-        )
-        metrics = _accumulate(metrics, obs, out, sc, gains, const, cfg, status.alive)
-        status = _end_of_rollout(status, x_new, t + dt, sc, const)
-        x = jnp.where(status.alive, x_new, x)
-        z_a = jnp.where(status.alive, z_a_new, z_a)
-        return (x, z_a, status, metrics), obs
+        stage = {f.name: getattr(out, f.name) for f in dataclasses.fields(StageOutput)}
+        obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, z_a=carry.z_a,
+                          kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
+                          alive=carry.status.alive)
+        metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive)
+        status = _end_of_rollout(carry.status, x_new, t + dt, sc, const)
+        new = Carry(state=_hold(status.alive, x_new, carry.state), z_a=_hold(status.alive, z_a_new, carry.z_a),
+                    status=status, metrics=metrics)
+        return new, obs
 
     n = sc.n_steps
-    carry0 = (x0, z_a0, status0, _initial_metrics(dt, gains))
     if metrics_only:
         chunk = checkpoint_every or n
+
         def run_chunk(carry, start):
             body = lambda c, i: (step(c, i)[0], None)
             return jax.lax.scan(body, carry, start + jnp.arange(chunk))[0], None
+
         if checkpoint_every:
             run_chunk = jax.checkpoint(run_chunk)
         carry, _ = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
@@ -233,20 +244,21 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
     elif save_every == 1:
         carry, trace = jax.lax.scan(step, carry0, jnp.arange(n))
     else:
+        obs_shape = jax.eval_shape(lambda c: step(c, jnp.zeros((), jnp.int32))[1], carry0)
+
         def run_chunk(carry, start):
-            # the observation of the chunk's first step is kept in the carry
-            def body(c, i):
-                c_new, obs = step(c[:4], i)
-                snap = jax.tree_util.tree_map(lambda a, b: jnp.where(i == start, a, b), obs, c[4])
-                return c_new + (snap,), None
-            first_obs = jax.eval_shape(lambda c: step(c, start)[1], carry)
-            snap0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), first_obs)
-            c, _ = jax.lax.scan(body, carry + (snap0,), start + jnp.arange(save_every))
-            return c[:4], c[4]
+            # the observation of the chunk's first step is kept beside the carry
+            def body(c_snap, i):
+                c, snap = c_snap
+                c_new, obs = step(c, i)
+                return (c_new, _hold(i == start, obs, snap)), None
+
+            snap0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), obs_shape)
+            (c, snap), _ = jax.lax.scan(body, (carry, snap0), start + jnp.arange(save_every))
+            return c, snap
+
         carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, save_every))
-    fields = {name: None if trace is None else getattr(trace, name)
-              for name in Observation.__dataclass_fields__}
-    return Rollout(**fields, metrics=carry[3], status=carry[2], dt=dt,
+    return Rollout(trace=trace, metrics=carry.metrics, status=carry.status, dt=dt,
                    save_every=1 if metrics_only else save_every)
 
 

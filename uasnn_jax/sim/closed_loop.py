@@ -1,6 +1,7 @@
 """The closed-loop vector field: vehicle + TSPPC/PPC, one RK4 stage (SPEC §5, §8).
 
-Integrated state x = [η, ν, z_D, I_s] (24,); z_a is held constant within a step.
+Integrated state ``LoopState`` (η, ν, z_D, I_s: 24 numbers); z_a is held constant within a
+step and advanced once per step by the rollout (SPEC §5).
 """
 
 from __future__ import annotations
@@ -8,17 +9,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
-from .controller import (apply_input_matrix, control_law, input_matrix, nominal_drift, observer_estimate,
-                         observer_rhs)
-from .current import body_current
-from .envelope import band, branch, envelope
-from .kinematics import kinematics_apply
-from .linalg import matvec
-from .thrusters import fault_effectiveness, saturate
-from .trajectory import desired, desired_pose
-from .transform import clamp_to_band, error_state
-from .vehicle import acceleration, mass_diagonal
+from .._pytree import pytree_dataclass
+from ..control.controller import (apply_input_matrix, control_law, input_matrix, nominal_drift,
+                                  observer_estimate, observer_rhs)
+from ..control.envelope import band, branch, envelope
+from ..control.trajectory import desired, desired_pose
+from ..control.transform import clamp_to_band, error_state
+from ..physics.current import body_current
+from ..physics.kinematics import kinematics_apply
+from ..physics.linalg import matvec
+from ..physics.thrusters import fault_effectiveness, saturate
+from ..physics.vehicle import acceleration, mass_diagonal
 
 
 @pytree_dataclass
@@ -46,17 +47,20 @@ def loop_constants(sc) -> LoopConstants:
     )
 
 
-def pack(eta, nu, z_D, I_s):
-    return jnp.concatenate([eta, nu, z_D, I_s])
+@pytree_dataclass
+class LoopState:
+    """The state RK4 integrates (each (6,), or (6, B) for a batch); its time derivative has
+    the same type."""
 
-
-def unpack(x):
-    return x[0:6], x[6:12], x[12:18], x[18:24]
+    eta: jnp.ndarray  # pose η
+    nu: jnp.ndarray  # body velocity ν
+    z_D: jnp.ndarray  # observer state of (24)
+    I_s: jnp.ndarray  # ∫ s dt
 
 
 @pytree_dataclass
 class StageOutput:
-    """Everything the loop computes at one (t, x) besides ẋ."""
+    """Everything the loop computes at one (t, state) besides the state's derivative."""
 
     eta_d: jnp.ndarray
     e: jnp.ndarray  # η − η_d (unclamped)
@@ -67,15 +71,14 @@ class StageOutput:
     r_dot: jnp.ndarray
     u: jnp.ndarray  # (8,) commanded
     u_c: jnp.ndarray  # (8,) saturated
-    H: jnp.ndarray  # (6, 8)
     D: jnp.ndarray  # true lumped uncertainty, ë − G − H u_c
     D_hat: jnp.ndarray
     k_fault: jnp.ndarray  # (8,)
 
 
-def closed_loop_rhs(t, x, z_a, sc, gains, const: LoopConstants):
-    """ẋ = [η̇, ν̇, ż_D, s] and the stage's outputs."""
-    eta, nu, z_D, I_s = unpack(x)
+def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants):
+    """The state's derivative (η̇, ν̇, ż_D, s) and the stage's outputs."""
+    eta, nu, z_D, I_s = x.eta, x.nu, x.z_D, x.I_s
     eta_d, eta_d_dot, eta_d_ddot = desired(sc.trajectory, t)
     rho, rho_dot, rho_ddot = envelope(sc.envelope, t)
     eta_dot = kinematics_apply(eta, nu)
@@ -97,16 +100,20 @@ def closed_loop_rhs(t, x, z_a, sc, gains, const: LoopConstants):
     nu_c, nu_c_dot = body_current(sc.current, t, eta, nu)
     nu_dot = acceleration(sc.truth, eta, nu, tau, nu_c, nu_c_dot)
     D = kinematics_apply(eta, nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
-    H = input_matrix(sc.B0, const.m0, eta)  # used by the z_a update (first stage only)
 
-    x_dot = pack(eta_dot, nu_dot, z_D_dot, err.s)
-    out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, H, D, D_hat, k_fault)
+    x_dot = LoopState(eta=eta_dot, nu=nu_dot, z_D=z_D_dot, I_s=err.s)
+    out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, D, D_hat, k_fault)
     return x_dot, out
 
 
-def initial_state(sc, gains, const: LoopConstants):
-    """x(0) = [η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0] so that D̂(0) = 0 (SPEC §5)."""
+def aux_input_matrix(sc, const: LoopConstants, x: LoopState):
+    """H = J M₀⁻¹ B₀ at a step's start: the z_a update of (23) needs it once per step."""
+    return input_matrix(sc.B0, const.m0, x.eta)
+
+
+def initial_state(sc, gains, const: LoopConstants) -> LoopState:
+    """(η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0) so that D̂(0) = 0 (SPEC §5)."""
     zero = jnp.zeros_like(sc.eta0)
-    x = pack(sc.eta0, sc.nu0, zero, zero)
+    x = LoopState(sc.eta0, sc.nu0, zero, zero)
     _, out = closed_loop_rhs(jnp.zeros_like(sc.dt), x, zero, sc, gains, const)
-    return pack(sc.eta0, sc.nu0, -gains.K1 * out.s, zero)
+    return LoopState(sc.eta0, sc.nu0, -gains.K1 * out.s, zero)

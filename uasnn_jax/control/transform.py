@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 
 CLAMP_MARGIN = 1e-3  # SPEC §4: z clamped into the band shrunk by 1e-3 of its width
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass
 
 
 @pytree_dataclass
@@ -39,6 +39,16 @@ def spiral(dtype=None) -> Trajectory:
 
 
 PAPER_TRAJECTORIES = {"straight": straight_line, "spiral": spiral}
+TRAJECTORY_TYPES = tuple(PAPER_TRAJECTORIES)  # trajectory type codes 0, 1
+
+
+def paper_trajectory(kind, dtype=None) -> Trajectory:
+    """(38) or (39), by name or by type code (an index of ``TRAJECTORY_TYPES``; traceable, so
+    ``vmap`` can mix trajectories in one batch)."""
+    if isinstance(kind, str):
+        return PAPER_TRAJECTORIES[kind](dtype)
+    table = [make(dtype) for make in PAPER_TRAJECTORIES.values()]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs)[kind], *table)
 
 
 def desired_pose(traj: Trajectory, t):

@@ -1,0 +1,10 @@
+"""Analysis: the one summary type, statistics, the paper's claims, the thrust budget (numpy)."""
+
+from .budget import max_surge_force, steady_surge_force, sustainable_speed, thrust_budget
+from .claims import CLAIM_TEXT, THRESHOLDS, Claim, aux_claim, case_verdicts, comparison_claim, group_claims
+from .statistics import mcnemar_exact, paired, percentiles, rate, wilson_interval
+from .summary import Summary, summarize
+
+__all__ = ["max_surge_force", "steady_surge_force", "sustainable_speed", "thrust_budget", "CLAIM_TEXT",
+           "THRESHOLDS", "Claim", "aux_claim", "case_verdicts", "comparison_claim", "group_claims", "mcnemar_exact",
+           "paired", "percentiles", "rate", "wilson_interval", "Summary", "summarize"]

@@ -1,0 +1,53 @@
+"""Statistics of Monte Carlo outcomes: binomial intervals, percentiles, paired tests."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes, n, z=Z95):
+    """95 % Wilson score interval of a binomial proportion (NaN, NaN for n = 0)."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return (centre - half, centre + half)
+
+
+def rate(ok) -> dict:
+    """A success rate with its count and 95 % Wilson interval."""
+    ok = np.asarray(ok, dtype=bool)
+    k, n = int(ok.sum()), int(ok.size)
+    return {"rate": k / n if n else float("nan"), "successes": k, "n": n, "interval_95": wilson_interval(k, n)}
+
+
+def percentiles(x, qs=(5, 25, 50, 75, 95)) -> dict:
+    """{"p5": …, …} of the finite values of x (NaN where there are none)."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return {f"p{q}": float(np.percentile(x, q)) if x.size else float("nan") for q in qs}
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p value for paired binary outcomes: b = pairs where only the
+    first succeeds, c = pairs where only the second does (a binomial test of b ~ Bin(b + c, ½))."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired(ok_a, ok_b) -> dict:
+    """Paired outcomes of two controllers on the same draws: the four counts and McNemar's p."""
+    a, b = np.asarray(ok_a, dtype=bool), np.asarray(ok_b, dtype=bool)
+    only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
+    return {"both": int((a & b).sum()), "only_first": only_a, "only_second": only_b, "neither": int((~a & ~b).sum()),
+            "mcnemar_p": mcnemar_exact(only_a, only_b)}

@@ -1,0 +1,7 @@
+"""Output: figures, records (atomic result folders, gains and spec files) and study writers."""
+
+from .records import (jsonable, load_gains, load_spec, prepare_output, pytree_to_dict, result_folder, run_metadata,
+                      save_gains, write_json)
+
+__all__ = ["jsonable", "load_gains", "load_spec", "prepare_output", "pytree_to_dict", "result_folder",
+           "run_metadata", "save_gains", "write_json"]

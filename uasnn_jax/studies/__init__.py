@@ -1,0 +1,7 @@
+"""Studies: the paper's Section V and the Monte Carlo study, as typed results (no files)."""
+
+from .montecarlo import Flight, MonteCarloResult, default_flights, run_montecarlo, study_statistics
+from .paper import Case, CaseRun, PaperResult, run_paper
+
+__all__ = ["Flight", "MonteCarloResult", "default_flights", "run_montecarlo", "study_statistics", "Case", "CaseRun",
+           "PaperResult", "run_paper"]
