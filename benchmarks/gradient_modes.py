@@ -23,7 +23,7 @@ from tuning import from_gains, TuneConfig
 from tuning.objective import ObjectiveWeights
 from tuning.params import Margins
 from tuning.train import gradient_fn
-from uasnn_jax.montecarlo import sample_scenarios
+from uasnn_jax import sample_scenarios
 mode, batch, duration, remat = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 cfg = TuneConfig(mode=mode, batch=batch, duration=duration, checkpoint_every=remat)
 scenarios, _ = sample_scenarios(jax.random.PRNGKey(0), batch, cfg.spec())

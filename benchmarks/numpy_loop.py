@@ -12,10 +12,10 @@ import math
 
 import numpy as np
 
-from uasnn_jax.envelope import RATE, RHO0, RHO_INF, TF_TABLE3
-from uasnn_jax.gains import PAPER_GAINS
-from uasnn_jax.thrusters import THRUSTER_DIRECTIONS, THRUSTER_POSITIONS
-from uasnn_jax.vehicle import ADDED_MASS, GRAVITY, INERTIA, LINEAR_DAMPING, MASS, METACENTRIC_HEIGHT, QUADRATIC_DAMPING
+from uasnn_jax.control.envelope import RATE, RHO0, RHO_INF, TF_TABLE3
+from uasnn_jax.control.gains import PAPER_GAINS
+from uasnn_jax.physics.thrusters import THRUSTER_DIRECTIONS, THRUSTER_POSITIONS
+from uasnn_jax.physics.vehicle import ADDED_MASS, GRAVITY, INERTIA, LINEAR_DAMPING, MASS, METACENTRIC_HEIGHT, QUADRATIC_DAMPING
 
 
 def make(model_error=0.2, amplitude=0.25, u_max=60.0):

@@ -21,17 +21,17 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import uasnn_jax as u  # noqa: E402
-from uasnn_jax import rollout  # noqa: E402
-from uasnn_jax.closed_loop import closed_loop_rhs, initial_state, loop_constants  # noqa: E402
-from uasnn_jax.controller import apply_input_matrix, control_law, nominal_drift  # noqa: E402
-from uasnn_jax.current import body_current  # noqa: E402
-from uasnn_jax.envelope import envelope  # noqa: E402
-from uasnn_jax.integrator import rk4_step  # noqa: E402
-from uasnn_jax.kinematics import kinematics_apply  # noqa: E402
-from uasnn_jax.thrusters import fault_effectiveness  # noqa: E402
-from uasnn_jax.trajectory import desired  # noqa: E402
-from uasnn_jax.transform import clamp_to_band, error_state  # noqa: E402
-from uasnn_jax.vehicle import acceleration  # noqa: E402
+from uasnn_jax.sim import rollout  # noqa: E402
+from uasnn_jax.sim.closed_loop import closed_loop_rhs, initial_state, loop_constants  # noqa: E402
+from uasnn_jax.control.controller import apply_input_matrix, control_law, nominal_drift  # noqa: E402
+from uasnn_jax.physics.current import body_current  # noqa: E402
+from uasnn_jax.control.envelope import envelope  # noqa: E402
+from uasnn_jax.sim.integrator import rk4_step  # noqa: E402
+from uasnn_jax.physics.kinematics import kinematics_apply  # noqa: E402
+from uasnn_jax.physics.thrusters import fault_effectiveness  # noqa: E402
+from uasnn_jax.control.trajectory import desired  # noqa: E402
+from uasnn_jax.control.transform import clamp_to_band, error_state  # noqa: E402
+from uasnn_jax.physics.vehicle import acceleration  # noqa: E402
 
 N = 1000
 

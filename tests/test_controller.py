@@ -13,7 +13,7 @@ from uasnn_jax.physics.vehicle import mass_matrix
 
 @pytest.mark.parametrize("seed", range(4))
 def test_aux_update_never_grows_za(seed):
-    """‖z_a‖ non-increasing under the linearly implicit update, λ_min(K₃) ≥ ½ (SPEC §5)."""
+    """‖z_a‖ non-increasing under the linearly implicit update, λ_min(K₃) ≥ ½ (docs/model.md §5)."""
     key = jax.random.PRNGKey(seed)
     sigma, dt = 1e-3, 0.01
     K3 = 0.5 + jax.random.uniform(key, (6,))

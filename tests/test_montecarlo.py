@@ -15,12 +15,12 @@ from helpers import GAINS, SHORT, assert_trees_close
 from uasnn_jax import sim as mc
 from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
-SPEC = mc.SamplerSpec(duration=SHORT)
+SAMPLER = mc.SamplerSpec(duration=SHORT)
 
 
 @pytest.fixture(scope="module")
 def sampled():
-    return mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC)
+    return mc.sample_scenarios(jax.random.PRNGKey(3), 400, SAMPLER)
 
 
 def test_sampler_respects_ranges(sampled):
@@ -57,14 +57,14 @@ def test_sampler_respects_ranges(sampled):
 
 def test_sampler_is_reproducible_and_common_across_controllers(sampled):
     sc, p = sampled
-    sc2, p2 = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC)
-    sc_ppc, _ = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SPEC, controller="ppc")
+    sc2, p2 = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SAMPLER)
+    sc_ppc, _ = mc.sample_scenarios(jax.random.PRNGKey(3), 400, SAMPLER, controller="ppc")
     for a, b in zip(jax.tree_util.tree_leaves(sc), jax.tree_util.tree_leaves(sc2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(sc.eta0), np.asarray(sc_ppc.eta0))
     np.testing.assert_array_equal(np.asarray(sc.fault.severity), np.asarray(sc_ppc.fault.severity))
     assert float(sc_ppc.aux_enabled[0]) == 0.0 and float(sc_ppc.envelope.finite_time[0]) == 0.0
-    other, _ = mc.sample_scenarios(jax.random.PRNGKey(4), 400, SPEC)
+    other, _ = mc.sample_scenarios(jax.random.PRNGKey(4), 400, SAMPLER)
     assert not np.allclose(np.asarray(other.eta0), np.asarray(sc.eta0))
 
 

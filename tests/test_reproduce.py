@@ -65,7 +65,7 @@ def test_claims_agree_with_the_metrics(short_run):
 
 
 def test_thrust_budget_numbers(short_run):
-    """SPEC §2's figures: 553 N needed at 4 m/s, 170 N available (119 N with k₁ = 0.6)."""
+    """docs/model.md §2's figures: 553 N needed at 4 m/s, 170 N available (119 N with k₁ = 0.6)."""
     b = json.loads((short_run / "summary.json").read_text())["thrust_budget"]
     assert b["force_needed_at_peak"] == pytest.approx(553.4, abs=0.5)
     lim = {(l["u_max"], l["k_thruster1"]): l for l in b["limits"]}

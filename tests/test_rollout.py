@@ -18,7 +18,7 @@ def straight_incipient():
 
 
 def test_reference_numbers_of_spec_section_9(straight_incipient):
-    """SPEC §9 comes from an independent implementation of the same specification."""
+    """docs/model.md §9: numbers from an independent implementation of the same model."""
     _, ro = straight_incipient
     s = u.summarize(ro)
     assert not (s["violated"] or s["singular"] or s["diverged"])
@@ -47,7 +47,7 @@ def test_trace_fields_and_za_never_grows(straight_incipient):
 
 
 def test_literal_current_fails_cleanly():
-    """A = 2 m/s exceeds the thrusters (SPEC §2): the x-axis leaves its envelope at ≈ 17.85 s."""
+    """A = 2 m/s exceeds the thrusters (docs/model.md §2): the x-axis leaves its envelope at ≈ 17.85 s."""
     sc = short_scenario("straight", "incipient", current_amplitude=2.0)
     rollout = u.simulate(sc, GAINS)
     ro = rollout.trace
@@ -169,7 +169,7 @@ def test_no_nan_in_values_or_gradients_for_every_paper_case():
         assert np.all(np.isfinite(np.asarray(leaf)))
     summaries = u.summarize(rollout)
     literal = [s for s, sc in zip(summaries, cases) if float(sc.current.amplitude) == 2.0]
-    assert all(s["violated"] for s in literal)  # infeasible, as SPEC §2 predicts
+    assert all(s["violated"] for s in literal)  # infeasible, as docs/model.md §2 predicts
 
 
 def test_float32_close_to_float64():

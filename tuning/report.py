@@ -10,8 +10,7 @@ import numpy as np
 
 from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, run_rollouts, simulate
 from uasnn_jax.analysis import percentiles
-from uasnn_jax.output import prepare_output, pytree_to_dict, run_metadata, save_gains, write_json
-from uasnn_jax.output.records import write_text_atomic
+from uasnn_jax.output import prepare_output, pytree_to_dict, run_metadata, save_gains, write_json, write_text_atomic
 
 from .objective import ObjectiveWeights, aggregate, nominal_stiffness, reference_values, scenario_losses
 from .params import Margins, to_gains

@@ -1,4 +1,4 @@
-"""Thrust budget: can the thrusters hold the vehicle against a current? (SPEC §2, issue 3)
+"""Thrust budget: can the thrusters hold the vehicle against a current? (docs/model.md §2, issue 3)
 
 The largest pure surge force is a small linear program,
     max τ_x  s.t.  τ = B₀ diag(1 − k) u,  τ_{y,z,K,M,N} = 0,  |u_i| ≤ u_max,
@@ -51,7 +51,7 @@ def sustainable_speed(damping_linear_u, damping_quadratic_u, force):
 
 
 def thrust_budget(scenario, u_max_values=(60.0, 85.0), fault_k1=0.6):
-    """The budget of SPEC §2 for one (unbatched) scenario's truth model and layout.
+    """The budget of docs/model.md §2 for one (unbatched) scenario's truth model and layout.
 
     The paper's current V_c = A sin(ωt − π/2) + A peaks at 2A, so the largest sustainable
     amplitude is half the sustainable speed.

@@ -1,4 +1,4 @@
-"""TSPPC (the paper's (20), (23)–(25), SPEC §5) and the PPC baseline (SPEC §6).
+"""TSPPC (the paper's (20), (23)–(25), docs/model.md §5) and the PPC baseline (docs/model.md §6).
 
 The baseline is the same law with the exponential envelope (3) and the auxiliary system
 switched off (``aux_enabled`` false: K₄ z_a dropped, z_a ≡ 0); both are data, not branches.
@@ -15,7 +15,7 @@ from ..physics.kinematics import kinematics_apply, kinematics_apply_matrix, kine
 from ..physics.linalg import matvec
 from ..physics.vehicle import passive_force
 
-SIGMA = 1e-3  # σ of (23), SPEC §5 default
+SIGMA = 1e-3  # σ of (23), docs/model.md §5 default
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +24,7 @@ class ControllerKind:
 
     finite_time: bool  # envelope (5)–(6); else the traditional (3)
     aux_enabled: bool  # the auxiliary system (23) and the K₄ z_a term of (25)
-    aux_variant: bool  # below σ, ż_a = −HΔu instead of 0 (SPEC §5's documented variant)
+    aux_variant: bool  # below σ, ż_a = −HΔu instead of 0 (docs/model.md §5's documented variant)
     description: str
 
 
@@ -70,7 +70,7 @@ def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, m0, eta):
 
 
 def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
-    """One step of the auxiliary system (23), linearly implicit (SPEC §5).
+    """One step of the auxiliary system (23), linearly implicit (docs/model.md §5).
 
     ‖z_a‖ ≥ σ:  z_a,i ← (z_a,i − dt (HΔu)_i) / (1 + dt (K₃,i + c)),  c = ‖H‖²‖Δu‖²/(2‖z_a‖²)
     ‖z_a‖ < σ:  unchanged (the paper), or z_a ← z_a − dt HΔu (the documented variant).

@@ -1,4 +1,4 @@
-"""The gain conditions (26) of Theorem 1 (SPEC §7). All matrices are diagonal here.
+"""The gain conditions (26) of Theorem 1 (docs/model.md §7). All matrices are diagonal here.
 
 κ₁ = λ_min(P K₂) − ½ λ_max(P)² − ½ λ⁺_max(P Ẇ),  Ẇ = diag(−ṙ_i / r_i²)
 κ₂ = λ_min(K₁ R) − 1/(2 μ₂)
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-MU2 = 10.0  # μ₂ default (SPEC §7, a user constant)
+MU2 = 10.0  # μ₂ default (docs/model.md §7, a user constant)
 
 
 def kappa1(gains, r, r_dot):

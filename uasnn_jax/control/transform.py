@@ -1,4 +1,4 @@
-"""Error transformation (12)–(18) and the error dynamics ṡ = V + R ë (SPEC §4).
+"""Error transformation (12)–(18) and the error dynamics ṡ = V + R ë (docs/model.md §4).
 
 With the band (lo, hi) of (4) — (−δ, 1) or (−1, δ) — the paper's (12) and (15) are
   S(ε) = (hi e^{ε} + lo e^{−ε}) / (e^{ε} + e^{−ε}),   ε = S⁻¹(z) = ½ ln((z − lo)/(hi − z)).
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
 
-CLAMP_MARGIN = 1e-3  # SPEC §4: z clamped into the band shrunk by 1e-3 of its width
+CLAMP_MARGIN = 1e-3  # docs/model.md §4: z clamped into the band shrunk by 1e-3 of its width
 
 
 def transform(epsilon, lo, hi):
@@ -38,7 +38,7 @@ class ErrorState:
     s: jnp.ndarray  # s = λ ε + ε̇ (18)
     r: jnp.ndarray  # r = (∂S⁻¹/∂z)/ρ (16)
     r_dot: jnp.ndarray  # ṙ
-    V: jnp.ndarray  # ṡ = V + R ë (21), SPEC §4's corrected V
+    V: jnp.ndarray  # ṡ = V + R ë (21), docs/model.md §4's corrected V
 
 
 def error_state(e, e_dot, rho, rho_dot, rho_ddot, lo, hi, lam):

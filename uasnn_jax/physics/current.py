@@ -1,4 +1,4 @@
-"""Ocean current (the paper's (34), SPEC §2).
+"""Ocean current (the paper's (34), docs/model.md §2).
 
 Inertial velocity v_c = V_c(t) [cos β, sin β, 0], V_c = A sin(ω t + φ_c) + A; the paper has
 A = 2 m/s, ω = 0.1 rad/s, φ_c = −π/2, β = 0 (along +x). In the body frame
@@ -16,7 +16,7 @@ from .kinematics import rotation_matrix
 from .linalg import cross, matvec, transpose
 
 PAPER_AMPLITUDE = 2.0  # m/s, the paper's literal (infeasible) current
-FEASIBLE_AMPLITUDE = 0.25  # m/s, SPEC §2
+FEASIBLE_AMPLITUDE = 0.25  # m/s, docs/model.md §2
 PAPER_OMEGA = 0.1  # rad/s
 PAPER_PHASE = -math.pi / 2.0
 

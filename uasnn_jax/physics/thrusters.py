@@ -1,4 +1,4 @@
-"""Thrusters: allocation B₀, saturation and loss-of-effectiveness faults (SPEC §2, (35)–(37)).
+"""Thrusters: allocation B₀, saturation and loss-of-effectiveness faults (docs/model.md §2, (35)–(37)).
 
 τ = B₀ (I − K(t)) u_c,  u_c = sat(u),  K = diag(k₁ … k₈), k_i ∈ [0, 1].
 
@@ -20,7 +20,7 @@ N_THRUSTERS = 8
 N_FAULT_SLOTS = 2  # up to two faulty thrusters at once
 
 _S = 1.0 / math.sqrt(2.0)
-# SPEC §2 default layout: positions r_i (m) and unit directions d_i in the body frame.
+# docs/model.md §2 layout: positions r_i (m) and unit directions d_i in the body frame.
 THRUSTER_POSITIONS = (
     (0.60, 0.45, 0.0), (0.60, -0.45, 0.0), (-0.60, 0.45, 0.0), (-0.60, -0.45, 0.0),
     (0.50, 0.45, 0.0), (0.50, -0.45, 0.0), (-0.50, 0.45, 0.0), (-0.50, -0.45, 0.0),
@@ -144,7 +144,7 @@ def abrupt_fault(thruster=0, dtype=None) -> FaultProfile:
 
 
 def fault_effectiveness(fault: FaultProfile, t):
-    """k(t) ∈ [0, 1]⁸, the loss of effectiveness of every thruster (SPEC §2, clipped)."""
+    """k(t) ∈ [0, 1]⁸, the loss of effectiveness of every thruster (docs/model.md §2, clipped)."""
     tau = t - fault.onset
     ramp_safe = jnp.where(fault.ramp > 0, fault.ramp, 1.0)
     in_ramp = tau < fault.ramp

@@ -1,4 +1,4 @@
-"""The vehicle: Fossen's 6-DOF model with ocean current (SPEC §2, the paper's (1)–(2)).
+"""The vehicle: Fossen's 6-DOF model with ocean current (docs/model.md §2, the paper's (1)–(2)).
 
     M_RB ν̇ + M_A ν̇_r + C_RB(ν) ν + C_A(ν_r) ν_r + D(ν_r) ν_r + g(η) = τ,   ν_r = ν − ν_c.
 
@@ -14,14 +14,14 @@ from .._pytree import pytree_dataclass, replace
 from .kinematics import skew
 from .linalg import cross, matvec, transpose
 
-# Table 1 and Table 2 of the paper, rows mapped to (u, v, w, p, q, r) as SPEC §2 says:
+# Table 1 and Table 2 of the paper, rows mapped to (u, v, w, p, q, r) as docs/model.md §2 says:
 # the table lists surge, lateral, heave, yaw, roll, pitch.
 ADDED_MASS = (22.1, 31.2, 36.2, 37.9, 43.5, 35.4)  # X_u̇, Y_v̇, Z_ẇ, K_ṗ, M_q̇, N_ṙ
 LINEAR_DAMPING = (36.5, 74.1, 103.1, 50.1, 68.9, 53.2)
 QUADRATIC_DAMPING = (19.7, 42.7, 48.2, 64.7, 87.6, 78.2)
 INERTIA = (44.0, 76.0, 71.0)  # I_x, I_y, I_z about the CG, products of inertia 0
-MASS = 200.0  # kg: not in the paper, SPEC §2 default
-METACENTRIC_HEIGHT = 0.02  # BG in m: not in the paper, SPEC §2 default
+MASS = 200.0  # kg: not in the paper, docs/model.md §2 default
+METACENTRIC_HEIGHT = 0.02  # BG in m: not in the paper, docs/model.md §2 default
 GRAVITY = 9.81  # m/s²
 
 
@@ -39,7 +39,7 @@ class VehicleParams:
 
 
 def nominal_vehicle(dtype=None) -> VehicleParams:
-    """The paper's vehicle (Tables 1–2) with SPEC's defaults for m and BG."""
+    """The paper's vehicle (Tables 1–2) with this project's defaults for m and BG (docs/model.md §2)."""
     f = lambda x: jnp.asarray(x, dtype=dtype or jnp.result_type(float))
     return VehicleParams(
         mass=f(MASS),
@@ -53,7 +53,7 @@ def nominal_vehicle(dtype=None) -> VehicleParams:
 
 
 def perturb(vehicle: VehicleParams, delta) -> VehicleParams:
-    """Truth model: every coefficient times (1 + Δ) (SPEC §2; the paper's case is Δ = +0.2).
+    """Truth model: every coefficient times (1 + Δ) (docs/model.md §2; the paper's case is Δ = +0.2).
 
     ``delta`` is a scalar or a VehicleParams-shaped pytree of relative errors (its
     ``gravity`` entry is ignored: g is not a model coefficient).
@@ -79,7 +79,7 @@ def rigid_body_mass_diagonal(vehicle: VehicleParams):
 
 
 def mass_diagonal(vehicle: VehicleParams):
-    """Diagonal of M = M_RB + M_A. With r_g = 0 and a diagonal M_A (SPEC §2), M is diagonal,
+    """Diagonal of M = M_RB + M_A. With r_g = 0 and a diagonal M_A (docs/model.md §2), M is diagonal,
     so the simulator stores it as a 6-vector and divides instead of inverting."""
     return rigid_body_mass_diagonal(vehicle) + vehicle.added_mass
 
@@ -145,7 +145,7 @@ def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
 
 
 def acceleration(vehicle: VehicleParams, eta, nu, tau, nu_c, nu_c_dot):
-    """ν̇ of the model with current (SPEC §2): (M_RB + M_A) ν̇ = τ + passive force."""
+    """ν̇ of the model with current (docs/model.md §2): (M_RB + M_A) ν̇ = τ + passive force."""
     return (tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot)) / mass_diagonal(vehicle)
 
 

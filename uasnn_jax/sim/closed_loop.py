@@ -1,7 +1,7 @@
-"""The closed-loop vector field: vehicle + TSPPC/PPC, one RK4 stage (SPEC §5, §8).
+"""The closed-loop vector field: vehicle + TSPPC/PPC, one RK4 stage (docs/model.md §5, §8).
 
 Integrated state ``LoopState`` (η, ν, z_D, I_s: 24 numbers); z_a is held constant within a
-step and advanced once per step by the rollout (SPEC §5).
+step and advanced once per step by the rollout (docs/model.md §5).
 """
 
 from __future__ import annotations
@@ -112,7 +112,7 @@ def aux_input_matrix(sc, const: LoopConstants, x: LoopState):
 
 
 def initial_state(sc, gains, const: LoopConstants) -> LoopState:
-    """(η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0) so that D̂(0) = 0 (SPEC §5)."""
+    """(η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0) so that D̂(0) = 0 (docs/model.md §5)."""
     zero = jnp.zeros_like(sc.eta0)
     x = LoopState(sc.eta0, sc.nu0, zero, zero)
     _, out = closed_loop_rhs(jnp.zeros_like(sc.dt), x, zero, sc, gains, const)

@@ -1,4 +1,4 @@
-"""The rollout: one ``jax.lax.scan`` of RK4 steps over the closed loop (SPEC §4, §8).
+"""The rollout: one ``jax.lax.scan`` of RK4 steps over the closed loop (docs/model.md §4, §8).
 
 ``simulate`` is a pure function of (scenario, gains); it goes through ``jit``, ``vmap``
 and ``grad``. The first step whose result leaves the open band, reaches the Euler
@@ -175,7 +175,7 @@ def _all_finite(x: LoopState):
 
 
 def _end_of_rollout(status: Status, x_new: LoopState, t_new, sc, const):
-    """Checks on a step's result (SPEC §4); returns the new status."""
+    """Checks on a step's result (docs/model.md §4); returns the new status."""
     eta = x_new.eta
     finite = _all_finite(x_new)
     eta_safe = jnp.where(finite, eta, sc.eta0)

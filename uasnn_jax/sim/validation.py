@@ -16,7 +16,7 @@ from ..control.trajectory import desired_pose
 from ..physics.kinematics import AXES
 from ..physics.thrusters import N_THRUSTERS
 
-SINGULAR_MARGIN = 0.01  # |θ| ≥ π/2 − 0.01 counts as the Euler singularity (SPEC §4)
+SINGULAR_MARGIN = 0.01  # |θ| ≥ π/2 − 0.01 counts as the Euler singularity (docs/model.md §4)
 
 
 def is_concrete(tree) -> bool:
@@ -94,7 +94,7 @@ def check_gains(gains, shared=False):
 
 
 def check_scenario(sc):
-    """Every bound of SPEC §2–§4 that a scenario must respect before a rollout."""
+    """Every bound of docs/model.md §2–§4 that a scenario must respect before a rollout."""
     if not is_concrete(sc):
         return
     with jax.ensure_compile_time_eval():  # concrete even when called while tracing
