@@ -47,7 +47,11 @@ def inertial_current(current: OceanCurrent, t):
 
 def body_current(current: OceanCurrent, t, eta, nu):
     """ν_c and ν̇_c (6-vectors) at the vehicle's attitude and angular rate."""
-    v_c, v_c_dot = inertial_current(current, t)
+    return body_frame_current(*inertial_current(current, t), eta, nu)
+
+
+def body_frame_current(v_c, v_c_dot, eta, nu):
+    """ν_c = [Rᵀ v_c; 0] and ν̇_c = [Rᵀ v̇_c − S(ω_b) Rᵀ v_c; 0] from the inertial current."""
     Rt = transpose(rotation_matrix(eta[3:6]))
     lin = matvec(Rt, v_c)
     lin_dot = matvec(Rt, v_c_dot) - cross(nu[3:6], lin)

@@ -12,14 +12,15 @@ import jax.numpy as jnp
 from .._pytree import pytree_dataclass
 from ..control.controller import (apply_input_matrix, control_law, input_matrix, nominal_drift,
                                   observer_estimate, observer_rhs)
-from ..control.envelope import band, branch, envelope
-from ..control.trajectory import desired, desired_pose
+from ..control.envelope import band, branch
+from ..control.trajectory import desired_pose
 from ..control.transform import clamp_to_band, error_state
-from ..physics.current import body_current
+from ..physics.current import body_frame_current
 from ..physics.kinematics import kinematics_apply
 from ..physics.linalg import matvec
-from ..physics.thrusters import fault_effectiveness, saturate
+from ..physics.thrusters import saturate
 from ..physics.vehicle import acceleration, mass_diagonal
+from .signals import TimeSignals, signals_at
 
 
 @pytree_dataclass
@@ -76,11 +77,14 @@ class StageOutput:
     k_fault: jnp.ndarray  # (8,)
 
 
-def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants):
-    """The state's derivative (η̇, ν̇, ż_D, s) and the stage's outputs."""
+def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants, sig: TimeSignals | None = None):
+    """The state's derivative (η̇, ν̇, ż_D, s) and the stage's outputs. ``sig``: the time-only
+    signals at ``t`` (``signals.tabulate``), evaluated here when not given."""
+    sig = signals_at(sc, t) if sig is None else sig
     eta, nu, z_D, I_s = x.eta, x.nu, x.z_D, x.I_s
-    eta_d, eta_d_dot, eta_d_ddot = desired(sc.trajectory, t)
-    rho, rho_dot, rho_ddot = envelope(sc.envelope, t)
+    full = lambda a, like: jnp.broadcast_to(a, like.shape)  # a signal shared by the batch has batch axis 1
+    eta_d, eta_d_dot, eta_d_ddot = full(sig.eta_d, eta), sig.eta_d_dot, sig.eta_d_ddot
+    rho, rho_dot, rho_ddot = full(sig.rho, eta), sig.rho_dot, sig.rho_ddot
     eta_dot = kinematics_apply(eta, nu)
     J_dot_nu = jax.jvp(lambda et: kinematics_apply(et, nu), (eta,), (eta_dot,))[1]  # J̇ ν
     e = eta - eta_d
@@ -95,9 +99,9 @@ def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants):
     H_u_c = apply_input_matrix(sc.B0, const.m0, eta, u_c)
     z_D_dot = observer_rhs(gains, err, z_D, I_s, G, H_u_c)
 
-    k_fault = fault_effectiveness(sc.fault, t)
+    k_fault = full(sig.k_fault, u_c)
     tau = matvec(sc.B0, (1.0 - k_fault) * u_c)
-    nu_c, nu_c_dot = body_current(sc.current, t, eta, nu)
+    nu_c, nu_c_dot = body_frame_current(sig.v_c, sig.v_c_dot, eta, nu)
     nu_dot = acceleration(sc.truth, eta, nu, tau, nu_c, nu_c_dot)
     D = kinematics_apply(eta, nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
 

@@ -20,6 +20,7 @@ from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
 from ..control.trajectory import desired_pose
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step
+from .signals import Sharing, TimeSignals, tabulate
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
@@ -174,12 +175,13 @@ def _all_finite(x: LoopState):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf), axis=0) for leaf in leaves]), axis=0)
 
 
-def _end_of_rollout(status: Status, x_new: LoopState, t_new, sc, const):
-    """Checks on a step's result (docs/model.md §4); returns the new status."""
+def _end_of_rollout(status: Status, x_new: LoopState, t_new, sig_new: TimeSignals, sc, const):
+    """Checks on a step's result (docs/model.md §4); returns the new status. ``sig_new``: the
+    signals at ``t_new``."""
     eta = x_new.eta
     finite = _all_finite(x_new)
     eta_safe = jnp.where(finite, eta, sc.eta0)
-    z = (eta_safe - desired_pose(sc.trajectory, t_new)) / envelope_value(sc.envelope, t_new)
+    z = (eta_safe - sig_new.eta_d) / sig_new.rho
     inside = (z > const.lo) & (z < const.hi)
     in_band = jnp.all(inside, axis=0)
     regular = jnp.abs(eta_safe[4]) < (math.pi / 2 - SINGULAR_MARGIN)
@@ -200,9 +202,28 @@ def _hold(alive, new, old):
     return jax.tree_util.tree_map(lambda n, o: jnp.where(alive, n, o), new, old)
 
 
-def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
+CHUNK_STEPS = 100  # steps per tabulated chunk (the signals of a chunk stay small next to the state)
+
+
+def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEPS):
+    """Steps per chunk: ``checkpoint_every`` when given (the rematerialised unit), otherwise the
+    largest multiple of ``save_every`` dividing ``n_steps`` and at most ``max(target, save_every)``."""
+    if checkpoint_every:
+        return checkpoint_every
+    blocks = n_steps // save_every
+    best = 1
+    for m in range(1, blocks + 1):
+        if blocks % m == 0 and m * save_every <= max(target, save_every):
+            best = m
+    return best * save_every
+
+
+def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
     """The scan. Every array is components first, batch last (see ``physics.linalg``):
-    ``sc.dt`` is () for one scenario or (B,) for a structure-of-arrays batch."""
+    ``sc.dt`` is () for one scenario or (B,) for a structure-of-arrays batch.
+
+    An outer scan runs over chunks of steps; each chunk tabulates its time-only signals
+    (``signals.tabulate``) and runs an inner scan of RK4 steps over them."""
     dt = sc.dt
     no = jnp.zeros(dt.shape, bool)
     carry0 = Carry(
@@ -212,10 +233,11 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
         metrics=_initial_metrics(dt, gains),
     )
 
-    def step(carry: Carry, i):
+    def step(carry: Carry, xs):
+        i, (sig0, sig_half, sig1) = xs
         t = i.astype(dt.dtype) * dt
-        rhs = lambda tt, xx: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const)
-        x_new, out = rk4_step(rhs, t, carry.state, dt)
+        rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
+        x_new, out = rk4_step(rhs, t, carry.state, dt, (sig0, sig_half, sig1))
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)
@@ -224,40 +246,26 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every):
                           kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
                           alive=carry.status.alive)
         metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive)
-        status = _end_of_rollout(carry.status, x_new, t + dt, sc, const)
+        status = _end_of_rollout(carry.status, x_new, t + dt, sig1, sc, const)
         new = Carry(state=_hold(status.alive, x_new, carry.state), z_a=_hold(status.alive, z_a_new, carry.z_a),
                     status=status, metrics=metrics)
-        return new, obs
+        return new, (None if metrics_only else obs)
 
     n = sc.n_steps
-    if metrics_only:
-        chunk = checkpoint_every or n
+    chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
 
-        def run_chunk(carry, start):
-            body = lambda c, i: (step(c, i)[0], None)
-            return jax.lax.scan(body, carry, start + jnp.arange(chunk))[0], None
+    def run_chunk(carry, start):
+        steps = start + jnp.arange(chunk)
+        carry, obs = jax.lax.scan(step, carry, (steps, tabulate(sc, steps, sharing)))
+        if obs is not None and save_every > 1:
+            obs = jax.tree_util.tree_map(lambda x: x[::save_every], obs)
+        return carry, obs
 
-        if checkpoint_every:
-            run_chunk = jax.checkpoint(run_chunk)
-        carry, _ = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
-        trace = None
-    elif save_every == 1:
-        carry, trace = jax.lax.scan(step, carry0, jnp.arange(n))
-    else:
-        obs_shape = jax.eval_shape(lambda c: step(c, jnp.zeros((), jnp.int32))[1], carry0)
-
-        def run_chunk(carry, start):
-            # the observation of the chunk's first step is kept beside the carry
-            def body(c_snap, i):
-                c, snap = c_snap
-                c_new, obs = step(c, i)
-                return (c_new, _hold(i == start, obs, snap)), None
-
-            snap0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), obs_shape)
-            (c, snap), _ = jax.lax.scan(body, (carry, snap0), start + jnp.arange(save_every))
-            return c, snap
-
-        carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, save_every))
+    if metrics_only and checkpoint_every:
+        run_chunk = jax.checkpoint(run_chunk)
+    carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
+    if trace is not None:  # (chunks, samples per chunk, …) → (samples, …)
+        trace = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)
     return Rollout(trace=trace, metrics=carry.metrics, status=carry.status, dt=dt,
                    save_every=1 if metrics_only else save_every)
 
@@ -274,19 +282,19 @@ def _batch_first(tree):
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), tree)
 
 
-def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every):
+def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
     """The same scan over a structure-of-arrays batch: the leading batch axis of every leaf
     moved last (shared gains get a trailing axis of 1), and moved back in the result."""
     const = jax.vmap(loop_constants)(scenarios)
     shared = jax.tree_util.tree_map(lambda g: g[..., None], gains)
     rollout = _rollout(_batch_last(scenarios), shared, _batch_last(const), cfg, save_every, metrics_only,
-                       checkpoint_every)
+                       checkpoint_every, sharing)
     return _batch_first(rollout)
 
 
 _STATIC = ("save_every", "metrics_only", "checkpoint_every")
 _rollout_jit = jax.jit(_rollout_single, static_argnames=_STATIC)
-_rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC)
+_rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC + ("sharing",))
 
 
 def _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0):
@@ -328,4 +336,5 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     check_scenario(scenarios)
     check_gains(gains, shared=True)
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
-    return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every)
+    return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
+                              sharing=Sharing.detect(scenarios))
