@@ -1,6 +1,6 @@
-"""Test-wide settings: float64, and one persistent compilation cache for this test session that
-the subprocesses (CLI, two-device and notebook runs) share, so a rollout compiled once is not
-compiled again in another process."""
+"""Test-wide settings: float64, the CLI's XLA settings (a batch spreads over both cores), and one
+persistent compilation cache for this test session that the subprocesses (CLI and notebook runs)
+share, so a rollout compiled once is not compiled again in another process."""
 
 import os
 import tempfile
@@ -9,6 +9,17 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="uasn
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
+import uasnn_jax  # noqa: E402
+
+uasnn_jax.configure_cpu()  # as the CLI does: one host device per core, multi-output fusion
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Notebooks and subprocess runs last: they then find the unit tests' compiled rollouts in the
+    persistent cache instead of compiling them first."""
+    last = ("test_notebooks.py",)
+    items.sort(key=lambda item: item.nodeid.split("::")[0].endswith(last))

@@ -8,6 +8,7 @@ import pytest
 from uasnn_jax import kinematics, paper_gains, paper_scenario, simulate
 from uasnn_jax.sim.closed_loop import LoopState, closed_loop_rhs, loop_constants
 from uasnn_jax.control.controller import apply_input_matrix, auxiliary_update, input_matrix
+from uasnn_jax.physics.kinematics import attitude
 from uasnn_jax.physics.vehicle import mass_matrix
 
 
@@ -51,11 +52,11 @@ def test_allocation_inverts_H():
     const = loop_constants(sc)
     eta = sc.eta0
     dense = kinematics(eta) @ jnp.linalg.inv(mass_matrix(sc.nominal)) @ sc.B0
-    np.testing.assert_allclose(np.asarray(input_matrix(sc.B0, const.m0, eta)), np.asarray(dense), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(input_matrix(sc.B0, const.m0, attitude(eta))), np.asarray(dense), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(const.B0_pinv), np.linalg.pinv(np.asarray(sc.B0)), atol=1e-12)
     for w in (jnp.arange(1.0, 7.0), jnp.asarray([0.3, -2.0, 1.0, 0.0, 5.0, -0.1])):
         u = const.B0_pinv @ (const.m0 * jnp.linalg.solve(kinematics(eta), w))
-        np.testing.assert_allclose(np.asarray(apply_input_matrix(sc.B0, const.m0, eta, u)), np.asarray(w),
+        np.testing.assert_allclose(np.asarray(apply_input_matrix(sc.B0, const.m0, attitude(eta), u)), np.asarray(w),
                                    atol=1e-9)
 
 

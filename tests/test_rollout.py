@@ -113,7 +113,7 @@ def test_structure_of_arrays_batch_equals_vmap(n=6):
 
 
 def _loss(gains, sc):
-    m = u.simulate(sc, gains, metrics_only=True).metrics
+    m = u.simulate(sc, gains, metrics_only=True, checkpoint_every=100).metrics  # remat: the tuning's path
     return m.int_e2 + 1e-4 * m.int_uc2 + m.int_epsilon2
 
 
@@ -127,7 +127,7 @@ def test_gradient_matches_central_differences():
     analytic = sum(float(jnp.vdot(a, d)) for a, d in zip(leaves, jax.tree_util.tree_leaves(direction)))
     h = 1e-6
     shift = lambda sgn: jax.tree_util.tree_map(lambda x, d: x + sgn * h * d, GAINS, direction)
-    f = jax.jit(_loss)
+    f = _loss  # simulate's own compiled rollout, shared by the four evaluations
     numeric = (float(f(shift(1), sc)) - float(f(shift(-1), sc))) / (2 * h)
     assert abs(analytic - numeric) / abs(numeric) < 1e-4, (analytic, numeric)
     # per-gain check on K2 (axis x) too
@@ -159,7 +159,7 @@ def test_no_nan_in_values_or_gradients_for_every_paper_case():
     batch = u.stack_scenarios(cases)
 
     def loss(gains):
-        ro = u.simulate_batch(batch, gains, metrics_only=True)
+        ro = u.simulate_batch(batch, gains, metrics_only=True, checkpoint_every=100)
         m = ro.metrics
         return jnp.sum(m.int_e2 + m.int_epsilon2 + 1e-4 * m.int_uc2 + m.max_ratio), ro
 

@@ -10,7 +10,7 @@ import pytest
 from uasnn_jax import coriolis, kinematics, kinematics_inv, nominal_vehicle, perturb, thruster_matrix
 from uasnn_jax.physics.current import body_current, paper_current
 from uasnn_jax.sim.integrator import rk4_step
-from uasnn_jax.physics.kinematics import attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply
+from uasnn_jax.physics.kinematics import attitude, attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply
 from uasnn_jax.physics.vehicle import acceleration, restoring_force
 
 
@@ -96,8 +96,8 @@ def test_thruster_matrix_rank_and_null_space():
 
 def test_restoring_force_is_a_righting_moment():
     v = nominal_vehicle()
-    assert np.allclose(np.asarray(restoring_force(v, jnp.zeros(6))), 0.0)
-    g = np.asarray(restoring_force(v, jnp.asarray([0, 0, 0, 0.1, 0.2, 0.0])))
+    assert np.allclose(np.asarray(restoring_force(v, attitude(jnp.zeros(6)))), 0.0)
+    g = np.asarray(restoring_force(v, attitude(jnp.asarray([0, 0, 0, 0.1, 0.2, 0.0]))))
     BGW = 0.02 * 200 * 9.81
     np.testing.assert_allclose(g[3:5], [BGW * math.cos(0.2) * math.sin(0.1), BGW * math.sin(0.2)])
 
@@ -127,7 +127,7 @@ def test_rk4_is_fourth_order_on_the_open_loop_vehicle():
         eta, nu = x[:6], x[6:]
         nu_c, nu_c_dot = body_current(cur, t, eta, nu)
         tau = B @ (u * (1.0 + 0.3 * jnp.sin(t)))
-        return jnp.concatenate([kinematics(eta) @ nu, acceleration(truth, eta, nu, tau, nu_c, nu_c_dot)]), None
+        return jnp.concatenate([kinematics(eta) @ nu, acceleration(truth, attitude(eta), nu, tau, nu_c, nu_c_dot)]), None
 
     x0 = jnp.asarray([0, 0, 0, 0.2, 0.3, 0.1, 0.5, 0.1, -0.2, 0.1, 0.2, -0.1])
 
@@ -155,3 +155,14 @@ def test_coriolis_force_equals_matrix_product():
     for b in range(5):
         np.testing.assert_allclose(batched[:, b], np.asarray(coriolis(jnp.diag(D[:, b]), NU[:, b]) @ NU[:, b]),
                                    atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_closed_form_J_dot_nu_equals_autodiff(seed):
+    """J̇ν of ``Attitude.J_dot_apply`` (closed form) against the jvp of J(η)ν along η̇ = J(η)ν."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    eta = jax.random.normal(k1, (6,)) * jnp.asarray([1, 1, 1, 1.0, 0.7, 2.0])
+    nu = 2.0 * jax.random.normal(k2, (6,))
+    eta_dot = kinematics_apply(eta, nu)
+    by_jvp = jax.jvp(lambda et: kinematics_apply(et, nu), (eta,), (eta_dot,))[1]
+    np.testing.assert_allclose(np.asarray(attitude(eta).J_dot_apply(nu)), np.asarray(by_jvp), rtol=1e-12, atol=1e-12)

@@ -243,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .runtime import configure_cpu
+
+    configure_cpu(warn=False)  # every core and XLA's multi-output fusion, before JAX starts (a no-op once it has)
     parser = build_parser()
     args = parser.parse_args(argv)
     prefix = f"uasnn {args.command}: error:"

@@ -11,7 +11,6 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from ..physics.kinematics import kinematics_apply, kinematics_apply_matrix, kinematics_inv_apply
 from ..physics.linalg import matvec
 from ..physics.vehicle import passive_force
 
@@ -36,20 +35,21 @@ CONTROLLERS = {
 }
 
 
-def nominal_drift(nominal, m0, eta, nu, J_dot_nu, eta_d_ddot):
-    """G of (20): G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d (M₀ = diag(m0))."""
+def nominal_drift(nominal, m0, att, nu, J_dot_nu, eta_d_ddot):
+    """G of (20): G = J̇ ν − J M₀⁻¹ (C₀(ν)ν + D₀(ν)ν + g₀(η)) − η̈_d (M₀ = diag(m0)); ``att`` is the
+    pose's ``kinematics.attitude``."""
     zero = jnp.zeros_like(nu)
-    return J_dot_nu + kinematics_apply(eta, passive_force(nominal, eta, nu, zero, zero) / m0) - eta_d_ddot
+    return J_dot_nu + att.J_apply(passive_force(nominal, att, nu, zero, zero) / m0) - eta_d_ddot
 
 
-def input_matrix(B0, m0, eta):
+def input_matrix(B0, m0, att):
     """H of (20): H = J M₀⁻¹ B₀ (6×8)."""
-    return kinematics_apply_matrix(eta, B0 / m0[:, None])
+    return att.J_apply_matrix(B0 / m0[:, None])
 
 
-def apply_input_matrix(B0, m0, eta, u):
+def apply_input_matrix(B0, m0, att, u):
     """H u without forming H."""
-    return kinematics_apply(eta, matvec(B0, u) / m0)
+    return att.J_apply(matvec(B0, u) / m0)
 
 
 def observer_estimate(gains, z_D, s, I_s):
@@ -63,10 +63,10 @@ def observer_rhs(gains, err, z_D, I_s, G, H_u_c):
     return -L * z_D - L * (G + H_u_c + err.V / err.r + gains.K1 * err.s + gains.P * I_s)
 
 
-def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, m0, eta):
+def control_law(gains, err, G, D_hat, z_a, aux_enabled, B0_pinv, m0, att):
     """(25) u = H⁺ (−R⁻¹V − G − K₂ s − K₄ z_a − D̂), H⁺ = B₀⁺ M₀ J⁻¹ (minimum-norm)."""
     w = -err.V / err.r - G - gains.K2 * err.s - jnp.where(aux_enabled, gains.K4 * z_a, 0.0) - D_hat
-    return matvec(B0_pinv, m0 * kinematics_inv_apply(eta, w))
+    return matvec(B0_pinv, m0 * att.J_inv_apply(w))
 
 
 def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):

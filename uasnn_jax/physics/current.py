@@ -12,7 +12,7 @@ import math
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
-from .kinematics import rotation_matrix
+from .kinematics import attitude
 from .linalg import cross, matvec, transpose
 
 PAPER_AMPLITUDE = 2.0  # m/s, the paper's literal (infeasible) current
@@ -47,12 +47,13 @@ def inertial_current(current: OceanCurrent, t):
 
 def body_current(current: OceanCurrent, t, eta, nu):
     """ν_c and ν̇_c (6-vectors) at the vehicle's attitude and angular rate."""
-    return body_frame_current(*inertial_current(current, t), eta, nu)
+    return body_frame_current(*inertial_current(current, t), attitude(eta), nu)
 
 
-def body_frame_current(v_c, v_c_dot, eta, nu):
-    """ν_c = [Rᵀ v_c; 0] and ν̇_c = [Rᵀ v̇_c − S(ω_b) Rᵀ v_c; 0] from the inertial current."""
-    Rt = transpose(rotation_matrix(eta[3:6]))
+def body_frame_current(v_c, v_c_dot, att, nu):
+    """ν_c = [Rᵀ v_c; 0] and ν̇_c = [Rᵀ v̇_c − S(ω_b) Rᵀ v_c; 0] from the inertial current
+    (``att``: the pose's ``kinematics.attitude``)."""
+    Rt = transpose(att.R)
     lin = matvec(Rt, v_c)
     lin_dot = matvec(Rt, v_c_dot) - cross(nu[3:6], lin)
     zero = jnp.zeros_like(lin)

@@ -2,13 +2,18 @@
 
 η = [x, y, z, φ, θ, ψ] (NED position, ZYX Euler angles), ν = [u, v, w, p, q, r].
 T(Θ) is singular at θ = ±π/2, so its inverse is the closed form, never a numerical inverse.
+
+``Attitude`` holds the six sines and cosines of Θ, computed once per RK4 stage, and applies
+J, J⁻¹, J̇ and R from them: every consumer of the attitude in a stage shares one evaluation
+of each transcendental.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .linalg import matmul, matvec, transpose
+from .._pytree import pytree_dataclass
+from .linalg import cross, matmul, matvec, transpose
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")  # names of the six components of η
 
@@ -24,47 +29,17 @@ def skew(a):
 
 def rotation_matrix(theta_euler):
     """R(Θ) = Rz(ψ) Ry(θ) Rx(φ), body → NED (Fossen 2021, eq 2.18)."""
-    phi, theta, psi = theta_euler[0], theta_euler[1], theta_euler[2]
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
-    cth, sth = jnp.cos(theta), jnp.sin(theta)
-    cpsi, spsi = jnp.cos(psi), jnp.sin(psi)
-    return jnp.stack(
-        [
-            jnp.stack([cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth]),
-            jnp.stack([spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi]),
-            jnp.stack([-sth, cth * sphi, cth * cphi]),
-        ]
-    )
+    return euler_attitude(theta_euler).R
 
 
 def attitude_transform(theta_euler):
     """T(Θ), Θ̇ = T(Θ) ω_b (Fossen 2021, eq 2.41). Singular at θ = ±π/2."""
-    phi, theta = theta_euler[0], theta_euler[1]
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
-    cth, tth = jnp.cos(theta), jnp.tan(theta)
-    one, zero = jnp.ones_like(phi), jnp.zeros_like(phi)
-    return jnp.stack(
-        [
-            jnp.stack([one, sphi * tth, cphi * tth]),
-            jnp.stack([zero, cphi, -sphi]),
-            jnp.stack([zero, sphi / cth, cphi / cth]),
-        ]
-    )
+    return euler_attitude(theta_euler).T
 
 
 def attitude_transform_inv(theta_euler):
     """T(Θ)⁻¹ in closed form (finite at every θ, unlike T itself)."""
-    phi, theta = theta_euler[0], theta_euler[1]
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
-    cth, sth = jnp.cos(theta), jnp.sin(theta)
-    one, zero = jnp.ones_like(phi), jnp.zeros_like(phi)
-    return jnp.stack(
-        [
-            jnp.stack([one, zero, -sth]),
-            jnp.stack([zero, cphi, cth * sphi]),
-            jnp.stack([zero, -sphi, cth * cphi]),
-        ]
-    )
+    return euler_attitude(theta_euler).T_inv
 
 
 def _blockdiag(a, b):
@@ -82,20 +57,17 @@ def kinematics(eta):
 
 def kinematics_apply(eta, x):
     """J(η) x block by block, for a 6-vector x."""
-    att = eta[3:6]
-    return jnp.concatenate([matvec(rotation_matrix(att), x[:3]), matvec(attitude_transform(att), x[3:])])
+    return attitude(eta).J_apply(x)
 
 
 def kinematics_apply_matrix(eta, X):
     """J(η) X block by block, for a 6×k matrix X."""
-    att = eta[3:6]
-    return jnp.concatenate([matmul(rotation_matrix(att), X[:3]), matmul(attitude_transform(att), X[3:])])
+    return attitude(eta).J_apply_matrix(X)
 
 
 def kinematics_inv_apply(eta, x):
     """J(η)⁻¹ x block by block (closed-form T⁻¹), for a 6-vector x."""
-    att = eta[3:6]
-    return jnp.concatenate([matvec(transpose(rotation_matrix(att)), x[:3]), matvec(attitude_transform_inv(att), x[3:])])
+    return attitude(eta).J_inv_apply(x)
 
 
 def kinematics_inv(eta):
@@ -103,3 +75,80 @@ def kinematics_inv(eta):
     att = eta[3:6]
     return _blockdiag(transpose(rotation_matrix(att)), attitude_transform_inv(att))
 
+
+
+@pytree_dataclass
+class Attitude:
+    """cos and sin of φ, θ, ψ (each () or a batch), and the kinematic maps built from them."""
+
+    cphi: jnp.ndarray
+    sphi: jnp.ndarray
+    cth: jnp.ndarray
+    sth: jnp.ndarray
+    cpsi: jnp.ndarray
+    spsi: jnp.ndarray
+
+    @property
+    def R(self):
+        """R(Θ), body → NED (3×3)."""
+        cphi, sphi, cth, sth, cpsi, spsi = self.cphi, self.sphi, self.cth, self.sth, self.cpsi, self.spsi
+        return jnp.stack([
+            jnp.stack([cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth]),
+            jnp.stack([spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi]),
+            jnp.stack([-sth, cth * sphi, cth * cphi]),
+        ])
+
+    @property
+    def T(self):
+        """T(Θ), Θ̇ = T ω_b (3×3; singular at θ = ±π/2)."""
+        cphi, sphi, cth = self.cphi, self.sphi, self.cth
+        tth = self.sth / cth
+        one, zero = jnp.ones_like(cphi), jnp.zeros_like(cphi)
+        return jnp.stack([jnp.stack([one, sphi * tth, cphi * tth]), jnp.stack([zero, cphi, -sphi]),
+                          jnp.stack([zero, sphi / cth, cphi / cth])])
+
+    @property
+    def T_inv(self):
+        """T(Θ)⁻¹ in closed form."""
+        cphi, sphi, cth, sth = self.cphi, self.sphi, self.cth, self.sth
+        one, zero = jnp.ones_like(cphi), jnp.zeros_like(cphi)
+        return jnp.stack([jnp.stack([one, zero, -sth]), jnp.stack([zero, cphi, cth * sphi]),
+                          jnp.stack([zero, -sphi, cth * cphi])])
+
+    def J_apply(self, x):
+        """J(η) x for a 6-vector x."""
+        return jnp.concatenate([matvec(self.R, x[:3]), matvec(self.T, x[3:])])
+
+    def J_apply_matrix(self, X):
+        """J(η) X for a 6×k matrix X."""
+        return jnp.concatenate([matmul(self.R, X[:3]), matmul(self.T, X[3:])])
+
+    def J_inv_apply(self, x):
+        """J(η)⁻¹ x = [Rᵀ x₁; T⁻¹ x₂]."""
+        return jnp.concatenate([matvec(transpose(self.R), x[:3]), matvec(self.T_inv, x[3:])])
+
+    def J_dot_apply(self, nu):
+        """J̇ ν along η̇ = J ν, in closed form: [R (ω × ν₁); φ̇ ∂T/∂φ ω + θ̇ ∂T/∂θ ω] with
+        ω = ν₂ and (φ̇, θ̇, ψ̇) = T ω (Ṙ = R S(ω) for body → NED)."""
+        cphi, sphi, cth = self.cphi, self.sphi, self.cth
+        tth = self.sth / cth
+        omega = nu[3:]
+        q, r = omega[1], omega[2]
+        euler_rate = matvec(self.T, omega)
+        phi_dot, theta_dot = euler_rate[0], euler_rate[1]
+        a = sphi * q + cphi * r
+        b = cphi * q - sphi * r
+        dT_dphi = jnp.stack([b * tth, -sphi * q - cphi * r, b / cth])
+        dT_dth = jnp.stack([a / cth**2, jnp.zeros_like(a), a * tth / cth])
+        return jnp.concatenate([matvec(self.R, cross(omega, nu[:3])), phi_dot * dT_dphi + theta_dot * dT_dth])
+
+
+def euler_attitude(theta_euler) -> Attitude:
+    """The Attitude of Euler angles Θ = (φ, θ, ψ): one cos and one sin per angle."""
+    phi, theta, psi = theta_euler[0], theta_euler[1], theta_euler[2]
+    return Attitude(jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta), jnp.cos(psi), jnp.sin(psi))
+
+
+def attitude(eta) -> Attitude:
+    """The Attitude of a pose η (6,) or (6, B)."""
+    return euler_attitude(eta[3:6])

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass, replace
-from .kinematics import skew
+from .kinematics import Attitude, skew
 from .linalg import cross, matvec, transpose
 
 # Table 1 and Table 2 of the paper, rows mapped to (u, v, w, p, q, r) as docs/model.md §2 says:
@@ -118,17 +118,15 @@ def damping_force(vehicle: VehicleParams, nu_r):
     return (vehicle.damping_linear + vehicle.damping_quadratic * jnp.abs(nu_r)) * nu_r
 
 
-def restoring_force(vehicle: VehicleParams, eta):
-    """g(η) for W = B = m g, r_g = 0, r_b = (0, 0, −BG) (Fossen 2021, eq 4.6)."""
-    phi, theta = eta[3], eta[4]
+def restoring_force(vehicle: VehicleParams, att: Attitude):
+    """g(η) for W = B = m g, r_g = 0, r_b = (0, 0, −BG) (Fossen 2021, eq 4.6); ``att`` is the
+    pose's ``kinematics.attitude``."""
     moment = vehicle.bg * vehicle.mass * vehicle.gravity  # (z_g W − z_b B)
-    zero = jnp.zeros_like(phi)
-    return jnp.stack(
-        [zero, zero, zero, moment * jnp.cos(theta) * jnp.sin(phi), moment * jnp.sin(theta), zero]
-    )
+    zero = jnp.zeros_like(att.sphi)
+    return jnp.stack([zero, zero, zero, moment * att.cth * att.sphi, moment * att.sth, zero])
 
 
-def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
+def passive_force(vehicle: VehicleParams, att: Attitude, nu, nu_c, nu_c_dot):
     """Every force but the thrust: M_A ν̇_c − C_RB(ν) ν − C_A(ν_r) ν_r − D(ν_r) ν_r − g(η).
 
     With ν_c = ν̇_c = 0 this is −(C₀(ν) ν + D₀(ν) ν + g₀(η)), the nominal model's (1).
@@ -140,13 +138,13 @@ def passive_force(vehicle: VehicleParams, eta, nu, nu_c, nu_c_dot):
         - coriolis_force(M_RB, nu)
         - coriolis_force(M_A, nu_r)
         - damping_force(vehicle, nu_r)
-        - restoring_force(vehicle, eta)
+        - restoring_force(vehicle, att)
     )
 
 
-def acceleration(vehicle: VehicleParams, eta, nu, tau, nu_c, nu_c_dot):
+def acceleration(vehicle: VehicleParams, att: Attitude, nu, tau, nu_c, nu_c_dot):
     """ν̇ of the model with current (docs/model.md §2): (M_RB + M_A) ν̇ = τ + passive force."""
-    return (tau + passive_force(vehicle, eta, nu, nu_c, nu_c_dot)) / mass_diagonal(vehicle)
+    return (tau + passive_force(vehicle, att, nu, nu_c, nu_c_dot)) / mass_diagonal(vehicle)
 
 
 def mass_matrix(vehicle: VehicleParams):

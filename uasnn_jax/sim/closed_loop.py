@@ -6,7 +6,6 @@ step and advanced once per step by the rollout (docs/model.md §5).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
@@ -16,7 +15,7 @@ from ..control.envelope import band, branch
 from ..control.trajectory import desired_pose
 from ..control.transform import clamp_to_band, error_state
 from ..physics.current import body_frame_current
-from ..physics.kinematics import kinematics_apply
+from ..physics.kinematics import attitude
 from ..physics.linalg import matvec
 from ..physics.thrusters import saturate
 from ..physics.vehicle import acceleration, mass_diagonal
@@ -85,25 +84,26 @@ def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants, sig: 
     full = lambda a, like: jnp.broadcast_to(a, like.shape)  # a signal shared by the batch has batch axis 1
     eta_d, eta_d_dot, eta_d_ddot = full(sig.eta_d, eta), sig.eta_d_dot, sig.eta_d_ddot
     rho, rho_dot, rho_ddot = full(sig.rho, eta), sig.rho_dot, sig.rho_ddot
-    eta_dot = kinematics_apply(eta, nu)
-    J_dot_nu = jax.jvp(lambda et: kinematics_apply(et, nu), (eta,), (eta_dot,))[1]  # J̇ ν
+    att = attitude(eta)  # every sin/cos of the stage, once
+    eta_dot = att.J_apply(nu)
+    J_dot_nu = att.J_dot_apply(nu)
     e = eta - eta_d
     e_dot = eta_dot - eta_d_dot
     e_c = clamp_to_band(e / rho, const.lo, const.hi) * rho
     err = error_state(e_c, e_dot, rho, rho_dot, rho_ddot, const.lo, const.hi, gains.lam)
 
-    G = nominal_drift(sc.nominal, const.m0, eta, nu, J_dot_nu, eta_d_ddot)
+    G = nominal_drift(sc.nominal, const.m0, att, nu, J_dot_nu, eta_d_ddot)
     D_hat = observer_estimate(gains, z_D, err.s, I_s)
-    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, const.B0_pinv, const.m0, eta)
+    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, const.B0_pinv, const.m0, att)
     u_c = saturate(u, sc.u_max)
-    H_u_c = apply_input_matrix(sc.B0, const.m0, eta, u_c)
+    H_u_c = apply_input_matrix(sc.B0, const.m0, att, u_c)
     z_D_dot = observer_rhs(gains, err, z_D, I_s, G, H_u_c)
 
     k_fault = full(sig.k_fault, u_c)
     tau = matvec(sc.B0, (1.0 - k_fault) * u_c)
-    nu_c, nu_c_dot = body_frame_current(sig.v_c, sig.v_c_dot, eta, nu)
-    nu_dot = acceleration(sc.truth, eta, nu, tau, nu_c, nu_c_dot)
-    D = kinematics_apply(eta, nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
+    nu_c, nu_c_dot = body_frame_current(sig.v_c, sig.v_c_dot, att, nu)
+    nu_dot = acceleration(sc.truth, att, nu, tau, nu_c, nu_c_dot)
+    D = att.J_apply(nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
 
     x_dot = LoopState(eta=eta_dot, nu=nu_dot, z_D=z_D_dot, I_s=err.s)
     out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, D, D_hat, k_fault)
@@ -112,7 +112,7 @@ def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants, sig: 
 
 def aux_input_matrix(sc, const: LoopConstants, x: LoopState):
     """H = J M₀⁻¹ B₀ at a step's start: the z_a update of (23) needs it once per step."""
-    return input_matrix(sc.B0, const.m0, x.eta)
+    return input_matrix(sc.B0, const.m0, attitude(x.eta))
 
 
 def initial_state(sc, gains, const: LoopConstants) -> LoopState:

@@ -14,8 +14,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
+from .devices import batch_sharding
 from .rollout import simulate_batch
 from .validation import check_gains, check_scenario
 
@@ -31,12 +30,6 @@ def _pad(tree, size):
         extra = size - x.shape[0]
         return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
     return jax.tree_util.tree_map(pad, tree)
-
-
-def batch_sharding(devices=None):
-    """NamedSharding of the leading (scenario) axis over a 1-D mesh of ``devices``."""
-    devices = np.asarray(devices if devices is not None else jax.devices())
-    return NamedSharding(Mesh(devices, ("batch",)), PartitionSpec("batch"))
 
 
 def run_rollouts(scenarios, gains, *, chunk_size=512, devices=None, progress=None):

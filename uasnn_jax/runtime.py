@@ -1,0 +1,56 @@
+"""XLA settings for this simulator on CPU, owned by the processes the project starts.
+
+``configure_cpu()`` must run before JAX starts its backend (before the first array is made).
+It appends to ``XLA_FLAGS``:
+
+- ``--xla_force_host_platform_device_count=N``: N host devices (default: one per core), so a
+  batch sharded over ``jax.devices()`` uses every core (one CPU device runs this loop on one core);
+- ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true``: lets XLA:CPU fuse the
+  loop body's many small elementwise kernels (measured in ``benchmarks/throughput.py``).
+
+The CLI and the benchmarks call it; a library user gets the same with
+``import uasnn_jax; uasnn_jax.configure_cpu()`` first thing, or with the environment line
+``XLA_FLAGS="--xla_force_host_platform_device_count=$(nproc) --xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"``.
+Flags already present in ``XLA_FLAGS`` are kept as they are. On a GPU the device-count flag is
+ignored by the GPU backend and the fusion option is CPU-only, so the call is harmless there.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"
+DEVICE_COUNT = "--xla_force_host_platform_device_count"
+
+
+def recommended_flags(devices=None, multi_output_fusion=True) -> list:
+    n = devices if devices is not None else (os.cpu_count() or 1)
+    flags = [f"{DEVICE_COUNT}={int(n)}"]
+    if multi_output_fusion:
+        flags.append(MULTI_OUTPUT_FUSION)
+    return flags
+
+
+def configure_cpu(devices=None, multi_output_fusion=True, warn=True) -> str:
+    """Add the recommended XLA CPU flags to ``XLA_FLAGS`` (keeping any the user set); returns the
+    resulting ``XLA_FLAGS``. Changes nothing (and warns, unless ``warn`` is false) once JAX's
+    backend has started."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        if warn:
+            warnings.warn("uasnn_jax.configure_cpu: JAX's backend has already started; XLA flags are left as they "
+                          "are (call configure_cpu before creating any array)", stacklevel=2)
+        return os.environ.get("XLA_FLAGS", "")
+    current = os.environ.get("XLA_FLAGS", "").split()
+    for flag in recommended_flags(devices, multi_output_fusion):
+        name = flag.split("=")[0]
+        if flag == MULTI_OUTPUT_FUSION:
+            present = any("xla_cpu_use_multi_output_fusion" in f for f in current)
+        else:
+            present = any(f.split("=")[0] == name for f in current)
+        if not present:
+            current.append(flag)
+    os.environ["XLA_FLAGS"] = " ".join(current)
+    return os.environ["XLA_FLAGS"]
