@@ -152,3 +152,24 @@ def simulate(P, eta0, nu0, n_steps, dt=0.01, sigma=1e-3):
             c = np.sum(H**2) * (du @ du) / (2 * nz2)
             z_a = (z_a - dt * H @ du) / (1 + dt * (g["K3"] + c))
     return out
+
+
+def benchmark(n_steps=1000):
+    """Steps per second of this loop (one scenario), and its largest difference in η from the
+    JAX rollout of the same scenario (the check that both compute the same thing)."""
+    import time
+
+    import jax
+
+    import uasnn_jax as u
+
+    jax.config.update("jax_enable_x64", True)
+    P = make()
+    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=n_steps * 0.01)
+    eta0, nu0 = np.asarray(sc.eta0), np.asarray(sc.nu0)
+    t0 = time.perf_counter()
+    eta_np = simulate(P, eta0, nu0, n_steps)
+    seconds = time.perf_counter() - t0
+    eta_jax = np.asarray(u.simulate(sc, u.paper_gains()).trace.eta)
+    return {"steps": n_steps, "seconds": seconds, "scenario_steps_per_s": n_steps / seconds,
+            "max_abs_difference_to_jax_eta": float(np.abs(eta_np - eta_jax).max())}

@@ -1,9 +1,13 @@
-"""Throughput of the batched rollout, the NumPy baseline, XLA's cost analysis (issue 4).
+"""Throughput of the batched rollout against the baseline code, gradients, one 100 s rollout.
 
-    python benchmarks/throughput.py [--quick]   → results/benchmarks.json and results/benchmarks.md
+    python benchmarks/throughput.py [--quick] [--out results/benchmarks.json]
 
-Ratios are measured in one run on one machine. Per-step rates use a 10 s horizon (1000
-steps; the rate does not depend on the horizon); a 100 s rollout is timed on its own.
+The baseline is the simulator as shipped at commit ``BASELINE`` (before the layer move, the
+tabulated time signals, the shared trigonometry and the CPU settings), with default settings:
+``benchmarks/baseline.py`` extracts that commit's package from git into a temporary folder. Every
+measurement runs in a fresh subprocess (XLA flags are per process; peak RSS is per process) and
+the variants alternate, so each ratio comes from one run on one machine. The numbers go to
+results/benchmarks.json and, through ``benchmarks/render.py``, results/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -12,127 +16,128 @@ import argparse
 import json
 import os
 import platform
-import re
+import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+from baseline import BASELINE, baseline_path  # noqa: E402
 
-import jax  # noqa: E402
+ROOT = Path(__file__).parent.parent
 
+# one measurement: variant, dtype, batch, steps → JSON on the last line of stdout
+WORKER = r"""
+import json, os, re, resource, sys, time
+variant, dtype_name, batch, steps = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+if variant.startswith("current"):
+    import uasnn_jax as u
+    u.configure_cpu()
+else:
+    sys.path.insert(0, os.environ["UASNN_BASELINE"])
+    import uasnn_jax as u
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", dtype_name == "float64")
+dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+gains = u.paper_gains(dtype)
+sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=steps * 0.01, dtype=dtype)
+batch_sc = u.stack_scenarios([sc] * batch)
+if variant == "current_all_devices":  # the chunked runner: chunks round-robin over every core
+    run = lambda: u.run_rollouts(batch_sc, gains, chunk_size=min(batch, 128)).metrics.max_ratio
+else:  # simulate_batch, one device
+    run = lambda: jax.block_until_ready(u.simulate_batch(batch_sc, gains, metrics_only=True).metrics.max_ratio)
+t0 = time.perf_counter(); run(); first = time.perf_counter() - t0
+best = float("inf")
+for _ in range(3):
+    t0 = time.perf_counter(); run(); best = min(best, time.perf_counter() - t0)
+print(json.dumps({"variant": variant, "dtype": dtype_name, "batch": batch, "steps": steps, "first_call_s": first,
+                  "run_s": best, "scenario_steps_per_s": batch * steps / best, "devices": len(jax.devices()),
+                  "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+# the gradient of the tuning objective against the forward rollout of the same batch and horizon
+GRADIENT = r"""
+import json, os, resource, sys, time
+mode, batch, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+import uasnn_jax as u
+u.configure_cpu()
+import jax
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+from tuning import TuneConfig, from_gains
+from tuning.objective import ObjectiveWeights, objective, reference_values
+from tuning.params import Margins, to_gains
+from tuning.train import gradient_fn
+cfg = TuneConfig(mode=mode if mode != "forward_rollout" else "reverse", batch=batch, duration=steps * 0.01,
+                 checkpoint_every=100)
+scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(0), batch, cfg.spec())
+reference = {"int_epsilon2": 20.0, "int_uc2": 4e4}
+raw = from_gains(u.paper_gains())
+if mode == "forward_rollout":
+    f = jax.jit(lambda r, s: objective(r, s, reference, to_gains, ObjectiveWeights())[0])
+    call = lambda: jax.block_until_ready(f(raw, scenarios))
+else:
+    g = gradient_fn(cfg, ObjectiveWeights(), Margins())
+    call = lambda: jax.block_until_ready(g(raw, scenarios, reference))
+t0 = time.perf_counter(); call(); first = time.perf_counter() - t0
+best = float("inf")
+for _ in range(3):
+    t0 = time.perf_counter(); call(); best = min(best, time.perf_counter() - t0)
+print(json.dumps({"mode": mode, "batch": batch, "steps": steps, "first_call_s": first, "run_s": best,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
 
-import numpy_loop  # noqa: E402
-import uasnn_jax as u  # noqa: E402
-
-PEAK_FP64_GFLOPS = 118.0  # this 2-core machine's fp64 matrix-product peak (issue 4)
-
-
-def batched_fn(gains, layout="soa"):
-    """The batched metrics-only rollout: ``simulate_batch`` (structure of arrays, the library's
-    path) or ``jax.vmap(simulate)`` (batch axis first), for the layout comparison."""
-    if layout == "vmap":
-        return jax.jit(jax.vmap(lambda s: u.simulate(s, gains, metrics_only=True).metrics.max_ratio))
-    return jax.jit(lambda s: u.simulate_batch(s, gains, metrics_only=True).metrics.max_ratio)
-
-
-def time_batch(B, dtype, duration=10.0, repeats=2, layout="soa"):
-    gains = u.paper_gains(dtype)
-    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=duration, dtype=dtype)
-    batch = u.stack_scenarios([sc] * B)
-    fn = batched_fn(gains, layout)
-    t0 = time.perf_counter()
-    compiled = fn.lower(batch).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(batch))
-    best = min(_timed(lambda: jax.block_until_ready(compiled(batch))) for _ in range(repeats))
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    return {"batch": B, "dtype": jnp.dtype(dtype).name, "layout": layout, "compile_s": compile_s, "run_s": best,
-            "loop_body_fusions": _loop_body_fusions(compiled.as_text()),
-            "scenario_steps_per_s": B * sc.n_steps / best,
-            "flops_per_step": float(cost.get("flops", float("nan"))),  # XLA counts the loop body once
-            "bytes_per_step": float(cost.get("bytes accessed", float("nan"))),
-            "transcendentals_per_step": float(cost.get("transcendentals", float("nan")))}
-
-
-def _loop_body_fusions(hlo):
-    """Fusions in the largest while-loop body of the optimised HLO (the scan of RK4 steps)."""
-    bodies = re.findall(r"body=%([\w.\-]+)", hlo)
-    counts = []
-    for name in bodies:
-        m = re.search(r"\n%" + re.escape(name) + r" .*?\n}\n", hlo, re.S)
-        if m:
-            counts.append(m.group(0).count(" fusion("))
-    return max(counts, default=0)
+SINGLE = r"""
+import json, sys, time
+import uasnn_jax as u
+u.configure_cpu()
+import jax
+jax.config.update("jax_enable_x64", True)
+sc = u.paper_scenario("straight", "incipient", duration=100.0)
+g = u.paper_gains()
+t0 = time.perf_counter(); jax.block_until_ready(u.simulate(sc, g, metrics_only=True)); first = time.perf_counter() - t0
+best = float("inf")
+for _ in range(3):
+    t0 = time.perf_counter(); jax.block_until_ready(u.simulate(sc, g, metrics_only=True)); best = min(best, time.perf_counter() - t0)
+lowered = jax.jit(lambda s: u.simulate(s, g, metrics_only=True).metrics.max_ratio).lower(sc)
+t0 = time.perf_counter(); lowered.compile(); compile_s = time.perf_counter() - t0
+print(json.dumps({"first_call_s": first, "run_s": best, "compile_s": compile_s}))
+"""
 
 
-def _timed(f):
-    t0 = time.perf_counter()
-    f()
-    return time.perf_counter() - t0
+def _child(code, *args, env=None):
+    proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, env={**os.environ, **(env or {})})
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child failed ({args}):\n{proc.stderr[-3000:]}")
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(json.dumps(row), flush=True)
+    return row
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="fewer batch sizes (a smoke run)")
-    ap.add_argument("--out", default="results")
+    ap.add_argument("--quick", action="store_true", help="fewer batch sizes")
+    ap.add_argument("--out", default="results/benchmarks.json")
     args = ap.parse_args()
-    sizes = (1, 64, 256) if args.quick else (1, 16, 64, 256, 1024, 4096)
+    batches = (64, 1024) if args.quick else (1, 64, 256, 1024, 4096)
+    steps = 1000
+    env = {"UASNN_BASELINE": str(baseline_path()), "XLA_FLAGS": ""}
     rows = []
-    for dtype in (jnp.float64, jnp.float32):
-        for B in sizes:
-            row = time_batch(B, dtype)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    layouts = []  # the same rollout with the batch axis first (vmap), in the same run
-    for B in ((64,) if args.quick else (64, 256, 1024)):
-        row = time_batch(B, jnp.float64, layout="vmap")
-        layouts.append(row)
-        print(json.dumps(row), flush=True)
+    for dtype in ("float64", "float32"):
+        for batch in batches:
+            for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
+                rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
+    gradient = [_child(GRADIENT, mode, 32, steps, env={"XLA_FLAGS": ""})
+                for mode in ("forward_rollout", "reverse", "forward")]
+    single = _child(SINGLE, env={"XLA_FLAGS": ""})
+    import numpy_loop
 
-    gains = u.paper_gains()
-    sc100 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25)
-    t_first = _timed(lambda: jax.block_until_ready(u.simulate(sc100, gains, metrics_only=True)))
-    t_run = min(_timed(lambda: jax.block_until_ready(u.simulate(sc100, gains, metrics_only=True))) for _ in range(3))
-    t_trace = min(_timed(lambda: jax.block_until_ready(u.simulate(sc100, gains))) for _ in range(2))
-
-    P = numpy_loop.make()
-    n_np = 300 if args.quick else 1000
-    sc_np = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=n_np * 0.01)
-    t_np = _timed(lambda: numpy_loop.simulate(P, np.asarray(sc_np.eta0), np.asarray(sc_np.nu0), n_np))
-    eta_np = numpy_loop.simulate(P, np.asarray(sc_np.eta0), np.asarray(sc_np.nu0), n_np)
-    eta_jax = np.asarray(u.simulate(sc_np, gains).eta)
-    numpy_rate = n_np / t_np
-
-    f64 = [r for r in rows if r["dtype"] == "float64"]
-    best = max(f64, key=lambda r: r["scenario_steps_per_s"])
-    per_scenario_flops = best["flops_per_step"] / best["batch"]
-    result = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()]},
-        "batched": rows,
-        "layout_vmap": layouts,
-        "single_100s_rollout": {"first_call_s": t_first, "metrics_only_run_s": t_run, "full_trace_run_s": t_trace,
-                                "steps": sc100.n_steps},
-        "numpy_baseline": {"steps": n_np, "seconds": t_np, "scenario_steps_per_s": numpy_rate,
-                           "max_abs_difference_to_jax_eta": float(np.abs(eta_np - eta_jax).max())},
-        "ratios": {"jax_best_batched_over_numpy": best["scenario_steps_per_s"] / numpy_rate,
-                   "jax_single_over_numpy": (sc100.n_steps / t_run) / numpy_rate},
-        "peak_fraction": {"flops_per_scenario_step": per_scenario_flops,
-                          "achieved_gflops": per_scenario_flops * best["scenario_steps_per_s"] / 1e9,
-                          "fraction_of_fp64_peak": per_scenario_flops * best["scenario_steps_per_s"] / 1e9
-                          / PEAK_FP64_GFLOPS,
-                          "bytes_per_scenario_step": best["bytes_per_step"] / best["batch"]},
-    }
-    out = Path(args.out)
-    out.mkdir(exist_ok=True)
-    (out / "benchmarks.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps({k: result[k] for k in ("single_100s_rollout", "numpy_baseline", "ratios", "peak_fraction")},
-                     indent=2))
+    numpy_rate = numpy_loop.benchmark()
+    result = {"baseline_commit": BASELINE, "steps": steps, "batched": rows, "gradient": gradient,
+              "single_100s_rollout": single, "numpy_loop": numpy_rate,
+              "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}}
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

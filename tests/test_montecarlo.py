@@ -79,25 +79,17 @@ def test_chunked_equals_unchunked_and_simulate(sampled):
     assert_trees_close(Summary.of(whole)[5].metrics, single.metrics, rtol=1e-10)
 
 
-def test_sharded_equals_unsharded():
-    """Two host devices (XLA_FLAGS) and a NamedSharding over them give the same numbers."""
-    code = textwrap.dedent("""
-        import jax, numpy as np
-        jax.config.update("jax_enable_x64", True)
-        import uasnn_jax as u
-        from uasnn_jax import sim as mc
-        assert len(jax.devices()) == 2, jax.devices()
-        sc, _ = mc.sample_scenarios(jax.random.PRNGKey(0), 6, mc.SamplerSpec(duration=%r))
-        a = mc.run_rollouts(sc, u.paper_gains(), chunk_size=6)
-        b = mc.run_rollouts(sc, u.paper_gains(), chunk_size=6, devices=jax.devices()[:1])
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-12, atol=1e-12)
-        print("OK", mc.batch_sharding().mesh.shape)
-    """ % SHORT)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "OK" in proc.stdout
+def test_every_device_gives_the_same_bits(sampled):
+    """The runner sends chunks round-robin to the local devices (two here: conftest's
+    configure_cpu); a chunk's numbers do not depend on which device ran it or how many there are."""
+    assert len(jax.local_devices()) >= 2, jax.local_devices()
+    sc, _ = sampled
+    sub = mc.take(sc, 0, 8)
+    both = mc.run_rollouts(sub, GAINS, chunk_size=4)
+    for device in jax.local_devices()[:2]:
+        alone = mc.run_rollouts(sub, GAINS, chunk_size=4, devices=[device])
+        for x, y in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(alone)):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_wilson_interval():

@@ -2,7 +2,6 @@
 
 from .rollout import (Metrics, Observation, Rollout, Status, envelope_ratio, initial_envelope_ratio, simulate,
                       simulate_batch)
-from .devices import batch_sharding, spread
 from .runner import run_rollouts, take
 from .sampling import SamplerSpec, draw_parameters, sample_scenarios
 from .scenario import (DEFAULT_CURRENT, DT, DURATION, PAPER_INITIAL_ERROR, PPC_U_MAX, Scenario, build_scenario,
@@ -10,6 +9,6 @@ from .scenario import (DEFAULT_CURRENT, DT, DURATION, PAPER_INITIAL_ERROR, PPC_U
 from .validation import check_gains, check_scenario
 
 __all__ = ["Metrics", "Observation", "Rollout", "Status", "envelope_ratio", "initial_envelope_ratio", "simulate",
-           "simulate_batch", "batch_sharding", "spread", "run_rollouts", "take", "SamplerSpec", "draw_parameters",
+           "simulate_batch", "run_rollouts", "take", "SamplerSpec", "draw_parameters",
            "sample_scenarios", "DEFAULT_CURRENT", "DT", "DURATION", "PAPER_INITIAL_ERROR", "PPC_U_MAX", "Scenario",
            "build_scenario", "n_steps_of", "paper_scenario", "stack_scenarios", "check_gains", "check_scenario"]

@@ -20,7 +20,6 @@ from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
 from ..control.trajectory import desired_pose
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step
-from .devices import spread
 from .signals import Sharing, TimeSignals, tabulate
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario
 
@@ -332,13 +331,20 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     Equal to ``jax.vmap(simulate)`` (a test checks it) but faster: the scan runs on a
     structure-of-arrays batch (batch axis last, contiguous), which XLA:CPU vectorises,
     where ``vmap`` would put the batch first and leave 3- and 6-long minor axes.
-    Outputs have the batch axis first. The whole batch is validated once. With several local
-    devices (``configure_cpu``: one per core) a concrete batch that divides evenly among them is
-    spread across them (``devices.spread``); the numbers do not depend on it.
+    Outputs have the batch axis first. The whole batch is validated once. It runs on one device;
+    ``runner.run_rollouts`` spreads the chunks of a large batch over every local device.
     """
     check_scenario(scenarios)
     check_gains(gains, shared=True)
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
-    scenarios = spread(scenarios)
     return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
                               sharing=Sharing.detect(scenarios))
+
+
+def rollout_batch_unchecked(scenarios, gains, *, metrics_only=True, sharing=Sharing(), mu2=MU2,
+                            settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+    """``simulate_batch`` without the eager checks, for callers that validated the whole batch
+    once (the chunked runner): it only dispatches the compiled rollout, so chunks sent to
+    several devices run at the same time."""
+    cfg = MetricsConfig(*(jnp.asarray(v, jnp.asarray(scenarios.dt).dtype) for v in (mu2, settle_tol, observer_t0)))
+    return _rollout_batch_jit(scenarios, gains, cfg, 1, metrics_only, None, sharing=sharing)

@@ -1,22 +1,27 @@
-"""The chunked, sharded runner for large batches (Monte Carlo, held-out evaluation).
+"""The chunked runner for large batches (Monte Carlo, held-out evaluation), on every local device.
 
-``run_rollouts(scenarios, gains)`` rolls a batched Scenario out in fixed-size chunks (metrics
-only, memory flat in n; the last chunk padded so one compilation serves all), each chunk
-split across ``devices`` with a NamedSharding over a 1-D mesh, and returns the metrics-only
-Rollout of every scenario, concatenated on the host.
+``run_rollouts(scenarios, gains)`` validates the batch once, cuts it into fixed-size chunks
+(the last one padded, so one compilation serves all), and sends the chunks round-robin to the
+local devices (``configure_cpu`` gives one per core): each device runs the same compiled
+single-device rollout on its chunk while the others run theirs, and the metrics come back to
+the host in order. A chunk's numbers are therefore the same, bit for bit, whichever device ran
+it and however many there are (a test checks it). Memory is flat in n (metrics only).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from .devices import batch_sharding
-from .rollout import simulate_batch
+
+from .rollout import rollout_batch_unchecked
+from .signals import Sharing
 from .validation import check_gains, check_scenario
+
+CHUNK_SIZE = 128  # scenarios per chunk and device: the best measured rate on this CPU (benchmarks/)
 
 
 def take(tree, start, stop):
@@ -28,30 +33,44 @@ def _pad(tree, size):
     """Pad the leading axis to ``size`` by repeating the last row (shapes stay fixed)."""
     def pad(x):
         extra = size - x.shape[0]
-        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+        return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
     return jax.tree_util.tree_map(pad, tree)
 
 
-def run_rollouts(scenarios, gains, *, chunk_size=512, devices=None, progress=None):
+def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progress=None):
     """The metrics-only rollouts of a batched Scenario, concatenated on the host (numpy leaves).
 
-    The batch runs in chunks of ``chunk_size`` (the last one padded), each chunk sharded
-    across ``devices`` (default all). ``progress(done, total, seconds)`` is called per chunk.
-    """
+    ``devices``: the devices to use (default every local device). ``progress(done, total,
+    seconds)`` is called as chunks complete."""
     check_scenario(scenarios)
     check_gains(gains, shared=True)
-    n = int(np.shape(scenarios.eta0)[0])
-    devices = list(devices if devices is not None else jax.devices())
+    if not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
+    host = jax.device_get(scenarios)
+    n = int(np.shape(host.eta0)[0])
+    devices = list(devices if devices is not None else jax.local_devices())
     chunk = min(chunk_size, n)
-    chunk = int(math.ceil(chunk / len(devices)) * len(devices))  # divisible by the mesh
-    sharding = batch_sharding(devices)
-    parts = []
-    start = time.perf_counter()
-    for lo in range(0, n, chunk):
-        hi = min(lo + chunk, n)
-        part = jax.device_put(_pad(take(scenarios, lo, hi), chunk), sharding)
-        rollout = jax.device_get(simulate_batch(part, gains, metrics_only=True))  # one compilation for all chunks
-        parts.append(take(rollout, 0, hi - lo))
+    gains_on = [jax.device_put(gains, d) for d in devices]
+    parts, in_flight = [], collections.deque()
+    start, done = time.perf_counter(), 0
+
+    def collect():
+        nonlocal done
+        lo, hi, rollout = in_flight.popleft()
+        parts.append(take(jax.device_get(rollout), 0, hi - lo))
+        done = hi
         if progress is not None:
-            progress(hi, n, time.perf_counter() - start)
+            progress(done, n, time.perf_counter() - start)
+
+    for k in range(math.ceil(n / chunk)):
+        lo, hi = k * chunk, min((k + 1) * chunk, n)
+        part = _pad(take(host, lo, hi), chunk)
+        device = k % len(devices)
+        rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), gains_on[device],
+                                          sharing=Sharing.detect(part))
+        in_flight.append((lo, hi, rollout))
+        if len(in_flight) >= len(devices):
+            collect()
+    while in_flight:
+        collect()
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
