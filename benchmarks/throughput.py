@@ -118,15 +118,20 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer batch sizes")
     ap.add_argument("--out", default="results/benchmarks.json")
+    ap.add_argument("--rows-from", help="reuse the batched rows of an earlier run's log (JSON lines)")
     args = ap.parse_args()
     batches = (64, 1024) if args.quick else (1, 64, 256, 1024, 4096)
     steps = 1000
     env = {"UASNN_BASELINE": str(baseline_path()), "XLA_FLAGS": ""}
     rows = []
-    for dtype in ("float64", "float32"):
-        for batch in batches:
-            for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
-                rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
+    if args.rows_from:
+        rows = [json.loads(line) for line in Path(args.rows_from).read_text().splitlines()
+                if line.startswith("{") and '"variant"' in line]
+    else:
+        for dtype in ("float64", "float32"):
+            for batch in batches:
+                for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
+                    rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
     gradient = [_child(GRADIENT, mode, 32, steps, env={"XLA_FLAGS": ""})
                 for mode in ("forward_rollout", "reverse", "forward")]
     single = _child(SINGLE, env={"XLA_FLAGS": ""})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 
 import jax
@@ -10,7 +11,8 @@ import numpy as np
 
 from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, run_rollouts, simulate
 from uasnn_jax.analysis import percentiles
-from uasnn_jax.output import prepare_output, pytree_to_dict, run_metadata, save_gains, write_json, write_text_atomic
+from uasnn_jax.output import (prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
+                              write_text_atomic)
 
 from .objective import ObjectiveWeights, aggregate, nominal_stiffness, reference_values, scenario_losses
 from .params import Margins, to_gains
@@ -62,12 +64,6 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
     paper = paper_gains()
     envelope = ({"k": np.exp(np.asarray(raw.log_k)), "tf": np.exp(np.asarray(raw.log_tf))}
                 if raw.log_k is not None else None)
-    save_gains(out / "tuned_gains.json", tuned, envelope, command="uasnn tune", seed=cfg.seed,
-               git_revision=started["git_revision"], config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
-               spec=cfg.spec().to_dict(), weights={k: getattr(weights, k) for k in weights.__dataclass_fields__},
-               final_training_objective=history[-1]["loss"])
-    write_history(out / "history.csv", history)
-
     print(f"evaluating paper and tuned gains on {cfg.heldout} held-out scenarios", flush=True)
     held, _ = evaluate_scenarios(cfg, raw)
     ro_paper = run_rollouts(held, paper, chunk_size=128)
@@ -101,10 +97,19 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=Obje
               "lost_by_both": int(lost_by_both.sum()),
               "seconds_per_iteration": history[-1]["seconds"] / max(1, len(history)),
               "gains": {"paper": pytree_to_dict(paper), "tuned": pytree_to_dict(tuned)}}
-    write_json(out / "comparison.json", result)
-    write_text_atomic(out / "comparison.md", _markdown(result))
-    write_json(out / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
-    _figures(out, history, paper, tuned, cfg)
+    # every output into a temporary folder (with the checkpoint), swapped in at the end
+    with result_folder(out, force=True) as tmp:
+        for name in ("checkpoint.json", "checkpoint.npz"):
+            shutil.copy2(out / name, tmp / name)
+        save_gains(tmp / "tuned_gains.json", tuned, envelope, command="uasnn tune", seed=cfg.seed,
+                   git_revision=started["git_revision"], config=result["config"], spec=cfg.spec().to_dict(),
+                   weights=result["weights"], final_training_objective=history[-1]["loss"],
+                   heldout_objective=stats["tuned"]["objective"])
+        write_history(tmp / "history.csv", history)
+        write_json(tmp / "comparison.json", result)
+        write_text_atomic(tmp / "comparison.md", _markdown(result))
+        write_json(tmp / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
+        _figures(tmp, history, paper, tuned, cfg)
     print(f"wrote {out}/tuned_gains.json, history.csv, comparison.md/json, loss_curve.png, before_after.png "
           f"in {time.perf_counter() - t0:.0f} s")
     return result

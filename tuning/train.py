@@ -15,6 +15,7 @@ import numpy as np
 import optax
 
 from uasnn_jax import SamplerSpec, paper_gains, sample_scenarios
+from uasnn_jax.output import jsonable, write_json, write_npz_atomic
 
 from .objective import ObjectiveWeights, batch_metrics, objective, reference_values, with_envelope
 from .params import Margins, RawParams, initial_raw, to_gains
@@ -29,7 +30,7 @@ class TuneConfig:
     learning_rate: float = 0.05
     clip: float = 1.0  # global-norm gradient clipping
     duration: float = 100.0
-    checkpoint_every: int = 100  # steps per rematerialised chunk in reverse mode
+    checkpoint_every: int = 100  # at most this many steps per rematerialised chunk in reverse mode
     mode: str = "reverse"  # or "forward" (jacfwd, 36 directions)
     tune_envelope: bool = False  # also train k and t_f of (5)
     save_every: int = 10  # iterations between checkpoints
@@ -43,8 +44,17 @@ class TuneConfig:
         for name in ("iterations", "batch", "heldout", "checkpoint_every", "save_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
-        if not self.learning_rate > 0 or not self.clip > 0 or not self.duration > 0:
-            raise ValueError("learning_rate, clip and duration must be > 0")
+        for name in ("learning_rate", "clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        self.spec()  # the horizon is a whole number of steps, the ranges are valid
+
+    @property
+    def remat_steps(self) -> int:
+        """Steps per rematerialised chunk: the largest divisor of the horizon's step count that is at
+        most ``checkpoint_every`` (the chunk must divide the horizon)."""
+        n = self.spec().n_steps
+        return max(k for k in range(1, min(self.checkpoint_every, n) + 1) if n % k == 0)
 
     def spec(self) -> SamplerSpec:
         return SamplerSpec(duration=self.duration, current_amplitude=self.current_amplitude,
@@ -69,7 +79,7 @@ def gradient_fn(cfg: TuneConfig, weights, margins):
     Cached on what changes the program (mode, remat chunk, weights, margins): a resume, a test
     and a notebook with the same settings share one compilation; the reference normalisers
     are an argument, not a constant."""
-    return _gradient_fn(cfg.mode, cfg.checkpoint_every, weights, margins)
+    return _gradient_fn(cfg.mode, cfg.remat_steps, weights, margins)
 
 
 @functools.lru_cache(maxsize=8)
@@ -93,17 +103,66 @@ def _gradient_fn(mode, checkpoint_every, weights, margins):
     return jax.jit(forward_value_and_grad)
 
 
-def _save_checkpoint(path, it, raw, opt_state, history):
+CHECKPOINT_VERSION = 2
+
+
+def _config_record(cfg: TuneConfig, weights, margins) -> dict:
+    """Everything that decides a training run, as recorded in its checkpoint."""
+    return {"config": dataclasses.asdict(cfg), "weights": dataclasses.asdict(weights),
+            "margins": {k: float(getattr(margins, k)) for k in ("kappa1_static", "kappa3")}}
+
+
+def _save_checkpoint(path, it, raw, opt_state, history, record):
+    """checkpoint.npz (raw parameters and optimiser state) and checkpoint.json (iteration, history,
+    the full configuration, the code revision), each written to a temporary file and renamed."""
     leaves = jax.tree_util.tree_leaves((raw, opt_state))
-    np.savez(path / "checkpoint.npz", *[np.asarray(x) for x in leaves])
-    (path / "checkpoint.json").write_text(json.dumps({"iteration": it, "history": history}))
+    write_npz_atomic(path / "checkpoint.npz", **{f"arr_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    write_json(path / "checkpoint.json", {"version": CHECKPOINT_VERSION, "iteration": it, "history": history,
+                                          **record})
 
 
-def _load_checkpoint(path, raw, opt_state):
-    meta = json.loads((path / "checkpoint.json").read_text())
-    data = np.load(path / "checkpoint.npz")
-    leaves = [jnp.asarray(data[f"arr_{i}"]) for i in range(len(data.files))]
+def _differences(saved: dict, now: dict, allowed=("config.iterations",)):
+    out = []
+    for section in ("config", "weights", "margins"):
+        a, b = saved.get(section, {}), now[section]
+        for key in sorted(set(a) | set(b)):
+            name = f"{section}.{key}"
+            va, vb = a.get(key), jsonable(b.get(key))
+            if name not in allowed and va != vb:
+                out.append(f"{name}: checkpoint {va!r}, now {vb!r}")
+    return out
+
+
+def _load_checkpoint(path, raw, opt_state, record, target_iterations):
+    """The checkpoint in ``path``, refused with one line naming the file and what is wrong when it
+    is missing, corrupt, truncated, from another configuration or already at the target."""
+    meta_path, data_path = path / "checkpoint.json", path / "checkpoint.npz"
+    if not meta_path.exists() or not data_path.exists():
+        raise ValueError(f"--resume: no checkpoint in {path} (checkpoint.json and checkpoint.npz); "
+                         "run without --resume to start training")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"checkpoint file {meta_path}: unreadable or not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"checkpoint file {meta_path}: format version {meta.get('version') if isinstance(meta, dict) else None!r}, "
+                         f"this code resumes version {CHECKPOINT_VERSION} (it records the configuration)")
+    diffs = _differences(meta, record)
+    if diffs:
+        raise ValueError(f"--resume: the checkpoint in {path} was written with another configuration "
+                         f"({'; '.join(diffs)}); only --iterations may change")
+    if meta["iteration"] >= target_iterations:
+        raise ValueError(f"--resume: the checkpoint in {path} is at iteration {meta['iteration']}, at or past "
+                         f"--iterations {target_iterations}: nothing to train (raise --iterations to continue)")
+    try:
+        with np.load(data_path) as data:
+            leaves = [jnp.asarray(data[f"arr_{i}"]) for i in range(len(data.files))]
+    except Exception as exc:  # zipfile.BadZipFile, OSError, KeyError, ValueError: a truncated or corrupt archive
+        raise ValueError(f"checkpoint file {data_path}: truncated or corrupt ({type(exc).__name__}: {exc})") from None
     treedef = jax.tree_util.tree_structure((raw, opt_state))
+    if len(leaves) != treedef.num_leaves:
+        raise ValueError(f"checkpoint file {data_path}: {len(leaves)} arrays, this configuration needs "
+                         f"{treedef.num_leaves}")
     raw, opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
     return meta["iteration"], raw, opt_state, meta["history"]
 
@@ -123,15 +182,16 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
     raw = initial_raw(start_gains, margins, envelope)
     opt = make_optimizer(cfg)
     opt_state = opt.init(raw)
+    history, first = [], 0
+    record = _config_record(cfg, weights, margins)
+    if resume:  # checked before any rollout: a refusal costs nothing
+        first, raw, opt_state, history = _load_checkpoint(out, raw, opt_state, record, cfg.iterations)
+        log(f"resumed at iteration {first} of {cfg.iterations}")
     ref_batch, _ = sample_scenarios(jax.random.fold_in(train_key, 2**31 - 1), cfg.batch, spec)
     ref_metrics = batch_metrics(ref_batch, start_gains)
     reference = {k: float(jnp.mean(v)) for k, v in reference_values(ref_metrics).items()}
     grad = gradient_fn(cfg, weights, margins)
     sample = jax.jit(sample_scenarios, static_argnums=(1, 2))
-    history, first = [], 0
-    if resume and (out / "checkpoint.json").exists():
-        first, raw, opt_state, history = _load_checkpoint(out, raw, opt_state)
-        log(f"resumed at iteration {first}")
     t0 = time.perf_counter()
     for it in range(first, cfg.iterations):
         scenarios, _ = sample(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch, spec)
@@ -153,7 +213,7 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
         log(f"[{it + 1}/{cfg.iterations}] loss {record['loss']:.4f}  min κ {margin:.4f}  "
             f"stiffness {record['stiffness_max']:.2f}  ETA {eta:.0f} s")
         if (it + 1) % cfg.save_every == 0 or it + 1 == cfg.iterations:
-            _save_checkpoint(out, it + 1, raw, opt_state, history)
+            _save_checkpoint(out, it + 1, raw, opt_state, history, record)
         if stop_after is not None and it + 1 >= stop_after:
             break
     return raw, history

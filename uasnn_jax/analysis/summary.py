@@ -58,9 +58,9 @@ class Summary:
     # --- derived quantities ---------------------------------------------------------------
     @property
     def success(self) -> np.ndarray:
-        """The rollout ran its course: the envelope was kept, no singularity, no divergence."""
+        """The rollout ran its course: valid inputs, the envelope kept, no singularity, no divergence."""
         st = self.status
-        return ~(np.asarray(st.violated) | np.asarray(st.singular) | np.asarray(st.diverged))
+        return ~(np.asarray(st.invalid) | np.asarray(st.violated) | np.asarray(st.singular) | np.asarray(st.diverged))
 
     @property
     def valid_duration(self) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Output: figures, records (atomic result folders, gains and spec files) and study writers."""
 
 from .records import (jsonable, load_gains, load_spec, prepare_output, pytree_to_dict, result_folder, run_metadata,
-                      save_gains, write_json, write_text_atomic)
+                      save_gains, write_json, write_npz_atomic, write_text_atomic)
 
 __all__ = ["jsonable", "load_gains", "load_spec", "prepare_output", "pytree_to_dict", "result_folder",
-           "run_metadata", "save_gains", "write_json", "write_text_atomic"]
+           "run_metadata", "save_gains", "write_json", "write_npz_atomic", "write_text_atomic"]

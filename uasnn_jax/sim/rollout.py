@@ -13,7 +13,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .._pytree import pytree_dataclass, static_field
+from .._pytree import pytree_dataclass, replace, static_field
 from ..control.controller import auxiliary_update, initial_aux_state
 from ..control.envelope import band, envelope_value
 from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
@@ -37,6 +37,7 @@ class MetricsConfig:
 @pytree_dataclass
 class Status:
     alive: jnp.ndarray  # bool: no end-of-rollout event yet
+    invalid: jnp.ndarray  # bool: the inputs make the rollout meaningless (checked in the trace); ended at t = 0
     violated: jnp.ndarray  # bool: z left the open band
     singular: jnp.ndarray  # bool: |θ| ≥ π/2 − 0.01
     diverged: jnp.ndarray  # bool: a non-finite state
@@ -189,12 +190,41 @@ def _end_of_rollout(status: Status, x_new: LoopState, t_new, sig_new: TimeSignal
     ends = status.alive & ~ok
     return Status(
         alive=status.alive & ok,
+        invalid=status.invalid,
         violated=status.violated | (status.alive & finite & ~in_band),
         singular=status.singular | (status.alive & finite & ~regular),
         diverged=status.diverged | (status.alive & ~finite),
         t_end=jnp.where(ends, t_new, status.t_end),
         axis_out=status.axis_out | (status.alive & finite & ~inside),
     )
+
+
+SAFE_DT = 0.01  # what an invalid scenario is flown with (never recorded as valid: it ends at t = 0)
+
+
+def invalid_inputs(sc, gains, const):
+    """Per scenario, inside the trace (under ``jit``/``vmap``/``grad`` the eager checks cannot run):
+    dt ≤ 0 or non-finite; a gain non-finite, or ≤ 0 (K₄ < 0); a non-finite start; e(0) outside or
+    on the open band of (4), which includes e(0) = 0 with δ = 0."""
+    bad = ~(jnp.isfinite(sc.dt) & (sc.dt > 0))
+    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+        g = getattr(gains, name)
+        ok = jnp.isfinite(g) & ((g >= 0) if name == "K4" else (g > 0))
+        bad = bad | ~jnp.all(ok, axis=0)
+    bad = bad | ~jnp.all(jnp.isfinite(sc.eta0) & jnp.isfinite(sc.nu0), axis=0)
+    t0 = jnp.zeros_like(sc.dt)
+    z0 = (sc.eta0 - desired_pose(sc.trajectory, t0)) / envelope_value(sc.envelope, t0)
+    return bad | ~jnp.all((z0 > const.lo) & (z0 < const.hi), axis=0)
+
+
+def _made_safe(sc, gains, const, invalid):
+    """Scenario and gains with the inputs of invalid scenarios replaced by harmless ones (dt 0.01,
+    unit gains, the band's centre as start), so that an invalid rollout holds a finite state."""
+    t0 = jnp.zeros_like(sc.dt)
+    centre = desired_pose(sc.trajectory, t0) + envelope_value(sc.envelope, t0) * 0.5 * (const.lo + const.hi)
+    sc = replace(sc, dt=jnp.where(invalid, SAFE_DT, sc.dt), eta0=jnp.where(invalid, centre, sc.eta0),
+                 nu0=jnp.where(invalid, 0.0, sc.nu0))
+    return sc, jax.tree_util.tree_map(lambda g: jnp.where(invalid, 1.0, g), gains)
 
 
 def _hold(alive, new, old):
@@ -224,12 +254,15 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
 
     An outer scan runs over chunks of steps; each chunk tabulates its time-only signals
     (``signals.tabulate``) and runs an inner scan of RK4 steps over them."""
+    invalid = invalid_inputs(sc, gains, const)
+    sc, gains = _made_safe(sc, gains, const, invalid)
     dt = sc.dt
     no = jnp.zeros(dt.shape, bool)
     carry0 = Carry(
         state=initial_state(sc, gains, const),
         z_a=initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0),
-        status=Status(~no, no, no, no, jnp.full(dt.shape, jnp.inf, dt.dtype), jnp.zeros((6,) + dt.shape, bool)),
+        status=Status(alive=~invalid, invalid=invalid, violated=no, singular=no, diverged=no,
+                      t_end=jnp.where(invalid, 0.0, jnp.inf).astype(dt.dtype), axis_out=jnp.zeros((6,) + dt.shape, bool)),
         metrics=_initial_metrics(dt, gains),
     )
 
