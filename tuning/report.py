@@ -55,7 +55,6 @@ def _stats(gains, rollouts, scenarios, reference, weights, lost_by_both):
 def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=ObjectiveWeights(), margins=Margins(),
                force=False):
     out = prepare_output(out, force=force or resume)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     started = run_metadata("uasnn tune")  # the revision and time the run started from
     raw, history = train(cfg, out, weights=weights, margins=margins, resume=resume)

@@ -171,7 +171,6 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
           stop_after=None, log=print):
     """Optimise the gains; returns (raw params, history). ``stop_after`` interrupts (for tests)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     train_key, _ = keys(cfg)
     spec = cfg.spec()
     start_gains = paper_gains()
@@ -183,10 +182,11 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
     opt = make_optimizer(cfg)
     opt_state = opt.init(raw)
     history, first = [], 0
-    record = _config_record(cfg, weights, margins)
+    config_record = _config_record(cfg, weights, margins)
     if resume:  # checked before any rollout: a refusal costs nothing
-        first, raw, opt_state, history = _load_checkpoint(out, raw, opt_state, record, cfg.iterations)
+        first, raw, opt_state, history = _load_checkpoint(out, raw, opt_state, config_record, cfg.iterations)
         log(f"resumed at iteration {first} of {cfg.iterations}")
+    out.mkdir(parents=True, exist_ok=True)
     ref_batch, _ = sample_scenarios(jax.random.fold_in(train_key, 2**31 - 1), cfg.batch, spec)
     ref_metrics = batch_metrics(ref_batch, start_gains)
     reference = {k: float(jnp.mean(v)) for k, v in reference_values(ref_metrics).items()}
@@ -213,7 +213,7 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
         log(f"[{it + 1}/{cfg.iterations}] loss {record['loss']:.4f}  min κ {margin:.4f}  "
             f"stiffness {record['stiffness_max']:.2f}  ETA {eta:.0f} s")
         if (it + 1) % cfg.save_every == 0 or it + 1 == cfg.iterations:
-            _save_checkpoint(out, it + 1, raw, opt_state, history, record)
+            _save_checkpoint(out, it + 1, raw, opt_state, history, config_record)
         if stop_after is not None and it + 1 >= stop_after:
             break
     return raw, history
