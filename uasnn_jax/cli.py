@@ -17,6 +17,7 @@ from .control.controller import CONTROLLERS
 from .control.envelope import ENVELOPE_PRESETS
 from .control.trajectory import PAPER_TRAJECTORIES
 from .physics.thrusters import PAPER_FAULT_PARAMETERS, U_MAX
+from .sim.runner import CHUNK_SIZE
 from .sim.scenario import DEFAULT_CURRENT, DT, DURATION
 
 EXIT_BAD_INPUT, EXIT_OS_ERROR, EXIT_INTERRUPTED = 2, 3, 130
@@ -221,7 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controller(s) flown with the Table 4 gains; both = tsppc and ppc")
     m.add_argument("--spec", help="sampler ranges, a JSON or TOML file of SamplerSpec fields (default: SamplerSpec())")
     m.add_argument("--gains", help=gains_help + "; flown by TSPPC as an extra flight on the same draws")
-    m.add_argument("--chunk", type=_positive_int, default=512, help="scenarios per compiled chunk (default 512)")
+    m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
+                   help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")
     m.add_argument("--duration", type=float, help="override the spec's horizon in s")
     m.add_argument("--u-max", type=float, help="override the spec's thrust limit in N")
     _add_common(m, "results/mc")

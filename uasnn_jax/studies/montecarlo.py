@@ -13,7 +13,7 @@ from ..analysis.statistics import paired, percentiles, rate
 from ..analysis.summary import Summary
 from ..control.gains import Gains, paper_gains
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
-from ..sim.runner import run_rollouts
+from ..sim.runner import CHUNK_SIZE, run_rollouts
 from ..sim.sampling import SamplerSpec, sample_scenarios
 
 
@@ -42,7 +42,7 @@ class MonteCarloResult:
     wall_time_s: dict  # {label: seconds, compilation included}
 
 
-def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=None, chunk_size=512, devices=None,
+def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=None, chunk_size=CHUNK_SIZE, devices=None,
                    progress=None) -> MonteCarloResult:
     """Every flight on the same n draws of ``spec`` from ``PRNGKey(seed)``.
 
