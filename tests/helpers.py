@@ -31,3 +31,16 @@ def assert_trees_close(a, b, rtol=1e-12, atol=0.0, equal_nan=False):
         else:
             np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, equal_nan=equal_nan,
                                        err_msg=jax.tree_util.keystr(path))
+
+
+def tiny_tuning():
+    """The tuning program the tests, notebook 03 and the gradient checks share: (config, compiled
+    value-and-gradient of the objective). Batch 3 on the short horizon, remat every 10 steps."""
+    from tuning import TuneConfig
+    from tuning.objective import ObjectiveWeights
+    from tuning.params import Margins
+    from tuning.train import gradient_fn
+
+    cfg = TuneConfig(iterations=4, batch=3, duration=SHORT, checkpoint_every=10, save_every=2, learning_rate=0.05,
+                     fixed_batch=True)
+    return cfg, gradient_fn(cfg, ObjectiveWeights(), Margins())

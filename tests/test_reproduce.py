@@ -90,7 +90,7 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
         kappa3=np.full(n, 0.095), stiffness=np.full(n, 1.4), za_norm_max=np.full(n, 0.002),
         int_epsilon2=np.ones(n), int_e2=np.ones(n), int_uc2=np.ones(n), int_du2=np.zeros(n))
     violated = np.asarray(violated, bool)
-    status = Status(alive=~violated, violated=violated, singular=np.zeros(n, bool), diverged=np.zeros(n, bool),
+    status = Status(alive=~violated, invalid=np.zeros(n, bool), violated=violated, singular=np.zeros(n, bool), diverged=np.zeros(n, bool),
                     t_end=np.where(violated, 50.0, np.inf), axis_out=np.zeros((n, 6), bool))
     return Summary(metrics, status, np.full(n, 0.01))
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import uasnn_jax as u
-from helpers import SHORT
+from helpers import SHORT, tiny_tuning
 from tuning import TuneConfig, from_gains, to_gains, train
 from tuning.objective import ObjectiveWeights
 from tuning.params import Margins, RawParams
@@ -39,9 +39,7 @@ def test_from_gains_refuses_gains_outside_the_margins():
         from_gains(u.make_gains(K3=0.4))
 
 
-# the notebook 03 runs the same program (batch 3, the tests' horizon, remat every 10 steps)
-TINY = TuneConfig(iterations=4, batch=3, duration=SHORT, checkpoint_every=10, save_every=2, learning_rate=0.05,
-                  fixed_batch=True)
+TINY, _ = tiny_tuning()  # the notebook 03 and the gradient checks run the same program
 
 
 def test_objective_decreases_on_a_tiny_batch(tmp_path):
