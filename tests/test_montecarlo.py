@@ -72,7 +72,7 @@ def test_chunked_equals_unchunked_and_simulate(sampled):
     sc, _ = sampled
     sub = mc.take(sc, 0, 6)
     whole = mc.run_rollouts(sub, GAINS, chunk_size=6)
-    chunked = mc.run_rollouts(sub, GAINS, chunk_size=4)  # 4 + 2 (padded to 4)
+    chunked = mc.run_rollouts(sub, GAINS, chunk_size=3)  # 3 + 3: batch 3 is the tuning tests' shape too
     assert_trees_close(whole, chunked)
     one = jax.tree_util.tree_map(lambda x: x[5], sub)
     single = Summary.of(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 5 alone
@@ -85,9 +85,9 @@ def test_every_device_gives_the_same_bits(sampled):
     assert len(jax.local_devices()) >= 2, jax.local_devices()
     sc, _ = sampled
     sub = mc.take(sc, 0, 8)
-    both = mc.run_rollouts(sub, GAINS, chunk_size=4)
+    both = mc.run_rollouts(sub, GAINS, chunk_size=3)  # 3 + 3 + 2 (padded)
     for device in jax.local_devices()[:2]:
-        alone = mc.run_rollouts(sub, GAINS, chunk_size=4, devices=[device])
+        alone = mc.run_rollouts(sub, GAINS, chunk_size=3, devices=[device])
         for x, y in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(alone)):
             np.testing.assert_array_equal(x, y)
 
@@ -116,7 +116,7 @@ def test_tiny_cli_run(tmp_path):
     out = tmp_path / "mc"
     spec = tmp_path / "spec.toml"
     spec.write_text(f"duration = {SHORT}\ncurrent_amplitude = [0.0, 0.5]\n")
-    assert main(["montecarlo", "--n", "6", "--chunk", "4", "--spec", str(spec), "--out", str(out)]) == 0
+    assert main(["montecarlo", "--n", "6", "--chunk", "3", "--spec", str(spec), "--out", str(out)]) == 0
     for name in ("metrics.npz", "summary.json", "config.json", "histograms.png", "success_severity_onset.png",
                  "success_current.png"):
         assert (out / name).exists(), name
