@@ -1,10 +1,8 @@
 """Monte Carlo: sampler ranges and reproducibility, chunking, sharding, the CLI."""
 
 import json
-import os
 import subprocess
 import sys
-import textwrap
 
 import jax
 import numpy as np

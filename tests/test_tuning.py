@@ -9,12 +9,12 @@ import pytest
 
 import uasnn_jax as u
 from helpers import SHORT, tiny_tuning
-from tuning import TuneConfig, from_gains, to_gains, train
+from tuning import from_gains, to_gains, train
 from tuning.objective import ObjectiveWeights
 from tuning.params import Margins, RawParams
 from tuning.train import gradient_fn
 from uasnn_jax.control.lyapunov import kappa1_static, kappa3
-from uasnn_jax import SamplerSpec, sample_scenarios
+from uasnn_jax import sample_scenarios
 
 
 @pytest.mark.parametrize("seed", range(20))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 
 from ..analysis.budget import thrust_budget
 from ..sim.scenario import paper_scenario
