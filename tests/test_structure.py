@@ -128,15 +128,19 @@ def test_every_name_the_docs_cite_exists():
     assert not missing, "\n".join(missing)
 
 
+# the forbidden citations, assembled so that this file does not contain them itself
+OUTSIDE = ("../" + "shared", "SP" + "EC §", "SP" + "EC.md", "SP" + "EC's")
+
+
 def test_nothing_refers_outside_the_repository():
-    """docs/model.md is the model's reference; no file cites ../shared or SPEC."""
+    """docs/model.md is the model's reference; no file cites the specification outside the repository."""
     bad = []
     for path in list(ROOT.glob("**/*.py")) + list(ROOT.glob("**/*.md")) + list(ROOT.glob("notebooks/*.ipynb")):
         if any(part.startswith(".") for part in path.relative_to(ROOT).parts):
             continue
         text = path.read_text(errors="ignore")
-        for pattern in ("../shared", "SPEC §", "SPEC.md", "SPEC's"):
-            if pattern in text and path.name != "test_structure.py":
+        for pattern in OUTSIDE:
+            if pattern in text:
                 bad.append(f"{path.relative_to(ROOT)}: {pattern}")
     assert not bad, "\n".join(bad)
 

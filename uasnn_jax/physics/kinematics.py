@@ -60,11 +60,6 @@ def kinematics_apply(eta, x):
     return attitude(eta).J_apply(x)
 
 
-def kinematics_apply_matrix(eta, X):
-    """J(η) X block by block, for a 6×k matrix X."""
-    return attitude(eta).J_apply_matrix(X)
-
-
 def kinematics_inv_apply(eta, x):
     """J(η)⁻¹ x block by block (closed-form T⁻¹), for a 6-vector x."""
     return attitude(eta).J_inv_apply(x)

@@ -114,13 +114,19 @@ def envelope_ratio(z, lo, hi):
     return jnp.where(z >= 0, up, down)
 
 
+def _at_start(sc):
+    """η_d(0) and ρ(0) of a scenario (one or a batch-last batch)."""
+    t0 = jnp.zeros_like(sc.dt)
+    return desired_pose(sc.trajectory, t0), envelope_value(sc.envelope, t0)
+
+
 def initial_envelope_ratio(sc):
     """max_i |e_i(0)|/ρ_i(0) on the bound's side, for one scenario: the floor of the rollout's
     ``max_ratio`` that no gain can lower (the error starts there)."""
-    t0 = jnp.zeros_like(sc.dt)
-    e0 = sc.eta0 - desired_pose(sc.trajectory, t0)
+    eta_d0, rho0 = _at_start(sc)
+    e0 = sc.eta0 - eta_d0
     lo, hi = band(sc.envelope, e0)
-    return jnp.max(envelope_ratio(e0 / envelope_value(sc.envelope, t0), lo, hi), axis=0)
+    return jnp.max(envelope_ratio(e0 / rho0, lo, hi), axis=0)
 
 
 def _initial_metrics(like, gains):
@@ -212,16 +218,16 @@ def invalid_inputs(sc, gains, const):
         ok = jnp.isfinite(g) & ((g >= 0) if name == "K4" else (g > 0))
         bad = bad | ~jnp.all(ok, axis=0)
     bad = bad | ~jnp.all(jnp.isfinite(sc.eta0) & jnp.isfinite(sc.nu0), axis=0)
-    t0 = jnp.zeros_like(sc.dt)
-    z0 = (sc.eta0 - desired_pose(sc.trajectory, t0)) / envelope_value(sc.envelope, t0)
+    eta_d0, rho0 = _at_start(sc)
+    z0 = (sc.eta0 - eta_d0) / rho0
     return bad | ~jnp.all((z0 > const.lo) & (z0 < const.hi), axis=0)
 
 
 def _made_safe(sc, gains, const, invalid):
     """Scenario and gains with the inputs of invalid scenarios replaced by harmless ones (dt 0.01,
     unit gains, the band's centre as start), so that an invalid rollout holds a finite state."""
-    t0 = jnp.zeros_like(sc.dt)
-    centre = desired_pose(sc.trajectory, t0) + envelope_value(sc.envelope, t0) * 0.5 * (const.lo + const.hi)
+    eta_d0, rho0 = _at_start(sc)
+    centre = eta_d0 + rho0 * 0.5 * (const.lo + const.hi)
     sc = replace(sc, dt=jnp.where(invalid, SAFE_DT, sc.dt), eta0=jnp.where(invalid, centre, sc.eta0),
                  nu0=jnp.where(invalid, 0.0, sc.nu0))
     return sc, jax.tree_util.tree_map(lambda g: jnp.where(invalid, 1.0, g), gains)
