@@ -120,11 +120,11 @@ def cmd_montecarlo(args) -> int:
 
     from .output.montecarlo import write_montecarlo
     from .output.records import load_spec, prepare_output, pytree_to_dict, run_metadata
-    from .sim.sampling import SamplerSpec
+    from .sim.sampling import SPEC_PRESETS
     from .studies.montecarlo import Flight, run_montecarlo
 
     prepare_output(args.out, args.force)
-    spec = load_spec(args.spec) if args.spec else SamplerSpec()
+    spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
     overrides = {k: v for k, v in (("duration", args.duration), ("u_max", args.u_max)) if v is not None}
     spec = dataclasses.replace(spec, **overrides)
     gains, record = _gains(args)
@@ -141,17 +141,21 @@ def cmd_montecarlo(args) -> int:
         print(f"  {label}: {done}/{total} scenarios, {rate:.1f} scenarios/s, ETA {eta:.0f} s", flush=True)
 
     print(f"{len(flights)} flights × {args.n} scenarios × {spec.n_steps} steps, chunks of {args.chunk}", flush=True)
-    result = run_montecarlo(args.n, args.seed, spec, flights, chunk_size=args.chunk, progress=progress)
-    config = run_metadata("uasnn montecarlo", n=args.n, seed=args.seed, chunk_size=args.chunk,
+    result = run_montecarlo(args.n, args.seed, spec, flights, chunk_size=args.chunk, progress=progress,
+                            resolve=args.resolve)
+    config = run_metadata("uasnn montecarlo", n=args.n, seed=args.seed, chunk_size=args.chunk, resolve=args.resolve,
                           spec=spec.to_dict(), spec_file=args.spec, gains_file=args.gains, gains_record=record,
                           flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains)}
                                    for f in flights])
     stats = write_montecarlo(result, args.out, config, force=args.force)
+    w = stats["within_budget_share"]
+    print(f"within the thrust budget: {w['successes']}/{w['n']} draws")
     for label, st in stats["flights"].items():
-        r = st["success"]
-        print(f"{label}: success {r['rate']:.3f} [{r['interval_95'][0]:.3f}, {r['interval_95'][1]:.3f}] "
-              f"({result.wall_time_s[label]:.1f} s)")
-    print(f"wrote {args.out}/metrics.npz, summary.json, config.json and 3 figures")
+        r, v = st["within_budget"]["success"], st["verdict_check"]
+        print(f"{label}: within-budget success {r['rate']:.4f} [{r['interval_95'][0]:.4f}, {r['interval_95'][1]:.4f}], "
+              f"{st['within_budget']['lost_after_fault_onset']} lost after a fault's onset; verdicts at dt/5: "
+              f"{v['agree']}/{v['rerun']} agree ({result.wall_time_s[label]:.1f} s)")
+    print(f"wrote {args.out}/: metrics.npz, summary.json, report.md, spec.json, config.json and 4 figures")
     return 0
 
 
@@ -164,6 +168,16 @@ def cmd_tune(args) -> int:
                      tune_envelope=args.tune_envelope)
     tune_study(cfg, out=args.out, resume=args.resume, force=args.force)
     return 0
+
+
+def _non_negative_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {value}")
+    return value
 
 
 def _positive_int(text):
@@ -216,11 +230,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reproduce)
 
     m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
-    m.add_argument("--n", type=_positive_int, default=4096, help="scenarios per flight (default 4096)")
+    m.add_argument("--n", type=_positive_int, default=8192, help="scenarios per flight (default 8192)")
     m.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
     m.add_argument("--controller", default="both", choices=list(CONTROLLERS) + ["both"],
                    help="controller(s) flown with the Table 4 gains; both = tsppc and ppc")
-    m.add_argument("--spec", help="sampler ranges, a JSON or TOML file of SamplerSpec fields (default: SamplerSpec())")
+    m.add_argument("--spec", default="fault_tolerance",
+                   help="sampler ranges: a preset (fault_tolerance, wide) or a JSON/TOML file of SamplerSpec fields, "
+                        "e.g. a result folder's spec.json (default fault_tolerance)")
+    m.add_argument("--resolve", type=_non_negative_int, default=1024,
+                   help="boundary draws per flight rerun at dt/5 to check the verdicts (default 1024; all if fewer)")
     m.add_argument("--gains", help=gains_help + "; flown by TSPPC as an extra flight on the same draws")
     m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
                    help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")

@@ -1,41 +1,94 @@
-"""Thrust budget: can the thrusters hold the vehicle against a current? (docs/model.md §2, issue 3)
+"""Thrust budget: what the thrusters can deliver (docs/model.md §2 and §10).
 
-The largest pure surge force is a small linear program,
-    max τ_x  s.t.  τ = B₀ diag(1 − k) u,  τ_{y,z,K,M,N} = 0,  |u_i| ≤ u_max,
-solved exactly by enumerating the vertices of the feasible polytope (8 variables, 5
-equalities: at a vertex at least 3 thrusters sit at ±u_max). The steady surge force that a
+One linear program serves every question of this module, the minimax allocation
+    t*(τ) = min ‖u / u_max‖_∞  s.t.  B₀ diag(1 − k) u = τ,
+the smallest share of the thrust limits that delivers the generalised force τ exactly
+(t* ≤ 1: τ is within the budget; t* = ∞: no thrust delivers it). It is solved exactly by
+enumerating vertices, vectorised over any batch of (B, τ): with n thrusters and m = 6 rows,
+an optimal vertex has n − m + 1 thrusters at ±t (the rest solve an m × m system), so the
+C(n, n − m + 1) · 2^(n − m) candidates (224 for the 8-thruster layout) are each one linear
+solve, and the feasible one with the smallest t is the optimum.
+
+The largest pure surge force (the paper study's budget) is 1 / t*(e_x); the steady surge force a
 current of speed V needs is the truth model's drag (D_L + D_Q V) V.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
 
+SINGULAR = 1e-10  # |det| below this share of Hadamard's bound: not a vertex
+SLACK = 1e-9  # relative tolerance of |w_free| ≤ t
+
+
+@functools.lru_cache(maxsize=None)
+def _candidates(n, m):
+    """Static index tables of the vertex candidates: free columns (K, m − 1), saturated columns
+    (K, n − m + 1) and their signs (first sign +1: the opposite pattern is the same vertex of −t)."""
+    k = n - m + 1
+    free, sat, sign = [], [], []
+    for s in itertools.combinations(range(n), k):
+        rest = [i for i in range(n) if i not in s]
+        for tail in itertools.product((-1.0, 1.0), repeat=k - 1):
+            free.append(rest)
+            sat.append(s)
+            sign.append((1.0,) + tail)
+    return np.asarray(free), np.asarray(sat), np.asarray(sign)
+
+
+def minimax_thrust(B, tau):
+    """t*(τ) and the optimal normalised thrusts w = u / u_max, for every τ.
+
+    B: (..., m, n) effective allocation with its columns scaled by u_max (B₀ diag((1 − k) u_max));
+    tau: (..., T, m), T generalised forces per allocation. Returns t (..., T) (∞ where no
+    thrust delivers τ) and w (..., T, n) (NaN there). numpy float64, exact up to round-off.
+    """
+    B = np.asarray(B, dtype=float)
+    tau = np.asarray(tau, dtype=float)
+    m, n = B.shape[-2:]
+    if n < m:
+        raise ValueError(f"minimax_thrust: need at least {m} thrusters, got {n}")
+    free, sat, sign = _candidates(n, m)
+    Bf = np.moveaxis(B[..., :, free], -3, -2)  # (..., K, m, m − 1)
+    t_col = np.einsum("...mKk,Kk->...Km", B[..., :, sat], sign)  # (..., K, m)
+    A = np.concatenate([Bf, t_col[..., None]], axis=-1)  # (..., K, m, m)
+    bound = np.prod(np.linalg.norm(A, axis=-2), axis=-1)
+    regular = np.abs(np.linalg.det(A)) > SINGULAR * np.maximum(bound, np.finfo(float).tiny)
+    A_inv = np.linalg.inv(np.where(regular[..., None, None], A, np.eye(m)))
+    K = A_inv.shape[-3]
+    x = A_inv.reshape(A_inv.shape[:-3] + (K * m, m)) @ np.swapaxes(tau, -1, -2)  # (..., K m, T)
+    x = np.moveaxis(x.reshape(x.shape[:-2] + (K, m, x.shape[-1])), -1, -3)  # (..., T, K, m)
+    w_free, t = x[..., :-1], x[..., -1]
+    size = np.abs(t)
+    ok = regular[..., None, :] & np.all(np.abs(w_free) <= size[..., None] * (1 + SLACK) + 1e-12, axis=-1)
+    t_ok = np.where(ok, size, np.inf)
+    best = np.argmin(t_ok, axis=-1)  # (..., T)
+    t_best = np.take_along_axis(t_ok, best[..., None], -1)[..., 0]
+    # the thrusts of the best vertex: free columns from the solve, saturated ones at ±t
+    pick = lambda a: np.take_along_axis(a, best[..., None, None], -2)[..., 0, :]
+    w = np.zeros(t_best.shape + (n,))
+    w_f = pick(w_free)
+    t_sgn = np.take_along_axis(t, best[..., None], -1)[..., 0]
+    np.put_along_axis(w, np.broadcast_to(free[best], w_f.shape), w_f, -1)
+    w_s = sign[best] * t_sgn[..., None]
+    np.put_along_axis(w, np.broadcast_to(sat[best], w_s.shape), w_s, -1)
+    w = np.where(np.isfinite(t_best)[..., None], w, np.nan)
+    return t_best, w
+
 
 def max_surge_force(B0, u_max, k=None):
-    """The largest surge force with every other component of τ zero; also the thrusts."""
+    """The largest surge force with every other component of τ zero, and its thrusts: 1 / t*(e_x)."""
     B = np.asarray(B0, dtype=float)
     n = B.shape[1]
     c = np.broadcast_to(np.asarray(u_max, dtype=float), (n,))
     k = np.zeros(n) if k is None else np.asarray(k, dtype=float)
-    Be = B * (1.0 - k)[None, :]
-    objective, E = Be[0], Be[1:]
-    m = E.shape[0]
-    best, best_u = -np.inf, None
-    for free in itertools.combinations(range(n), m):
-        fixed = [i for i in range(n) if i not in free]
-        Ef = E[:, list(free)]
-        if np.linalg.matrix_rank(Ef) < m:
-            continue
-        for signs in itertools.product((-1.0, 1.0), repeat=len(fixed)):
-            u = np.zeros(n)
-            u[fixed] = np.asarray(signs) * c[fixed]
-            u[list(free)] = np.linalg.solve(Ef, -E[:, fixed] @ u[fixed])
-            if np.all(np.abs(u) <= c * (1 + 1e-9)) and objective @ u > best:
-                best, best_u = float(objective @ u), u
-    return best, best_u
+    e_x = np.zeros((1, B.shape[0]))
+    e_x[0, 0] = 1.0
+    t, w = minimax_thrust(B * ((1.0 - k) * c)[None, :], e_x)
+    return float(1.0 / t[0]), w[0] * c / t[0]
 
 
 def steady_surge_force(damping_linear_u, damping_quadratic_u, speed):

@@ -51,3 +51,16 @@ def paired(ok_a, ok_b) -> dict:
     only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
     return {"both": int((a & b).sum()), "only_first": only_a, "only_second": only_b, "neither": int((~a & ~b).sum()),
             "mcnemar_p": mcnemar_exact(only_a, only_b)}
+
+
+def difference_interval(k1: int, n1: int, k2: int, n2: int, z=Z95) -> dict:
+    """p₁ − p₂ of two independent proportions with Newcombe's 95 % hybrid score interval (method
+    10 of Newcombe 1998: the Wilson intervals of each proportion combined in quadrature)."""
+    if n1 == 0 or n2 == 0:
+        return {"difference": float("nan"), "interval_95": (float("nan"), float("nan"))}
+    p1, p2 = k1 / n1, k2 / n2
+    l1, u1 = wilson_interval(k1, n1, z)
+    l2, u2 = wilson_interval(k2, n2, z)
+    d = p1 - p2
+    return {"difference": d, "interval_95": (d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2),
+                                             d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))}

@@ -1,13 +1,15 @@
-"""Writer of the Monte Carlo study: metrics.npz, summary.json, config.json and the figures."""
+"""Writer of the Monte Carlo study: metrics.npz, summary.json, spec.json, config.json, the figures."""
 
 from __future__ import annotations
 
+import numpy as np
 
 from ..analysis.budget import thrust_budget
+from ..physics.thrusters import FAULT_TYPES
 from ..sim.scenario import paper_scenario
-from ..studies.montecarlo import MonteCarloResult, study_statistics
+from ..studies.montecarlo import TAXONOMY, MonteCarloResult, first_onset, outcome, study_statistics
 from . import plots
-from .records import result_folder, write_json, write_npz_atomic
+from .records import result_folder, write_json, write_npz_atomic, write_text_atomic as write_text
 
 HISTOGRAMS = {"max_ratio": "max |e|/ρ", "saturation_fraction": "share of steps saturated",
               "observer_relative": "observer RMS / disturbance RMS (t ≥ 20 s)", "stiffness": "stiffness dt·r·max gain"}
@@ -21,28 +23,96 @@ def budget_limits(spec):
             for l in budget["limits"]}
 
 
+def flight_arrays(result: MonteCarloResult) -> dict:
+    """The per-draw arrays of metrics.npz: ``param_*`` (the draws), the feasibility (``budget_margin``,
+    ``budget_peak_time``, ``worst_k``) and, per flight, every Summary column, the ``outcome`` code
+    (``TAXONOMY``) and the verdict check (``fine_success``: 1/0 where rerun at dt/5, −1 elsewhere)."""
+    arrays = {f"param_{k}": v for k, v in result.params.items()}
+    arrays.update(result.feasibility)
+    onset = first_onset(result.params)
+    for label, s in result.summaries.items():
+        res = result.resolutions[label]
+        arrays.update({f"{label}_{k}": v for k, v in s.columns().items()})
+        arrays[f"{label}_outcome"] = outcome(s, result.feasibility["budget_margin"], onset,
+                                             res.unresolved(s.success)).astype(np.int8)
+        fine = np.full(len(s), -1, np.int8)
+        fine[res.rerun] = res.fine_success
+        arrays[f"{label}_fine_success"] = fine
+    return arrays
+
+
 def write_montecarlo(result: MonteCarloResult, out, config: dict, force=False):
-    """The result folder, atomically. metrics.npz holds ``param_*`` (the draws) and
-    ``<flight>_*`` (every column of the flight's Summary)."""
+    """The result folder, atomically (every file written, then renamed into place)."""
     stats = study_statistics(result)
     limits = budget_limits(result.spec)
+    margin = result.feasibility["budget_margin"]
+    within = margin >= 0
     with result_folder(out, force) as tmp:
-        arrays = {f"param_{k}": v for k, v in result.params.items()}
-        for label, s in result.summaries.items():
-            arrays.update({f"{label}_{k}": v for k, v in s.columns().items()})
-        write_npz_atomic(tmp / "metrics.npz", **arrays)
-        write_json(tmp / "summary.json", {**stats, "wall_time_s": result.wall_time_s, "budget_amplitude_limits": limits,
-                                          "fault_type_codes": dict(enumerate(("none", "incipient", "intermittent",
-                                                                              "abrupt")))})
+        write_npz_atomic(tmp / "metrics.npz", **flight_arrays(result))
+        write_json(tmp / "summary.json", {**stats, "wall_time_s": result.wall_time_s,
+                                          "budget_amplitude_limits": limits,
+                                          "fault_type_codes": dict(enumerate(FAULT_TYPES)),
+                                          "outcome_codes": dict(enumerate(TAXONOMY))})
+        write_json(tmp / "spec.json", result.spec.to_dict())
         write_json(tmp / "config.json", config)
+        write_text(tmp / "report.md", render_report(stats, result))
         ok = {label: s.success for label, s in result.summaries.items()}
-        faulty = result.params["fault_type"] != 0
         plots.mc_histograms(tmp / "histograms.png",
                             {label: {k: s.columns()[k] for k in HISTOGRAMS} for label, s in result.summaries.items()},
                             HISTOGRAMS, f"Monte Carlo, n = {result.n} per flight")
+        faulty = within & (result.params["fault_type"] != 0)
         plots.mc_success_map(tmp / "success_severity_onset.png", result.params["fault_onset"][faulty],
                              result.params["fault_severity"][faulty], {c: v[faulty] for c, v in ok.items()},
-                             "fault onset (s)", "fault severity k", "Success rate against fault severity × onset")
+                             "fault onset (s)", "fault severity k",
+                             "Success against fault severity × onset (within-budget draws with a fault)")
+        plots.mc_success_curve(tmp / "success_margin.png", np.clip(margin, -1.0, None), ok,
+                               "budget margin 1 − peak thrust share (clipped at −1)",
+                               "Success against the thrust-budget margin", {"margin 0": 0.0})
         plots.mc_success_curve(tmp / "success_current.png", result.params["current_amplitude"], ok,
                                "current amplitude A (m/s)", "Success rate against the current amplitude", limits)
     return stats
+
+
+def _pct(r):
+    lo, hi = r["interval_95"]
+    return f"{r['rate']:.4f} [{lo:.4f}, {hi:.4f}] (n = {r['n']})"
+
+
+def render_report(stats: dict, result: MonteCarloResult) -> str:
+    """report.md: the within-budget headline, the fault penalty, the paired tests, the outcomes."""
+    w = stats["within_budget_share"]
+    lines = [f"# Monte Carlo: n = {result.n} draws per flight, seed {result.seed}", "",
+             f"Within the thrust budget (margin ≥ 0): {_pct(w)}.", "",
+             "## Success on the within-budget draws, by fault type", "",
+             "| flight | " + " | ".join(FAULT_TYPES) + " | lost after a fault's onset |",
+             "|---|" + "---|" * (len(FAULT_TYPES) + 1)]
+    for label, st in stats["flights"].items():
+        wb = st["within_budget"]
+        lines.append(f"| {label} | " + " | ".join(_pct(wb["success_by_fault_type"][t]) for t in FAULT_TYPES)
+                     + f" | {wb['lost_after_fault_onset']} |")
+    lines += ["", "## Fault penalty (no-fault success − success with the fault; within budget, Newcombe 95 %)", "",
+              "| flight | " + " | ".join(FAULT_TYPES[1:]) + " |", "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
+    for label, st in stats["flights"].items():
+        pen = st["within_budget"]["fault_penalty"]
+        lines.append(f"| {label} | " + " | ".join(
+            f"{pen[t]['difference']:+.4f} [{pen[t]['interval_95'][0]:+.4f}, {pen[t]['interval_95'][1]:+.4f}]"
+            for t in FAULT_TYPES[1:]) + " |")
+    lines += ["", "## Paired comparisons (same draws; exact McNemar)", "",
+              "| pair | draws | both kept | only first | only second | neither | p |", "|---|---|---|---|---|---|---|"]
+    for pair, d in stats["paired"].items():
+        for which, p in d.items():
+            lines.append(f"| {pair} | {which} | {p['both']} | {p['only_first']} | {p['only_second']} | "
+                         f"{p['neither']} | {p['mcnemar_p']:.3g} |")
+    lines += ["", "## Outcomes (all draws)", "", "| flight | " + " | ".join(TAXONOMY) + " |",
+              "|---|" + "---|" * len(TAXONOMY)]
+    for label, st in stats["flights"].items():
+        lines.append(f"| {label} | " + " | ".join(str(st["outcomes"][c]) for c in TAXONOMY) + " |")
+    lines += ["", "## Verdict check (boundary draws rerun at dt/5)", "",
+              "| flight | boundary draws | rerun | agree | agreement | lost only at dt | kept only at dt |",
+              "|---|---|---|---|---|---|---|"]
+    for label, st in stats["flights"].items():
+        v = st["verdict_check"]
+        lines.append(f"| {label} | {v['boundary_draws']} | {v['rerun']} | {v['agree']} | {v['agreement']:.4f} | "
+                     f"{v['lost_only_at_dt']} | {v['kept_only_at_dt']} |")
+    lines += ["", "Outcome and field definitions: docs/montecarlo.md.", ""]
+    return "\n".join(lines)

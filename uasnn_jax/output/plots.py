@@ -249,7 +249,7 @@ def mc_success_curve(path, x, ok_by_controller, xlabel, title, limits=None, bins
             lo.append(w[0])
             hi.append(w[1])
         rate, lo, hi = map(np.asarray, (rate, lo, hi))
-        ax.errorbar(centres, rate, yerr=[rate - lo, hi - rate], fmt=f"C{j}o-", capsize=3, label=c)
+        ax.errorbar(centres, rate, yerr=np.maximum(0.0, [rate - lo, hi - rate]), fmt=f"C{j}o-", capsize=3, label=c)
     for j, (label, value) in enumerate((limits or {}).items()):
         ax.axvline(value, color=f"C{j + 3}", ls="--", label=label)
     ax.set_xlabel(xlabel)

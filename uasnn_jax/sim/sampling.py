@@ -26,22 +26,29 @@ from .scenario import DT, build_scenario, n_steps_of
 
 @dataclasses.dataclass(frozen=True)
 class SamplerSpec:
-    """Ranges of the sampled quantities (uniform on each interval unless said)."""
+    """Ranges of the sampled quantities (uniform on each interval unless said).
+
+    The defaults are the fault-tolerance design (``SPEC_PRESETS["fault_tolerance"]``): draws
+    mostly within the thrust budget, initial errors the transient absorbs, faults after it, so
+    that what is lost after a fault's onset is a measurable share (docs/montecarlo.md).
+    ``SPEC_PRESETS["wide"]`` is the earlier, wider design (currents up to 1 m/s, initial errors
+    up to 0.95 ρ₀, onsets from 5 s), most of whose losses no controller could avoid.
+    """
 
     fault_types: tuple = FAULT_TYPES  # drawn with equal probability
     second_fault_probability: float = 0.25  # a second, different faulty thruster
-    onset: tuple = (5.0, 80.0)  # s
+    onset: tuple = (20.0, 80.0)  # s: after the initial transient (the paper's faults start at 20 and 50 s)
     severity: tuple = (0.1, 1.0)  # k reached, up to total loss
     ramp: tuple = (5.0, 40.0)  # s, incipient only
     ripple: tuple = (0.0, 0.1)  # incipient ripple amplitude
     on_time: tuple = (5.0, 30.0)  # s, intermittent
     off_time: tuple = (5.0, 30.0)  # s, intermittent
     model_error: float = 0.2  # Δ per coefficient in ±model_error
-    current_amplitude: tuple = (0.0, 1.0)  # m/s (the thrust budget holds A ≲ 0.95 at 60 N)
+    current_amplitude: tuple = (0.0, 0.7)  # m/s: mostly within the thrust budget (docs/montecarlo.md)
     current_period: tuple = (30.0, 120.0)  # s
     current_phase: tuple = (-math.pi, math.pi)
     current_heading: tuple = (-math.pi, math.pi)
-    initial_error: tuple = (0.3, 0.95)  # |e_i(0)| / ρ₀, random sign per axis
+    initial_error: tuple = (0.1, 0.7)  # |e_i(0)| / ρ₀, random sign per axis: a transient the envelope absorbs
     max_initial_pitch: float = 1.5  # rad: |θ(0)| capped (the paper's start), clear of π/2
     trajectories: tuple = TRAJECTORY_TYPES
     u_max: float = 60.0
@@ -109,6 +116,12 @@ _RANGES = ("onset", "severity", "ramp", "ripple", "on_time", "off_time", "curren
 
 def _is_number(x):
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+SPEC_PRESETS = {
+    "fault_tolerance": SamplerSpec(),
+    "wide": SamplerSpec(onset=(5.0, 80.0), current_amplitude=(0.0, 1.0), initial_error=(0.3, 0.95)),
+}
 
 
 def _uniform(key, n, bounds, dtype):

@@ -9,7 +9,8 @@ import time
 import jax
 import numpy as np
 
-from ..analysis.statistics import paired, percentiles, rate
+from ..analysis.feasibility import feasibility
+from ..analysis.statistics import difference_interval, paired, percentiles, rate
 from ..analysis.summary import Summary
 from ..control.gains import Gains, paper_gains
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
@@ -31,6 +32,28 @@ def default_flights(gains=None):
     return (Flight("tsppc", "tsppc", gains), Flight("ppc", "ppc", gains))
 
 
+TAXONOMY = ("kept", "beyond_budget", "before_fault", "after_fault", "unresolved")  # outcome codes 0–4
+BOUNDARY_RATIO = 0.95  # a kept rollout with max |e|/ρ above this is a boundary draw
+RESOLVE_FACTOR = 5  # the verdict check reruns at dt / RESOLVE_FACTOR
+SEVERITY_BANDS = (0.0, 0.25, 0.5, 0.75, 1.0 + 1e-9)
+
+
+@dataclasses.dataclass(frozen=True)
+class Resolution:
+    """The verdict check of one flight: boundary draws rerun at a finer step."""
+
+    boundary: np.ndarray  # (n,) bool: violated, or kept with max |e|/ρ > BOUNDARY_RATIO
+    rerun: np.ndarray  # (r,) indices of the draws rerun (all boundary draws, or a stratified sample)
+    fine_success: np.ndarray  # (r,) bool: the verdict at dt_fine
+    dt_fine: float
+
+    def unresolved(self, coarse_success) -> np.ndarray:
+        """(n,) bool: rerun, and the verdict changed."""
+        out = np.zeros(len(coarse_success), bool)
+        out[self.rerun] = self.fine_success != np.asarray(coarse_success)[self.rerun]
+        return out
+
+
 @dataclasses.dataclass(frozen=True)
 class MonteCarloResult:
     n: int
@@ -40,60 +63,160 @@ class MonteCarloResult:
     params: dict  # {name: (n, …) numpy array}: the draws, shared by every flight
     summaries: dict  # {label: Summary}
     wall_time_s: dict  # {label: seconds, compilation included}
+    feasibility: dict  # ``analysis.feasibility`` of the draws (budget_margin, …), shared by every flight
+    resolutions: dict  # {label: Resolution}
+
+
+def first_onset(params) -> np.ndarray:
+    """(n,) the earliest onset of a present fault (∞ for a draw without a fault)."""
+    on1 = np.where(np.asarray(params["fault_type"]) > 0, np.asarray(params["fault_onset"], float), np.inf)
+    on2 = np.where(np.asarray(params["second_fault_type"]) > 0, np.asarray(params["second_fault_onset"], float), np.inf)
+    return np.minimum(on1, on2)
+
+
+def boundary_draws(s: Summary) -> np.ndarray:
+    """Rollouts whose verdict a finer step could change: lost, or kept close to the band."""
+    return ~s.success | (np.asarray(s.metrics.max_ratio) > BOUNDARY_RATIO)
+
+
+def stratified_sample(rng, strata, eligible, size) -> np.ndarray:
+    """Indices of ``eligible`` draws, ``size`` in all (all of them if fewer), allocated to the
+    strata in proportion to their eligible counts (largest remainders), sorted."""
+    idx = np.flatnonzero(eligible)
+    if size >= idx.size:
+        return idx
+    labels, counts = np.unique(strata[idx], return_counts=True)
+    quota = counts * size / idx.size
+    take = np.floor(quota).astype(int)
+    take[np.argsort(quota - take)[::-1][: size - take.sum()]] += 1
+    picked = [rng.choice(idx[strata[idx] == lab], k, replace=False) for lab, k in zip(labels, take)]
+    return np.sort(np.concatenate(picked))
+
+
+def outcome(s: Summary, margin, onset, unresolved) -> np.ndarray:
+    """(n,) the ``TAXONOMY`` code of every rollout: unresolved (the finer step changed the
+    verdict) first, then kept, beyond the budget (margin < 0), lost before any fault's onset
+    (initial transient, or no fault at all), lost after an onset within the budget."""
+    ok = s.success
+    t_end = np.asarray(s.status.t_end, float)
+    code = np.where(ok, 0, np.where(margin < 0, 1, np.where(t_end < onset, 2, 3)))
+    return np.where(unresolved, 4, code)
 
 
 def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=None, chunk_size=CHUNK_SIZE, devices=None,
-                   progress=None) -> MonteCarloResult:
-    """Every flight on the same n draws of ``spec`` from ``PRNGKey(seed)``.
+                   progress=None, resolve=1024) -> MonteCarloResult:
+    """Every flight on the same n draws of ``spec`` from ``PRNGKey(seed)``, the feasibility margin of
+    every draw, and the verdict check: up to ``resolve`` boundary draws per flight (all of them if
+    there are fewer; else a sample stratified by verdict and fault type) rerun at dt / 5.
 
     ``progress(label, done, total, seconds)`` is called after every chunk."""
     flights = tuple(flights or default_flights())
     key = jax.random.PRNGKey(seed)
-    summaries, wall, params = {}, {}, None
+    fine_spec = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
+    summaries, wall, params, resolutions, feasible = {}, {}, None, {}, None
+    rng = np.random.default_rng(seed)
     for f in flights:
         scenarios, params = sample_scenarios(key, n, spec, controller=f.controller)
+        if feasible is None:
+            feasible = feasibility(scenarios)
         report = None if progress is None else (lambda d, t, s, label=f.label: progress(label, d, t, s))
         t0 = time.perf_counter()
-        summaries[f.label] = Summary.of(run_rollouts(scenarios, f.gains, chunk_size=chunk_size, devices=devices,
-                                                     progress=report))
+        s = Summary.of(run_rollouts(scenarios, f.gains, chunk_size=chunk_size, devices=devices, progress=report))
+        summaries[f.label] = s
+        boundary = boundary_draws(s)
+        strata = np.asarray(params["fault_type"]) * 2 + s.success
+        rerun = stratified_sample(rng, strata, boundary, resolve)
+        fine_success = np.zeros(0, bool)
+        if rerun.size:
+            fine, _ = sample_scenarios(key, n, fine_spec, controller=f.controller)
+            part = jax.tree_util.tree_map(lambda x: np.asarray(x)[rerun], fine)
+            report = None if progress is None else (lambda d, t, s, label=f"{f.label} at dt/{RESOLVE_FACTOR}":
+                                                    progress(label, d, t, s))
+            fine_success = Summary.of(run_rollouts(part, f.gains, chunk_size=chunk_size, devices=devices,
+                                                   progress=report)).success
+        resolutions[f.label] = Resolution(boundary, rerun, fine_success, fine_spec.dt)
         wall[f.label] = time.perf_counter() - t0
-    return MonteCarloResult(n, seed, spec, flights, {k: np.asarray(v) for k, v in params.items()}, summaries, wall)
+    return MonteCarloResult(n, seed, spec, flights, {k: np.asarray(v) for k, v in params.items()}, summaries, wall,
+                            feasible, resolutions)
 
 
-def flight_statistics(s: Summary, params: dict) -> dict:
-    """Success rate with its interval, percentiles, failure counts by fault type and thruster."""
+def _band_of(severity):
+    return np.clip(np.searchsorted(SEVERITY_BANDS, severity, side="right") - 1, 0, len(SEVERITY_BANDS) - 2)
+
+
+def _counts(code, mask):
+    return {name: int((mask & (code == i)).sum()) for i, name in enumerate(TAXONOMY)}
+
+
+def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution) -> dict:
+    """One flight: its outcome taxonomy (per fault type, thruster and severity band), the success
+    rate per fault type on the within-budget draws with the fault penalty (no-fault rate minus the
+    type's rate, Newcombe interval), the verdict check, and percentiles of the continuous metrics."""
     ok = s.success
     kind = np.asarray(params["fault_type"])
     thr = np.asarray(params["fault_thruster"])
+    band = _band_of(np.asarray(params["fault_severity"], float))
+    within = margin >= 0
+    unresolved = resolution.unresolved(ok)
+    code = outcome(s, margin, first_onset(params), unresolved)
+    rerun_ok = ok[resolution.rerun]
+    agree = resolution.fine_success == rerun_ok
+    by_type, penalty = {}, {}
+    base = ok[within & (kind == 0)]
+    for i, t in enumerate(FAULT_TYPES):
+        sel = within & (kind == i)
+        by_type[t] = rate(ok[sel])
+        if i:
+            penalty[t] = difference_interval(int(base.sum()), base.size, int(ok[sel].sum()), int(sel.sum()))
+    faulty = kind > 0
+    lo_hi = lambda j: f"[{SEVERITY_BANDS[j]:g}, {min(SEVERITY_BANDS[j + 1], 1.0):g}]"
     return {
         "n": len(s),
         "success": rate(ok),
+        "within_budget": {
+            "n": int(within.sum()),
+            "success": rate(ok[within]),
+            "success_by_fault_type": by_type,
+            "fault_penalty": penalty,
+            "lost_after_fault_onset": int((code == 3).sum()),
+        },
+        "outcomes": _counts(code, np.ones_like(ok)),
+        "outcomes_by_fault_type": {t: _counts(code, kind == i) for i, t in enumerate(FAULT_TYPES)},
+        "outcomes_by_thruster": {str(j + 1): _counts(code, faulty & (thr == j)) for j in range(N_THRUSTERS)},
+        "outcomes_by_severity_band": {lo_hi(j): _counts(code, faulty & (band == j))
+                                      for j in range(len(SEVERITY_BANDS) - 1)},
+        "verdict_check": {
+            "dt": float(np.max(s.dt)), "dt_fine": resolution.dt_fine, "boundary_draws": int(resolution.boundary.sum()),
+            "rerun": int(resolution.rerun.size), "agree": int(agree.sum()),
+            "agreement": float(agree.mean()) if agree.size else float("nan"),
+            "lost_only_at_dt": int((rerun_ok & ~resolution.fine_success).sum()),
+            "kept_only_at_dt": int((~rerun_ok & resolution.fine_success).sum()),
+        },
         "max_ratio": percentiles(s.metrics.max_ratio),
         "settling_time_max": percentiles(s.settling_time_max),
         "settled_share": float(np.isfinite(s.settling_time_max).mean()),
-        "observer_relative": percentiles(s.observer_relative),
+        "observer_relative_kept": percentiles(s.observer_relative[ok]),
         "saturation_fraction": percentiles(s.saturation_fraction),
         "stiffness": percentiles(s.metrics.stiffness),
-        "failures_by_fault_type": {t: {"failures": int((~ok & (kind == i)).sum()), "cases": int((kind == i).sum())}
-                                   for i, t in enumerate(FAULT_TYPES)},
-        "failures_by_thruster": {str(j + 1): {"failures": int((~ok & (thr == j) & (kind != 0)).sum()),
-                                              "cases": int(((thr == j) & (kind != 0)).sum())}
-                                 for j in range(N_THRUSTERS)},
         "ended": {"violated": int(np.sum(s.status.violated)), "singular": int(np.sum(s.status.singular)),
-                  "diverged": int(np.sum(s.status.diverged))},
+                  "diverged": int(np.sum(s.status.diverged)), "invalid": int(np.sum(s.status.invalid))},
     }
 
 
 def study_statistics(result: MonteCarloResult) -> dict:
-    """Per-flight statistics, the worst fault class, and paired comparisons of every pair of flights."""
-    stats = {label: flight_statistics(s, result.params) for label, s in result.summaries.items()}
-    worst = {label: max(FAULT_TYPES, key=lambda t: st["failures_by_fault_type"][t]["failures"]
-                        / max(1, st["failures_by_fault_type"][t]["cases"])) for label, st in stats.items()}
+    """Per-flight statistics, the design's within-budget share, and paired comparisons of every
+    pair of flights (all draws, and the within-budget draws: paired counts and exact McNemar)."""
+    margin = result.feasibility["budget_margin"]
+    within = margin >= 0
+    stats = {label: flight_statistics(s, result.params, margin, result.resolutions[label])
+             for label, s in result.summaries.items()}
     labels = list(result.summaries)
-    pairs = {f"{a} vs {b}": paired(result.summaries[a].success, result.summaries[b].success)
+    ok = {label: s.success for label, s in result.summaries.items()}
+    pairs = {f"{a} vs {b}": {"all_draws": paired(ok[a], ok[b]), "within_budget": paired(ok[a][within], ok[b][within])}
              for i, a in enumerate(labels) for b in labels[i + 1:]}
-    return {"flights": stats, "worst_fault_type": worst, "paired": pairs}
+    return {"within_budget_share": rate(within), "budget_margin": percentiles(margin),
+            "flights": stats, "paired": pairs}
 
 
-__all__ = ["Flight", "MonteCarloResult", "default_flights", "run_montecarlo", "flight_statistics",
-           "study_statistics"]
+__all__ = ["Flight", "MonteCarloResult", "Resolution", "TAXONOMY", "default_flights", "run_montecarlo",
+           "flight_statistics", "study_statistics", "first_onset", "boundary_draws", "outcome", "stratified_sample"]
