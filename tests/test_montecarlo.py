@@ -114,17 +114,25 @@ def test_tiny_cli_run(tmp_path):
     out = tmp_path / "mc"
     spec = tmp_path / "spec.toml"
     spec.write_text(f"duration = {SHORT}\ncurrent_amplitude = [0.0, 0.5]\n")
-    assert main(["montecarlo", "--n", "6", "--chunk", "3", "--spec", str(spec), "--out", str(out)]) == 0
-    for name in ("metrics.npz", "summary.json", "config.json", "histograms.png", "success_severity_onset.png",
-                 "success_current.png"):
+    assert main(["montecarlo", "--n", "6", "--chunk", "3", "--spec", str(spec), "--resolve", "2",
+                 "--out", str(out)]) == 0
+    for name in ("metrics.npz", "summary.json", "report.md", "spec.json", "config.json", "histograms.png",
+                 "success_severity_onset.png", "success_margin.png", "success_current.png"):
         assert (out / name).exists(), name
     s = json.loads((out / "summary.json").read_text())
     assert set(s["flights"]) == {"tsppc", "ppc"} and s["flights"]["tsppc"]["n"] == 6
-    assert set(s["paired"]["tsppc vs ppc"]) == {"both", "only_first", "only_second", "neither", "mcnemar_p"}
+    for which in ("all_draws", "within_budget"):
+        assert set(s["paired"]["tsppc vs ppc"][which]) == {"both", "only_first", "only_second", "neither", "mcnemar_p"}
+    ts = s["flights"]["tsppc"]
+    assert sum(ts["outcomes"].values()) == 6 and ts["verdict_check"]["rerun"] <= 2
+    assert mc.SamplerSpec.from_dict(json.loads((out / "spec.json").read_text())) == mc.SamplerSpec.from_dict(
+        {"duration": SHORT, "current_amplitude": [0.0, 0.5]})  # spec.json reloads as the spec it ran
     config = json.loads((out / "config.json").read_text())
     assert config["spec"]["current_amplitude"] == [0.0, 0.5] and config["spec"]["duration"] == SHORT
     data = np.load(out / "metrics.npz")
     assert data["tsppc_max_ratio"].shape == (6,) and data["param_fault_severity"].shape == (6,)
+    assert data["budget_margin"].shape == (6,) and data["worst_k"].shape == (6, 8)
+    assert set(np.unique(data["tsppc_fine_success"])) <= {-1, 0, 1}
     assert data["param_current_amplitude"].max() <= 0.5
 
 
@@ -142,3 +150,17 @@ def test_bad_sampler_spec_and_cli_values():
     proc = subprocess.run([sys.executable, "-m", "uasnn_jax", "montecarlo", "--n", "-3"], capture_output=True,
                           text=True)
     assert proc.returncode == 2 and "positive integer" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_committed_spec_files_are_the_presets():
+    """results/specs/*.json are the code's presets (one source of truth: the files are artefacts)."""
+    from pathlib import Path
+
+    from uasnn_jax.output.records import load_spec
+    from uasnn_jax.sim.sampling import SPEC_PRESETS
+
+    folder = Path(__file__).resolve().parents[1] / "results" / "specs"
+    assert sorted(p.stem for p in folder.glob("*.json")) == sorted(SPEC_PRESETS)
+    for name, spec in SPEC_PRESETS.items():
+        assert load_spec(folder / f"{name}.json") == spec, name
+    assert SPEC_PRESETS["fault_tolerance"] == mc.SamplerSpec()

@@ -140,7 +140,31 @@ def test_cli_failures_are_one_line_and_keep_previous_results(tmp_path, capsys):
     fails(["montecarlo", "--n", "4", "--spec", str(spec), "--out", str(tmp_path / "x")], 2, "unknown SamplerSpec field")
     fails(["simulate", "--duration", "2.015"], 2, "not a whole number of steps")
     fails(["simulate", "--duration", "1e12"], 2, "above the limit")
+    fails(["simulate", "--dt", "1.0", "--duration", "10"], 2, "makes RK4 unstable at the start")
     assert _snapshot(out) == before
+
+
+def test_ctrl_c_through_the_cli_keeps_previous_results(tmp_path):
+    """SIGINT in the middle of a run: exit code 130, one line on stderr, the previous results
+    byte for byte, no temporary folder beside them."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "mc"
+    out.mkdir()
+    (out / "metrics.npz").write_bytes(b"previous results")
+    before = _snapshot(out)
+    proc = subprocess.Popen([sys.executable, "-m", "uasnn_jax.cli", "montecarlo", "--n", "64", "--duration", "20",
+                             "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert "flights" in proc.stdout.readline()  # running: the spec is read, the draws are being flown
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    lines = [line for line in err.strip().splitlines() if "Warning" not in line and line.strip()]
+    assert lines == ["uasnn montecarlo: interrupted; no partial result was written"], err
+    assert _snapshot(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mc"]
 
 
 def test_gains_file_round_trip_and_cli(tmp_path, capsys):

@@ -4,6 +4,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import uasnn_jax as u
@@ -118,3 +119,65 @@ def test_simulate_batch_refuses_per_scenario_gains():
     stacked = jax.tree_util.tree_map(lambda g: jnp.stack([g, g]), GAINS)
     with pytest.raises(ValueError, match=r"gains.lam: simulate_batch shares one gain set, shape \(6,\)"):
         u.simulate_batch(batch, stacked)
+
+
+def test_step_size_unstable_at_the_start_is_refused():
+    """dt = 1 s: the loop linearised at its start has a mode λ ≈ −3.27 1/s, and |R(dt λ)| > 1 for
+    RK4's stability function R(z) = 1 + z + z²/2 + z³/6 + z⁴/24 (stable only for z ≥ −2.785 on the
+    real axis): refused, naming a stable step."""
+    from uasnn_jax.sim.rollout import RK4_STABILITY_LIMIT, _rk4_gain
+
+    assert _rk4_gain(-RK4_STABILITY_LIMIT) == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(ValueError, match=r"dt: 1 s makes RK4 unstable at the start.*λ = -3\.2\d+.*use dt ≤ 0\.85"):
+        u.simulate(short(dt=1.0), GAINS)
+
+
+def test_stiff_start_warns_and_the_first_passage_is_recorded():
+    """K₂ = 10⁴: the start's stiffness indicator (≈ 200) is past RK4's limit: a warning before the
+    run; the rollout records when the indicator first passed the limit (t = 0) and how far inside
+    the band the error was then (the initial ratio, computed independently)."""
+    sc = short(fault="abrupt")
+    stiff = u.replace(GAINS, K2=GAINS.K2 * 0 + 1e4)
+    with pytest.warns(RuntimeWarning, match=r"stiffness indicator dt·r·max gain is 2\d\d at t = 0, past RK4's"):
+        m = u.simulate(sc, stiff, metrics_only=True).metrics
+    assert float(m.stiff_since) == 0.0
+    assert float(m.ratio_when_stiff) == pytest.approx(float(u.initial_envelope_ratio(sc)), rel=1e-12)
+    calm = u.simulate(sc, GAINS, metrics_only=True).metrics  # the paper's gains never pass it
+    assert np.isinf(float(calm.stiff_since)) and float(calm.ratio_when_stiff) == 0.0
+
+
+def test_batched_and_unbatched_mix_ups_say_what_was_expected():
+    sc = short()
+    batch = u.stack_scenarios([sc, sc])
+    with pytest.raises(ValueError, match=r"simulate: expects one scenario; got a batch of shape \(2,\).*simulate_batch"):
+        u.simulate(batch, GAINS)
+    with pytest.raises(ValueError, match=r"simulate_batch: expects a batch.*got one scenario.*use simulate"):
+        u.simulate_batch(sc, GAINS)
+    with pytest.raises(ValueError, match=r"simulate: gains must be a Gains.*got list"):
+        u.simulate(sc, [1.0] * 6)
+
+
+def test_numpy_and_jnp_scalars_are_numbers():
+    a = u.paper_scenario(dt=jnp.asarray(0.01), duration=np.float32(1.0))
+    b = u.paper_scenario(dt=0.01, duration=1.0)
+    assert a.n_steps == b.n_steps == 100 and float(a.dt) == float(b.dt)
+    with pytest.raises(ValueError, match=r"dt: must be a finite number, got '0.01'"):
+        u.paper_scenario(dt="0.01")
+    with pytest.raises(ValueError, match=r"dt: must be a finite number, got True"):
+        u.paper_scenario(dt=True)
+
+
+def test_trace_memory_is_estimated_and_guarded(monkeypatch):
+    """The estimate is the recorded trace's real size; above half the machine's memory it is
+    refused with the ways out (save_every, metrics_only, the chunked runner)."""
+    from uasnn_jax.sim import rollout
+
+    sc = short(duration=0.5)
+    trace = u.simulate(sc, GAINS, save_every=5).trace
+    real = sum(np.asarray(leaf).size for leaf in jax.tree_util.tree_leaves(trace)) * 8
+    assert rollout.trace_bytes(sc, save_every=5) == real
+    monkeypatch.setattr(rollout, "machine_memory", lambda: 2 * real - 8)
+    with pytest.raises(ValueError, match=r"trace: recording 10 samples.*save_every.*metrics_only=True.*run_rollouts"):
+        u.simulate(sc, GAINS, save_every=5)
+    u.simulate(sc, GAINS, save_every=10)  # half the samples fit
+    u.simulate(sc, GAINS, metrics_only=True)

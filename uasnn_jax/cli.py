@@ -9,6 +9,7 @@ drift from the API. Every expected failure is one line on stderr and an exit cod
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -118,12 +119,18 @@ def cmd_reproduce(args) -> int:
 def cmd_montecarlo(args) -> int:
     import dataclasses
 
+    import jax
+
     from .output.montecarlo import write_montecarlo
     from .output.records import load_spec, prepare_output, pytree_to_dict, run_metadata
     from .sim.sampling import SPEC_PRESETS
     from .studies.montecarlo import Flight, run_montecarlo
 
-    prepare_output(args.out, args.force)
+    from .sim.runner import is_writer
+
+    writer = is_writer()  # under jax.distributed only process 0 writes
+    if writer:
+        prepare_output(args.out, args.force)
     spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
     overrides = {k: v for k, v in (("duration", args.duration), ("u_max", args.u_max)) if v is not None}
     spec = dataclasses.replace(spec, **overrides)
@@ -147,6 +154,9 @@ def cmd_montecarlo(args) -> int:
                           spec=spec.to_dict(), spec_file=args.spec, gains_file=args.gains, gains_record=record,
                           flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains)}
                                    for f in flights])
+    if not writer:
+        print(f"process {jax.process_index()}: done; process 0 writes {args.out}")
+        return 0
     stats = write_montecarlo(result, args.out, config, force=args.force)
     w = stats["within_budget_share"]
     print(f"within the thrust budget: {w['successes']}/{w['n']} draws")
@@ -244,6 +254,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")
     m.add_argument("--duration", type=float, help="override the spec's horizon in s")
     m.add_argument("--u-max", type=float, help="override the spec's thrust limit in N")
+    m.add_argument("--coordinator", default=os.environ.get("UASNN_COORDINATOR"),
+                   help="host:port of process 0, to run over several processes or machines (jax.distributed; "
+                        "env UASNN_COORDINATOR)")
+    m.add_argument("--num-processes", type=_positive_int, default=os.environ.get("UASNN_NUM_PROCESSES"),
+                   help="number of processes with --coordinator (env UASNN_NUM_PROCESSES)")
+    m.add_argument("--process-id", type=_non_negative_int, default=os.environ.get("UASNN_PROCESS_ID"),
+                   help="this process's id in [0, num-processes) with --coordinator (env UASNN_PROCESS_ID)")
     _add_common(m, "results/mc")
     m.set_defaults(func=cmd_montecarlo)
 
@@ -270,6 +287,13 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     prefix = f"uasnn {args.command}: error:"
     try:
+        if getattr(args, "coordinator", None):
+            from .runtime import initialize_distributed
+
+            if args.num_processes is None or args.process_id is None:
+                raise ValueError("--coordinator needs --num-processes and --process-id (or UASNN_NUM_PROCESSES and "
+                                 "UASNN_PROCESS_ID)")
+            initialize_distributed(args.coordinator, int(args.num_processes), int(args.process_id))
         _enable_precision(args)
         return args.func(args)
     except ValueError as exc:  # bad values and bad input files

@@ -54,3 +54,24 @@ def configure_cpu(devices=None, multi_output_fusion=True, warn=True) -> str:
             current.append(flag)
     os.environ["XLA_FLAGS"] = " ".join(current)
     return os.environ["XLA_FLAGS"]
+
+
+DISTRIBUTED_ENV = ("UASNN_COORDINATOR", "UASNN_NUM_PROCESSES", "UASNN_PROCESS_ID")
+
+
+def initialize_distributed(coordinator, num_processes, process_id):
+    """Join a multi-process JAX run (``jax.distributed.initialize``; CPU collectives over gloo).
+
+    Call it before any array is made, in every process, with the same coordinator
+    ``host:port`` and process count and a distinct id in [0, num_processes). The runner then
+    splits a batch's chunks over the processes and gathers the metrics (``sim.runner``)."""
+    import jax
+
+    if not (isinstance(num_processes, int) and num_processes >= 1):
+        raise ValueError(f"num_processes: must be a positive integer, got {num_processes!r}")
+    if not (isinstance(process_id, int) and 0 <= process_id < num_processes):
+        raise ValueError(f"process_id: must be an integer in [0, {num_processes}), got {process_id!r}")
+    if not (isinstance(coordinator, str) and ":" in coordinator):
+        raise ValueError(f"coordinator: must be host:port, got {coordinator!r}")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)

@@ -21,6 +21,7 @@ import itertools
 import numpy as np
 
 SINGULAR = 1e-10  # |det| below this share of Hadamard's bound: not a vertex
+LOST_FLOOR = 1e-9  # a thruster at total loss keeps this share of its column (the allocation keeps rank m)
 SLACK = 1e-9  # relative tolerance of |w_free| ≤ t
 
 
@@ -42,7 +43,7 @@ def _candidates(n, m):
 def minimax_thrust(B, tau):
     """t*(τ) and the optimal normalised thrusts w = u / u_max, for every τ.
 
-    B: (..., m, n) effective allocation with its columns scaled by u_max (B₀ diag((1 − k) u_max));
+    B: (..., m, n) effective allocation of full row rank m (``effective_allocation``);
     tau: (..., T, m), T generalised forces per allocation. Returns t (..., T) (∞ where no
     thrust delivers τ) and w (..., T, n) (NaN there). numpy float64, exact up to round-off.
     """
@@ -79,6 +80,15 @@ def minimax_thrust(B, tau):
     return t_best, w
 
 
+def effective_allocation(B0, u_max, k):
+    """B₀ diag((1 − k) u_max) with 1 − k floored at ``LOST_FLOOR``: the vertex enumeration needs
+    full row rank, and a demand that only a lost thruster could meet then costs it ~10⁹ times its
+    limit (far beyond the budget) instead of being undefined. numpy or jnp, any batch."""
+    xp = np if isinstance(B0, np.ndarray) else __import__("jax.numpy", fromlist=["numpy"])
+    scale = xp.maximum(1.0 - k, LOST_FLOOR) * u_max
+    return B0 * scale[..., None, :]
+
+
 def max_surge_force(B0, u_max, k=None):
     """The largest surge force with every other component of τ zero, and its thrusts: 1 / t*(e_x)."""
     B = np.asarray(B0, dtype=float)
@@ -87,7 +97,7 @@ def max_surge_force(B0, u_max, k=None):
     k = np.zeros(n) if k is None else np.asarray(k, dtype=float)
     e_x = np.zeros((1, B.shape[0]))
     e_x[0, 0] = 1.0
-    t, w = minimax_thrust(B * ((1.0 - k) * c)[None, :], e_x)
+    t, w = minimax_thrust(effective_allocation(B, c, k), e_x)
     return float(1.0 / t[0]), w[0] * c / t[0]
 
 

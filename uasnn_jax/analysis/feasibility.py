@@ -27,7 +27,7 @@ from ..physics.current import body_frame_current, inertial_current
 from ..physics.kinematics import attitude
 from ..physics.thrusters import fault_effectiveness
 from ..physics.vehicle import mass_diagonal, passive_force
-from .budget import minimax_thrust
+from .budget import effective_allocation, minimax_thrust
 
 GRID_STEP = 1.0  # s between the times at which the demand is checked (the current's period is ≥ 30 s)
 CHUNK = 128  # scenarios per LP batch (memory ≈ 0.3 GB at 101 grid times)
@@ -56,7 +56,7 @@ def _demand_and_loss(scenarios, n_grid):
         grid = jnp.linspace(0.0, sc.n_steps * sc.dt, n_grid)
         tau = jax.vmap(lambda t: tracking_demand(sc, t))(grid)
         k = worst_effectiveness_loss(sc)
-        return tau, k, sc.B0 * ((1.0 - k) * sc.u_max)[None, :]
+        return tau, k, effective_allocation(sc.B0, sc.u_max, k)
     return jax.vmap(one)(scenarios)
 
 

@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from .._pytree import pytree_dataclass, replace, static_field
 from ..control.controller import auxiliary_update, initial_aux_state
@@ -21,9 +25,10 @@ from ..control.trajectory import desired_pose
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step
 from .signals import Sharing, TimeSignals, tabulate
-from .validation import SINGULAR_MARGIN, check_gains, check_scenario
+from .validation import SINGULAR_MARGIN, check_gains, check_scenario, is_concrete
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
+RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negative real axis (docs/model.md §4)
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
 
@@ -63,6 +68,8 @@ class Metrics:
     kappa2_min: jnp.ndarray
     kappa3: jnp.ndarray
     stiffness: jnp.ndarray  # max_t,i dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ)
+    stiff_since: jnp.ndarray  # first t with stiffness > RK4_STABILITY_LIMIT (inf: never)
+    ratio_when_stiff: jnp.ndarray  # max_i |e_i|/ρ_i at that time: how far inside the band (0: never)
     za_norm_max: jnp.ndarray
     int_epsilon2: jnp.ndarray  # ∫ ‖ε‖² dt
     int_e2: jnp.ndarray  # ∫ ‖e‖² dt
@@ -138,7 +145,8 @@ def _initial_metrics(like, gains):
         min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), final_abs_error=vec(0.0),
         saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
         kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
-        kappa3=kappa3(gains) + zero, stiffness=zero, za_norm_max=zero,
+        kappa3=kappa3(gains) + zero, stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
+        ratio_when_stiff=zero, za_norm_max=zero,
         int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
     )
 
@@ -151,6 +159,7 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
     stiff = dt * jnp.max(obs.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
     past_t0 = obs.t >= cfg.observer_t0
+    first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
     keep = lambda new, old: jnp.where(valid, new, old)
     return Metrics(
@@ -168,6 +177,8 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
         kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
         kappa3=m.kappa3,
         stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
+        stiff_since=jnp.where(first_stiff, obs.t, m.stiff_since),
+        ratio_when_stiff=jnp.where(first_stiff, jnp.max(ratio, axis=0), m.ratio_when_stiff),
         za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
         int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
         int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
@@ -336,6 +347,135 @@ _rollout_jit = jax.jit(_rollout_single, static_argnames=_STATIC)
 _rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC + ("sharing",))
 
 
+def _rk4_gain(z):
+    """|R(z)| of classical RK4, R(z) = 1 + z + z²/2 + z³/6 + z⁴/24."""
+    return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
+
+
+CHECK_BATCH = 32  # scenarios per call of the start linearisation (one compilation for every batch size)
+
+
+@jax.jit
+def _start_linearisation(sc, gains):
+    """At t = 0, for a (CHECK_BATCH,)-batch of scenarios: the stiffness indicator
+    dt·max_i r_i max(K₁, K₂, λ) and the Jacobian of the closed loop's vector field with respect to
+    its 24 integrated states."""
+    def one(sc):
+        const = loop_constants(sc)
+        x0 = initial_state(sc, gains, const)
+        t0, z_a = jnp.zeros_like(sc.dt), jnp.zeros_like(sc.eta0)
+        _, out = closed_loop_rhs(t0, x0, z_a, sc, gains, const)
+        stiff = sc.dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
+        flat, unravel = ravel_pytree(x0)
+        field = lambda v: ravel_pytree(closed_loop_rhs(t0, unravel(v), z_a, sc, gains, const)[0])[0]
+        return stiff, jax.jacfwd(field)(flat)
+    return jax.vmap(one)(sc)
+
+
+def check_step_size(sc, gains):
+    """Before a rollout (concrete inputs): refuse a dt at which RK4 is unstable for the loop
+    linearised at its start — a mode with Re λ < 0 whose RK4 amplification |R(dt λ)| exceeds 1 —
+    naming the largest stable step; warn when the start's stiffness indicator is already past
+    RK4's limit (a verdict then needs a rerun at a smaller dt). docs/model.md §4."""
+    if not is_concrete((sc, gains)):
+        return
+    batch = np.shape(sc.dt)
+    n = int(np.prod(batch)) if batch else 1
+    flat = jax.tree_util.tree_map(lambda x: np.reshape(np.asarray(x), (n,) + np.shape(x)[len(batch):]),
+                                  replace(sc, n_steps=1))
+    pieces = []
+    for lo in range(0, n, CHECK_BATCH):
+        idx = np.minimum(np.arange(lo, lo + CHECK_BATCH), n - 1)
+        pieces.append(jax.device_get(_start_linearisation(jax.tree_util.tree_map(lambda x: x[idx], flat), gains)))
+    stiff = np.concatenate([p[0] for p in pieces])[:n]
+    jac = np.concatenate([p[1] for p in pieces])[:n]
+    dt = np.reshape(np.asarray(sc.dt, float), (n,))
+    if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(stiff))):
+        return  # non-finite inputs are the in-trace checks' business (the rollout is flagged invalid)
+    lam = np.linalg.eigvals(jac)  # (B, 24)
+    bad = (lam.real < 0) & (_rk4_gain(dt[:, None] * lam) > 1 + 1e-9)
+    if bad.any():
+        b, i = np.argwhere(bad)[0]
+        worst = lam[b][bad[b]]
+        h = min(_largest_stable_step(l) for l in worst)
+        where = f" (scenario {b})" if batch else ""
+        raise ValueError(f"dt{where}: {dt[b]:g} s makes RK4 unstable at the start (a closed-loop mode λ = "
+                         f"{lam[b, i]:.4g} 1/s has |R(dt λ)| = {_rk4_gain(dt[b] * lam[b, i]):.3g} > 1); "
+                         f"use dt ≤ {h:.3g} s")
+    if np.any(stiff > RK4_STABILITY_LIMIT):
+        b = int(np.argmax(stiff))
+        where = f" (scenario {b})" if batch else ""
+        warnings.warn(f"the stiffness indicator dt·r·max gain is {stiff[b]:.3g} at t = 0{where}, past RK4's "
+                      f"limit {RK4_STABILITY_LIMIT:.4g}: the verdict may be a numerical artefact; rerun at a "
+                      "smaller dt to check it", RuntimeWarning, stacklevel=3)
+
+
+def _largest_stable_step(lam, iters=60):
+    """The largest h with |R(h λ)| ≤ 1 (bisection; |R| grows past the boundary along the ray)."""
+    lo, hi = 0.0, 1.0
+    while _rk4_gain(hi * lam) <= 1:
+        hi *= 2
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_gain(mid * lam) <= 1 else (lo, mid)
+    return lo
+
+
+TRACE_NUMBERS = 100  # numbers per scenario and recorded sample of an Observation (a test counts them)
+TRACE_MEMORY_SHARE = 0.5  # a recorded trace may take at most this share of the machine's memory
+
+
+def machine_memory() -> int:
+    """Physical memory in bytes (0 where the platform does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return 0
+
+
+def trace_bytes(scenario, save_every=1) -> int:
+    """Memory of the trace that ``simulate``/``simulate_batch`` would record, in bytes."""
+    batch = int(np.prod(np.shape(scenario.dt))) if np.ndim(scenario.dt) else 1
+    samples = scenario.n_steps // save_every
+    return samples * batch * TRACE_NUMBERS * jnp.dtype(jnp.asarray(scenario.dt).dtype).itemsize
+
+
+def check_trace_memory(scenario, save_every, metrics_only):
+    """Refuse a recorded trace above TRACE_MEMORY_SHARE of the machine's memory, with the ways out."""
+    limit = TRACE_MEMORY_SHARE * machine_memory()
+    if metrics_only or not limit:
+        return
+    need = trace_bytes(scenario, save_every)
+    if need > limit:
+        raise ValueError(f"trace: recording {scenario.n_steps // save_every} samples of "
+                         f"{int(np.prod(np.shape(scenario.dt)) or 1)} scenario(s) needs {need / 2**30:.1f} GiB, above "
+                         f"{TRACE_MEMORY_SHARE:.0%} of this machine's {machine_memory() / 2**30:.1f} GiB; record fewer "
+                         "samples (save_every), only the metrics (metrics_only=True), or run a large batch in chunks "
+                         "(sim.runner.run_rollouts)")
+
+
+def check_batching(scenario, gains, batched: bool):
+    """One scenario for ``simulate``, one leading batch axis for ``simulate_batch`` (also under
+    jit/vmap: shapes are known while tracing), and a Gains pytree."""
+    from ..control.gains import Gains
+    from .scenario import Scenario
+
+    who = "simulate_batch" if batched else "simulate"
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"{who}: scenario must be a Scenario (paper_scenario, build_scenario, sample_scenarios), "
+                         f"got {type(scenario).__name__}")
+    if not isinstance(gains, Gains):
+        raise ValueError(f"{who}: gains must be a Gains (paper_gains(), load_gains(FILE)), got {type(gains).__name__}")
+    shape = np.shape(scenario.dt)
+    if batched and len(shape) != 1:
+        raise ValueError(f"simulate_batch: expects a batch of scenarios with one leading axis (stack_scenarios, "
+                         f"sample_scenarios); got {'one scenario' if not shape else f'batch shape {shape}'} "
+                         "(use simulate for one scenario)")
+    if not batched and shape:
+        raise ValueError(f"simulate: expects one scenario; got a batch of shape {shape} (use simulate_batch with "
+                         "shared gains, or jax.vmap(simulate) for per-scenario gains)")
+
+
 def _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0):
     """Validate the rollout options; returns the MetricsConfig."""
     n = scenario.n_steps
@@ -357,9 +497,12 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
     mu2, settle_tol, observer_t0: the μ₂ of κ₂, the settling threshold, the observer window.
     Concrete inputs are validated first (ValueError naming the field and the bound).
     """
+    check_batching(scenario, gains, batched=False)
     check_scenario(scenario)
     check_gains(gains)
     cfg = _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
+    check_trace_memory(scenario, save_every, metrics_only)
+    check_step_size(scenario, gains)
     return _rollout_jit(scenario, gains, cfg, save_every, metrics_only, checkpoint_every)
 
 
@@ -373,9 +516,12 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     Outputs have the batch axis first. The whole batch is validated once. It runs on one device;
     ``runner.run_rollouts`` spreads the chunks of a large batch over every local device.
     """
+    check_batching(scenarios, gains, batched=True)
     check_scenario(scenarios)
     check_gains(gains, shared=True)
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
+    check_trace_memory(scenarios, save_every, metrics_only)
+    check_step_size(scenarios, gains)
     return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
                               sharing=Sharing.detect(scenarios))
 

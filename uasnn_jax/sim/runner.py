@@ -6,6 +6,13 @@ local devices (``configure_cpu`` gives one per core): each device runs the same 
 single-device rollout on its chunk while the others run theirs, and the metrics come back to
 the host in order. A chunk's numbers are therefore the same, bit for bit, whichever device ran
 it and however many there are (a test checks it). Memory is flat in n (metrics only).
+
+Under ``jax.distributed`` (several processes, ``jax.process_count() > 1``) every process builds
+the same batch from the same key, runs the chunks k with k mod P = its process index on its own
+local devices, and the chunks' metrics are gathered to every process
+(``multihost_utils.process_allgather``) and put back in order: the same chunks, padded the same
+way, as a single process runs, so the metrics are equal bit for bit (a test launches two
+processes). Writing files is the caller's business (process 0 only: ``is_writer``).
 """
 
 from __future__ import annotations
@@ -37,11 +44,17 @@ def _pad(tree, size):
     return jax.tree_util.tree_map(pad, tree)
 
 
+def is_writer() -> bool:
+    """True in the process that writes results (process 0; the only one without jax.distributed)."""
+    return jax.process_index() == 0
+
+
 def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progress=None):
     """The metrics-only rollouts of a batched Scenario, concatenated on the host (numpy leaves).
 
-    ``devices``: the devices to use (default every local device). ``progress(done, total,
-    seconds)`` is called as chunks complete."""
+    ``devices``: this process's devices to use (default every local device). ``progress(done,
+    total, seconds)`` is called as this process's chunks complete. With several processes
+    (``jax.distributed``) each runs its share of the chunks and every process gets all metrics."""
     check_scenario(scenarios)
     check_gains(gains, shared=True)
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
@@ -49,7 +62,14 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     host = jax.device_get(scenarios)
     n = int(np.shape(host.eta0)[0])
     devices = list(devices if devices is not None else jax.local_devices())
+    foreign = [d for d in devices if d.process_index != jax.process_index()]
+    if foreign:
+        raise ValueError(f"devices: {len(foreign)} of them belong to other processes; pass this process's "
+                         "jax.local_devices() (each process runs its own share of the chunks)")
     chunk = min(chunk_size, n)
+    n_chunks, n_proc, me = math.ceil(n / chunk), jax.process_count(), jax.process_index()
+    mine = list(range(me, n_chunks, n_proc))
+    total = sum(min((k + 1) * chunk, n) - k * chunk for k in mine)
     gains_on = [jax.device_put(gains, d) for d in devices]
     parts, in_flight = [], collections.deque()
     start, done = time.perf_counter(), 0
@@ -57,15 +77,16 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     def collect():
         nonlocal done
         lo, hi, rollout = in_flight.popleft()
-        parts.append(take(jax.device_get(rollout), 0, hi - lo))
-        done = hi
+        parts.append(jax.device_get(rollout))
+        done += hi - lo
         if progress is not None:
-            progress(done, n, time.perf_counter() - start)
+            progress(done, total, time.perf_counter() - start)
 
-    for k in range(math.ceil(n / chunk)):
+    # a process without a chunk of its own runs chunk 0 as a shape template for the gather (discarded)
+    for i, k in enumerate(mine or [0]):
         lo, hi = k * chunk, min((k + 1) * chunk, n)
         part = _pad(take(host, lo, hi), chunk)
-        device = k % len(devices)
+        device = i % len(devices)
         rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), gains_on[device],
                                           sharing=Sharing.detect(part))
         in_flight.append((lo, hi, rollout))
@@ -73,4 +94,18 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
             collect()
     while in_flight:
         collect()
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+    if n_proc > 1:
+        parts = _gather_chunks(parts, n_chunks, n_proc)
+    return take(jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts), 0, n)
+
+
+def _gather_chunks(parts, n_chunks, n_proc):
+    """Every process's chunks (process p holds chunks p, p + P, …), gathered to all and in order."""
+    from jax.experimental import multihost_utils
+
+    per_process = math.ceil(n_chunks / n_proc)
+    parts = parts[:per_process] + [parts[0]] * (per_process - len(parts))  # equal shapes for the gather; dropped below
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *parts)
+    gathered = jax.device_get(multihost_utils.process_allgather(stacked))  # (P, per_process, chunk, …)
+    return [jax.tree_util.tree_map(lambda x, p=k % n_proc, j=k // n_proc: np.asarray(x[p, j]), gathered)
+            for k in range(n_chunks)]

@@ -10,6 +10,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._pytree import pytree_dataclass, replace, static_field
 from ..control.controller import CONTROLLERS, SIGMA
@@ -85,12 +86,21 @@ def build_scenario(*, trajectory: Trajectory, envelope: Envelope, current: Ocean
     )
 
 
+def _as_number(name, value) -> float:
+    """A finite Python, numpy or (concrete) jnp real scalar as a float; anything else is refused."""
+    kind = np.asarray(value).dtype if np.ndim(value) == 0 and not isinstance(value, (str, bytes)) else None
+    if kind is None or kind == bool or not (np.issubdtype(kind, np.floating) or np.issubdtype(kind, np.integer)):
+        raise ValueError(f"{name}: must be a finite number, got {value!r}")
+    number = float(np.asarray(value))
+    if not math.isfinite(number):
+        raise ValueError(f"{name}: must be a finite number, got {value!r}")
+    return number
+
+
 def n_steps_of(duration, dt) -> int:
     """duration / dt as an integer step count; refuses a duration that is not a whole number of
     steps (naming the nearest valid ones) and an absurd horizon."""
-    for name, value in (("dt", dt), ("duration", duration)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ValueError(f"{name}: must be a finite number, got {value!r}")
+    dt, duration = _as_number("dt", dt), _as_number("duration", duration)
     if dt <= 0:
         raise ValueError(f"dt: must be > 0, got {dt}")
     if duration < dt:
