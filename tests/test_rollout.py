@@ -215,3 +215,19 @@ def test_sign_branch_with_positive_delta():
     s = u.summarize(u.simulate(sc, GAINS, metrics_only=True))
     assert not s["violated"]
     assert all(s["no_sign_change"])  # e(0) = (−1.5, −1.5, −1.5, 1.5, 1.5, 1.5): e keeps its sign
+
+
+def test_stiff_steps_are_substepped_and_converge():
+    """K₂ = 10⁴ makes the loop stiff from the start (indicator ≈ 200 at dt = 0.01): those steps are
+    sub-stepped, and the rollout at dt = 0.01 agrees with one at dt = 0.0025 (whose steps are 4×
+    less stiff); the paper's gains are never sub-stepped, so their numbers are the plain RK4's."""
+    stiff = u.replace(GAINS, K2=GAINS.K2 * 0 + 1e4)
+    coarse = short_scenario("straight", "abrupt", duration=5.0)
+    fine = short_scenario("straight", "abrupt", duration=5.0, dt=0.0025)  # 2000 steps: the SHORT rollout's shape
+    with pytest.warns(RuntimeWarning, match="stiffness indicator"):
+        a = u.simulate(coarse, stiff, metrics_only=True).metrics
+        b = u.simulate(fine, stiff, metrics_only=True).metrics
+    assert float(a.substepped_steps) > 100
+    assert float(a.int_e2) == pytest.approx(float(b.int_e2), rel=3e-3)  # a left Riemann sum: first order in dt
+    np.testing.assert_allclose(np.asarray(a.final_abs_error), np.asarray(b.final_abs_error), rtol=1e-3, atol=1e-7)
+    assert float(u.simulate(short_scenario(), GAINS, metrics_only=True).metrics.substepped_steps) == 0

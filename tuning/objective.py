@@ -4,6 +4,8 @@ the paper's gains, so the weights are dimensionless).
 Per scenario j:
   L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat log(1 + ∫‖u − u_c‖²/ref)
         + w_barrier (−log(1 − x)),  x = (max|e|/ρ − r₀)₊/(1 − r₀)     the envelope barrier
+        + w_fault (−log(1 − y/(1 + 10⁻³))),  y = max|e|/ρ from the first fault's onset on
+                                                                  the fault-tolerance barrier
         + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
         + w_stiff relu(dt · (2/ρ_∞) · max(K₁, K₂, λ) − s_max)²     keeps RK4 at dt stable
 Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
@@ -30,6 +32,7 @@ class ObjectiveWeights:
     effort: float = 0.3  # ∫‖u_c‖² dt
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
     barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
+    fault: float = 1.0  # −log(1 − max|e|/ρ after the first fault's onset): keep the envelope after a fault
     kappa: float = 100.0  # dynamic parts of (26)
     kappa_margin: float = 0.01
     stiffness: float = 100.0
@@ -37,6 +40,14 @@ class ObjectiveWeights:
     cvar: float = 0.5
     cvar_alpha: float = 0.25
     mu2: float = 10.0
+
+
+FAULT_EPS = 1e-3  # the fault barrier is −log(10⁻³/(1 + 10⁻³)) ≈ 6.9 at the band
+
+OBJECTIVES = {
+    "fault_tolerance": ObjectiveWeights(),  # issue 13: the envelope kept after a fault's onset counts
+    "tracking": ObjectiveWeights(fault=0.0),  # the earlier objective: tracking, effort and the barrier only
+}
 
 
 def with_envelope(scenarios, raw):
@@ -79,12 +90,15 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
         # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit
         "saturation": jnp.log1p(metrics.int_du2 / reference["int_uc2"]),
         "barrier": -jnp.log1p(-excess),
+        # smooth up to y = 1 (a rollout ends at the band, so its valid part has y < 1): its gradient
+        # reaches the draws that are lost after a fault, where a clipped barrier would be flat
+        "fault": -jnp.log1p(-jnp.clip(metrics.max_ratio_after_onset, 0.0, 1.0) / (1.0 + FAULT_EPS)),
         "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
         + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
         "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
     }
     total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
-             + w.barrier * terms["barrier"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
+             + w.barrier * terms["barrier"] + w.fault * terms["fault"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
     return terms, total
 
 

@@ -15,9 +15,11 @@ import numpy as np
 import optax
 
 from uasnn_jax import SamplerSpec, paper_gains, sample_scenarios
+from uasnn_jax.analysis import sample_feasible
+from uasnn_jax.sim import SPEC_PRESETS
 from uasnn_jax.output import jsonable, write_json, write_npz_atomic
 
-from .objective import ObjectiveWeights, batch_metrics, objective, reference_values, with_envelope
+from .objective import OBJECTIVES, batch_metrics, objective, reference_values, with_envelope
 from .params import Margins, RawParams, initial_raw, to_gains
 
 
@@ -25,7 +27,7 @@ from .params import Margins, RawParams, initial_raw, to_gains
 class TuneConfig:
     iterations: int = 200
     batch: int = 32
-    heldout: int = 256
+    heldout: int = 4096  # held-out draws (within the budget when within_budget)
     seed: int = 0
     learning_rate: float = 0.05
     clip: float = 1.0  # global-norm gradient clipping
@@ -34,8 +36,11 @@ class TuneConfig:
     mode: str = "reverse"  # or "forward" (jacfwd, 36 directions)
     tune_envelope: bool = False  # also train k and t_f of (5)
     save_every: int = 10  # iterations between checkpoints
-    current_amplitude: tuple = (0.0, 0.6)  # training/held-out currents (feasible range)
-    initial_error: tuple = (0.3, 0.85)  # |e(0)|/ρ₀: clear of the band's edge, where r (and stiffness) explodes
+    objective: str = "fault_tolerance"  # the weights of ``OBJECTIVES`` ("tracking": the earlier objective)
+    spec_preset: str = "fault_tolerance"  # the sampler's ranges (``SPEC_PRESETS``)
+    within_budget: bool = True  # train and evaluate on draws within the thrust budget only (margin ≥ 0)
+    current_amplitude: tuple | None = None  # overrides of the preset's ranges (None: the preset's)
+    initial_error: tuple | None = None
     fixed_batch: bool = False  # True: the same training batch every iteration
 
     def __post_init__(self):
@@ -44,6 +49,10 @@ class TuneConfig:
         for name in ("iterations", "batch", "heldout", "checkpoint_every", "save_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective: unknown value {self.objective!r}; choose one of {sorted(OBJECTIVES)}")
+        if self.spec_preset not in SPEC_PRESETS:
+            raise ValueError(f"spec_preset: unknown value {self.spec_preset!r}; choose one of {sorted(SPEC_PRESETS)}")
         for name in ("learning_rate", "clip"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
@@ -57,8 +66,18 @@ class TuneConfig:
         return max(k for k in range(1, min(self.checkpoint_every, n) + 1) if n % k == 0)
 
     def spec(self) -> SamplerSpec:
-        return SamplerSpec(duration=self.duration, current_amplitude=self.current_amplitude,
-                           initial_error=self.initial_error)
+        overrides = {k: tuple(v) for k, v in (("current_amplitude", self.current_amplitude),
+                                              ("initial_error", self.initial_error)) if v is not None}
+        return dataclasses.replace(SPEC_PRESETS[self.spec_preset], duration=self.duration, **overrides)
+
+    def draw(self, key, n):
+        """n scenarios of the spec from ``key`` (within the budget when ``within_budget``) and their draws."""
+        if self.within_budget:
+            return sample_feasible(key, n, self.spec())
+        return _sample(key, n, self.spec())
+
+
+_sample = jax.jit(sample_scenarios, static_argnums=(1, 2))
 
 
 def keys(cfg: TuneConfig):
@@ -167,16 +186,23 @@ def _load_checkpoint(path, raw, opt_state, record, target_iterations):
     return meta["iteration"], raw, opt_state, meta["history"]
 
 
-def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins(), resume=False,
-          stop_after=None, log=print):
-    """Optimise the gains; returns (raw params, history). ``stop_after`` interrupts (for tests)."""
+def training_reference(cfg: TuneConfig) -> dict:
+    """The objective's normalisers: the paper gains' mean ∫‖ε‖² and ∫‖u_c‖² on a batch of their own key."""
+    train_key, _ = keys(cfg)
+    ref_batch, _ = cfg.draw(jax.random.fold_in(train_key, 2**31 - 1), cfg.batch)
+    return {k: float(jnp.mean(v)) for k, v in reference_values(batch_metrics(ref_batch, paper_gains())).items()}
+
+
+def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False, stop_after=None, log=print):
+    """Optimise the gains; returns (raw params, history). ``weights``: default the objective
+    ``cfg.objective`` names (``OBJECTIVES``). ``stop_after`` interrupts (for tests)."""
+    weights = OBJECTIVES[cfg.objective] if weights is None else weights
     out = Path(out)
     train_key, _ = keys(cfg)
-    spec = cfg.spec()
     start_gains = paper_gains()
     envelope = None
     if cfg.tune_envelope:
-        env = sample_scenarios(train_key, 1, spec)[0].envelope
+        env = sample_scenarios(train_key, 1, cfg.spec())[0].envelope
         envelope = (env.k[0], env.tf[0])
     raw = initial_raw(start_gains, margins, envelope)
     opt = make_optimizer(cfg)
@@ -187,14 +213,11 @@ def train(cfg: TuneConfig, out, *, weights=ObjectiveWeights(), margins=Margins()
         first, raw, opt_state, history = _load_checkpoint(out, raw, opt_state, config_record, cfg.iterations)
         log(f"resumed at iteration {first} of {cfg.iterations}")
     out.mkdir(parents=True, exist_ok=True)
-    ref_batch, _ = sample_scenarios(jax.random.fold_in(train_key, 2**31 - 1), cfg.batch, spec)
-    ref_metrics = batch_metrics(ref_batch, start_gains)
-    reference = {k: float(jnp.mean(v)) for k, v in reference_values(ref_metrics).items()}
+    reference = training_reference(cfg)
     grad = gradient_fn(cfg, weights, margins)
-    sample = jax.jit(sample_scenarios, static_argnums=(1, 2))
     t0 = time.perf_counter()
     for it in range(first, cfg.iterations):
-        scenarios, _ = sample(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch, spec)
+        scenarios, _ = cfg.draw(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch)
         (value, (terms, total, metrics)), g = grad(raw, scenarios, reference)
         updates, opt_state = opt.update(g, opt_state, raw)
         record = {
@@ -230,7 +253,7 @@ def evaluate_scenarios(cfg: TuneConfig, raw: RawParams | None = None):
     """The held-out scenarios (``cfg.heldout`` of them, from the held-out key) and their parameters;
     with a trained envelope, the tuned k and t_f are applied."""
     _, held_key = keys(cfg)
-    scenarios, params = sample_scenarios(held_key, cfg.heldout, cfg.spec())
+    scenarios, params = cfg.draw(held_key, cfg.heldout)
     if raw is not None and raw.log_k is not None:
         scenarios = with_envelope(scenarios, raw)
     return scenarios, params

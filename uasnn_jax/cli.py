@@ -170,13 +170,17 @@ def cmd_montecarlo(args) -> int:
 
 
 def cmd_tune(args) -> int:
+    from tuning.es import ESConfig
     from tuning.report import tune_study
     from tuning.train import TuneConfig
 
     cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
                      learning_rate=args.lr, duration=args.duration, mode=args.mode,
-                     tune_envelope=args.tune_envelope)
-    tune_study(cfg, out=args.out, resume=args.resume, force=args.force)
+                     tune_envelope=args.tune_envelope, objective=args.objective, spec_preset=args.spec,
+                     within_budget=not args.all_draws)
+    tune_study(cfg, out=args.out, resume=args.resume, force=args.force, es=ESConfig(population=args.es_population,
+                                                                                     seed=args.seed),
+               baseline=not args.no_baseline, resolve=args.resolve)
     return 0
 
 
@@ -267,7 +271,17 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="gradient gain tuning under the Lyapunov conditions (26)")
     t.add_argument("--iterations", type=_positive_int, default=200, help="optimiser iterations (default 200)")
     t.add_argument("--batch", type=_positive_int, default=32, help="training scenarios per iteration (default 32)")
-    t.add_argument("--heldout", type=_positive_int, default=256, help="held-out scenarios (default 256)")
+    t.add_argument("--heldout", type=_positive_int, default=4096,
+                   help="held-out draws, within the thrust budget unless --all-draws (default 4096)")
+    t.add_argument("--objective", default="fault_tolerance", choices=["fault_tolerance", "tracking"],
+                   help="fault_tolerance (with the after-onset barrier) or tracking (the earlier objective)")
+    t.add_argument("--spec", default="fault_tolerance", choices=["fault_tolerance", "wide"],
+                   help="sampler preset of the training and held-out draws (default fault_tolerance)")
+    t.add_argument("--all-draws", action="store_true", help="train and evaluate on all draws, not only within budget")
+    t.add_argument("--no-baseline", action="store_true", help="skip the gradient-free (ES) baseline")
+    t.add_argument("--es-population", type=_positive_int, default=8, help="ES perturbations per iteration (default 8)")
+    t.add_argument("--resolve", type=_non_negative_int, default=256,
+                   help="held-out boundary draws per flight rerun at dt/5 (default 256)")
     t.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     t.add_argument("--lr", type=float, default=0.05, help="peak learning rate of Adam (default 0.05)")
     t.add_argument("--duration", type=float, default=DURATION, help=f"horizon per rollout in s (default {DURATION:g})")

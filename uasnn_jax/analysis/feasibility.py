@@ -84,4 +84,29 @@ def feasibility(scenarios, grid_step=GRID_STEP, chunk=CHUNK) -> dict:
             "worst_k": np.concatenate(worst)}
 
 
-__all__ = ["tracking_demand", "worst_effectiveness_loss", "feasibility", "GRID_STEP"]
+__all__ = ["tracking_demand", "worst_effectiveness_loss", "feasibility", "sample_feasible", "GRID_STEP"]
+
+
+def sample_feasible(key, n, spec, controller="tsppc", dtype=None, oversample=1.25):
+    """n draws of ``spec`` within the thrust budget (``budget_margin`` ≥ 0), for studies that ask
+    what the controller loses (training and held-out sets of the tuning). Draws
+    ``ceil(oversample·n) + 8`` candidates from ``key`` (then from ``fold_in(key, 1)``, … while
+    too few are feasible) and keeps the first n feasible ones in order: deterministic for a key.
+    Returns (scenarios, params), params with ``budget_margin`` added."""
+    from ..sim.sampling import sample_scenarios
+
+    kept, params, round_ = [], [], 0
+    while sum(len(p["budget_margin"]) for p in params) < n:
+        m = int(np.ceil(oversample * n)) + 8
+        sc, p = sample_scenarios(jax.random.fold_in(key, round_) if round_ else key, m, spec, controller, dtype)
+        margin = feasibility(sc)["budget_margin"]
+        idx = np.flatnonzero(margin >= 0)
+        kept.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], sc))
+        params.append({**{k: np.asarray(v)[idx] for k, v in p.items()}, "budget_margin": margin[idx]})
+        round_ += 1
+        if round_ > 20:
+            raise ValueError(f"sample_feasible: fewer than {n} draws within the budget after 20 rounds; the spec's "
+                             "ranges are mostly beyond the thrust budget")
+    cat = lambda *xs: np.concatenate(xs)[:n]
+    scenarios = jax.tree_util.tree_map(lambda *xs: jnp.asarray(cat(*xs)), *kept)
+    return scenarios, {k: cat(*[p[k] for p in params]) for k in params[0]}

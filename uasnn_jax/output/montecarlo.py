@@ -108,11 +108,11 @@ def render_report(stats: dict, result: MonteCarloResult) -> str:
     for label, st in stats["flights"].items():
         lines.append(f"| {label} | " + " | ".join(str(st["outcomes"][c]) for c in TAXONOMY) + " |")
     lines += ["", "## Verdict check (boundary draws rerun at dt/5)", "",
-              "| flight | boundary draws | rerun | agree | agreement | lost only at dt | kept only at dt |",
+              "| flight | boundary draws | rerun | agree | agreement | kept at dt, lost at dt/5 | lost at dt, kept at dt/5 |",
               "|---|---|---|---|---|---|---|"]
     for label, st in stats["flights"].items():
         v = st["verdict_check"]
         lines.append(f"| {label} | {v['boundary_draws']} | {v['rerun']} | {v['agree']} | {v['agreement']:.4f} | "
-                     f"{v['lost_only_at_dt']} | {v['kept_only_at_dt']} |")
+                     f"{v['kept_at_dt_lost_at_fine']} | {v['lost_at_dt_kept_at_fine']} |")
     lines += ["", "Outcome and field definitions: docs/montecarlo.md.", ""]
     return "\n".join(lines)

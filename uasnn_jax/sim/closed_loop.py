@@ -31,6 +31,7 @@ class LoopConstants:
     lo: jnp.ndarray  # (6,) band of z = e/ρ, (4)
     hi: jnp.ndarray
     sign0: jnp.ndarray  # (6,) branch of (4): the sign of e(0)
+    first_onset: jnp.ndarray  # () the earliest onset of a fault with severity > 0 (inf: no fault)
 
 
 def loop_constants(sc) -> LoopConstants:
@@ -44,6 +45,7 @@ def loop_constants(sc) -> LoopConstants:
         lo=lo,
         hi=hi,
         sign0=branch(e0),
+        first_onset=jnp.min(jnp.where(sc.fault.severity > 0, sc.fault.onset, jnp.inf), axis=0),
     )
 
 

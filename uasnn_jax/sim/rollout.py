@@ -29,6 +29,10 @@ from .validation import SINGULAR_MARGIN, check_gains, check_scenario, is_concret
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
 RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negative real axis (docs/model.md §4)
+# a step whose stiffness indicator at its start exceeds a threshold is taken as that many RK4 steps of
+# dt / count (docs/model.md §8): (threshold, count), the second level overriding the first
+SUBSTEPPING = ((2.0, 8), (16.0, 64))
+SECOND_LEVEL_SLOTS = 8  # in a batch, the stiffest scenarios (at most this many per step) get the second level
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
 
@@ -57,6 +61,7 @@ class Metrics:
     n_valid: jnp.ndarray  # steps counted
     t_last: jnp.ndarray  # last valid time
     max_ratio: jnp.ndarray  # max_t,i |e_i|/ρ_i on the bound's side
+    max_ratio_after_onset: jnp.ndarray  # the same from the first fault's onset on (0: no fault, or never reached)
     min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
     last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
     final_abs_error: jnp.ndarray  # (6,)
@@ -69,6 +74,7 @@ class Metrics:
     kappa3: jnp.ndarray
     stiffness: jnp.ndarray  # max_t,i dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ)
     stiff_since: jnp.ndarray  # first t with stiffness > RK4_STABILITY_LIMIT (inf: never)
+    substepped_steps: jnp.ndarray  # steps taken as several RK4 steps (``SUBSTEPPING``)
     ratio_when_stiff: jnp.ndarray  # max_i |e_i|/ρ_i at that time: how far inside the band (0: never)
     za_norm_max: jnp.ndarray
     int_epsilon2: jnp.ndarray  # ∫ ‖ε‖² dt
@@ -141,23 +147,28 @@ def _initial_metrics(like, gains):
     zero = jnp.zeros(like.shape, like.dtype)
     vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
-        n_valid=zero, t_last=zero, max_ratio=zero,
+        n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
         min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), final_abs_error=vec(0.0),
         saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
         kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
         kappa3=kappa3(gains) + zero, stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
-        ratio_when_stiff=zero, za_norm_max=zero,
+        ratio_when_stiff=zero, substepped_steps=zero, za_norm_max=zero,
         int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
     )
 
 
-def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
+def stiffness_indicator(dt, r, gains):
+    """dt · max_i r_i max(K₁ᵢ, K₂ᵢ, λᵢ): the fastest rate of the observer and s-loops times dt (§4)."""
+    return dt * jnp.max(r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
+
+
+def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid, substepped):
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
     abs_e = jnp.abs(obs.e)
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
-    stiff = dt * jnp.max(obs.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
+    stiff = stiffness_indicator(dt, obs.r, gains)
     past_t0 = obs.t >= cfg.observer_t0
     first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
@@ -166,6 +177,9 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
         n_valid=m.n_valid + w,
         t_last=keep(obs.t, m.t_last),
         max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio, axis=0)), m.max_ratio),
+        max_ratio_after_onset=jnp.where(valid & (obs.t >= const.first_onset),
+                                        jnp.maximum(m.max_ratio_after_onset, jnp.max(ratio, axis=0)),
+                                        m.max_ratio_after_onset),
         min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
         final_abs_error=keep(abs_e, m.final_abs_error),
@@ -179,6 +193,7 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid):
         stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
         stiff_since=jnp.where(first_stiff, obs.t, m.stiff_since),
         ratio_when_stiff=jnp.where(first_stiff, jnp.max(ratio, axis=0), m.ratio_when_stiff),
+        substepped_steps=m.substepped_steps + w * substepped,
         za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
         int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
         int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
@@ -265,6 +280,42 @@ def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEP
     return best * save_every
 
 
+def _substeps(t, state, z_a, sc, gains, const, count) -> LoopState:
+    """The state after one step taken as ``count`` RK4 steps of dt / count (the time-only signals
+    evaluated at the sub-stage times, z_a held as in every step): docs/model.md §8."""
+    h = sc.dt / count
+    rhs = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
+    return jax.lax.fori_loop(0, count, lambda k, x: rk4_step(rhs, t + k * h, x, h)[0], state)
+
+
+def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
+    """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``). Each level runs only
+    when some alive scenario needs it (``lax.cond``); in a batch (batch-last arrays) the second
+    level is taken for the ``SECOND_LEVEL_SLOTS`` stiffest scenarios only, gathered into a small
+    batch, so its cost stays bounded however large the batch."""
+    (t1, n1), (t2, n2) = SUBSTEPPING
+    alive = carry.status.alive
+    need1, need2 = alive & (stiff > t1), alive & (stiff > t2)
+    args = (carry.state, carry.z_a, sc, gains, const)
+    x_new = jax.lax.cond(jnp.any(need1), lambda: _hold(need1, _substeps(t, *args, n1), x_new), lambda: x_new)
+    if jnp.ndim(stiff) == 0:
+        return jax.lax.cond(need2, lambda: _substeps(t, *args, n2), lambda: x_new)
+    size = stiff.shape[-1]
+    _, idx = jax.lax.top_k(jnp.where(need2, stiff, -1.0), min(SECOND_LEVEL_SLOTS, size))
+    take = lambda tree, index: jax.tree_util.tree_map(
+        lambda x: jnp.take(x, index, axis=-1) if jnp.ndim(x) and x.shape[-1] == size else x, tree)
+    # where each scenario sits in the gathered batch (gathers only, no scatter: XLA:CPU's fusion
+    # emitter mis-compiles a scatter inside this cond with multi-output fusion on)
+    hit = idx[:, None] == jnp.arange(size)[None, :]  # (slots, B)
+    slot, chosen = jnp.argmax(hit, axis=0), jnp.any(hit, axis=0) & need2
+
+    def second_level():
+        x_sub = _substeps(take(t, idx), *take(args, idx), n2)
+        return _hold(chosen, jax.tree_util.tree_map(lambda x: jnp.take(x, slot, axis=-1), x_sub), x_new)
+
+    return jax.lax.cond(jnp.any(need2), second_level, lambda: x_new)
+
+
 def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
     """The scan. Every array is components first, batch last (see ``physics.linalg``):
     ``sc.dt`` is () for one scenario or (B,) for a structure-of-arrays batch.
@@ -288,6 +339,9 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         t = i.astype(dt.dtype) * dt
         rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
         x_new, out = rk4_step(rhs, t, carry.state, dt, (sig0, sig_half, sig1))
+        stiff = stiffness_indicator(dt, out.r, gains)
+        x_new = _substepped(t, carry, sc, gains, const, stiff, x_new)
+        substep = carry.status.alive & (stiff > SUBSTEPPING[0][0])
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)
@@ -295,7 +349,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, z_a=carry.z_a,
                           kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
                           alive=carry.status.alive)
-        metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive)
+        metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive, substep)
         status = _end_of_rollout(carry.status, x_new, t + dt, sig1, sc, const)
         new = Carry(state=_hold(status.alive, x_new, carry.state), z_a=_hold(status.alive, z_a_new, carry.z_a),
                     status=status, metrics=metrics)
@@ -365,7 +419,7 @@ def _start_linearisation(sc, gains):
         x0 = initial_state(sc, gains, const)
         t0, z_a = jnp.zeros_like(sc.dt), jnp.zeros_like(sc.eta0)
         _, out = closed_loop_rhs(t0, x0, z_a, sc, gains, const)
-        stiff = sc.dt * jnp.max(out.r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam))
+        stiff = stiffness_indicator(sc.dt, out.r, gains)
         flat, unravel = ravel_pytree(x0)
         field = lambda v: ravel_pytree(closed_loop_rhs(t0, unravel(v), z_a, sc, gains, const)[0])[0]
         return stiff, jax.jacfwd(field)(flat)

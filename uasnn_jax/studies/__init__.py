@@ -1,7 +1,8 @@
 """Studies: the paper's Section V and the Monte Carlo study, as typed results (no files)."""
 
-from .montecarlo import Flight, MonteCarloResult, default_flights, run_montecarlo, study_statistics
+from .montecarlo import (TAXONOMY, Flight, MonteCarloResult, default_flights, first_onset, outcome, run_montecarlo,
+                         study_statistics)
 from .paper import Case, CaseRun, PaperResult, run_paper
 
-__all__ = ["Flight", "MonteCarloResult", "default_flights", "run_montecarlo", "study_statistics", "Case", "CaseRun",
+__all__ = ["TAXONOMY", "first_onset", "outcome", "Flight", "MonteCarloResult", "default_flights", "run_montecarlo", "study_statistics", "Case", "CaseRun",
            "PaperResult", "run_paper"]

@@ -4,9 +4,11 @@ draws (common random numbers), and its statistics (no files: ``uasnn_jax.output.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..analysis.feasibility import feasibility
@@ -15,16 +17,28 @@ from ..analysis.summary import Summary
 from ..control.gains import Gains, paper_gains
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
 from ..sim.runner import CHUNK_SIZE, run_rollouts
-from ..sim.sampling import SamplerSpec, sample_scenarios
+from .._pytree import replace
+from ..analysis.feasibility import sample_feasible
+from ..sim.sampling import SamplerSpec, sample_scenarios, scenario_of_draw
 
 
 @dataclasses.dataclass(frozen=True)
 class Flight:
-    """One arm of the study: a label, the controller (a ``CONTROLLERS`` name) and its gains."""
+    """One arm of the study: a label, the controller (a ``CONTROLLERS`` name), its gains, and
+    optionally the envelope's k and t_f of (5) (6-vectors) in place of the spec's preset."""
 
     label: str
     controller: str
     gains: Gains
+    envelope: tuple | None = None  # (k, t_f)
+
+    def scenarios(self, scenarios):
+        """``scenarios`` with this flight's envelope (unchanged without one)."""
+        if self.envelope is None:
+            return scenarios
+        env = scenarios.envelope
+        k, tf = (jnp.broadcast_to(jnp.asarray(v, env.k.dtype), env.k.shape) for v in self.envelope)
+        return replace(scenarios, envelope=replace(env, k=k, tf=tf))
 
 
 def default_flights(gains=None):
@@ -104,10 +118,11 @@ def outcome(s: Summary, margin, onset, unresolved) -> np.ndarray:
 
 
 def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=None, chunk_size=CHUNK_SIZE, devices=None,
-                   progress=None, resolve=1024) -> MonteCarloResult:
+                   progress=None, resolve=1024, within_budget=False) -> MonteCarloResult:
     """Every flight on the same n draws of ``spec`` from ``PRNGKey(seed)``, the feasibility margin of
     every draw, and the verdict check: up to ``resolve`` boundary draws per flight (all of them if
     there are fewer; else a sample stratified by verdict and fault type) rerun at dt / 5.
+    ``within_budget``: n draws within the thrust budget (``analysis.sample_feasible``) instead.
 
     ``progress(label, done, total, seconds)`` is called after every chunk."""
     flights = tuple(flights or default_flights())
@@ -116,7 +131,11 @@ def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=No
     summaries, wall, params, resolutions, feasible = {}, {}, None, {}, None
     rng = np.random.default_rng(seed)
     for f in flights:
-        scenarios, params = sample_scenarios(key, n, spec, controller=f.controller)
+        if within_budget:
+            scenarios, params = sample_feasible(key, n, spec, controller=f.controller)
+        else:
+            scenarios, params = sample_scenarios(key, n, spec, controller=f.controller)
+        scenarios = f.scenarios(scenarios)
         if feasible is None:
             feasible = feasibility(scenarios)
         report = None if progress is None else (lambda d, t, s, label=f.label: progress(label, d, t, s))
@@ -127,9 +146,9 @@ def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=No
         strata = np.asarray(params["fault_type"]) * 2 + s.success
         rerun = stratified_sample(rng, strata, boundary, resolve)
         fine_success = np.zeros(0, bool)
-        if rerun.size:
-            fine, _ = sample_scenarios(key, n, fine_spec, controller=f.controller)
-            part = jax.tree_util.tree_map(lambda x: np.asarray(x)[rerun], fine)
+        if rerun.size:  # the same draws, rebuilt at dt / RESOLVE_FACTOR
+            build = functools.partial(scenario_of_draw, spec=fine_spec, controller=f.controller)
+            part = f.scenarios(jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rerun]) for k, v in params.items()}))
             report = None if progress is None else (lambda d, t, s, label=f"{f.label} at dt/{RESOLVE_FACTOR}":
                                                     progress(label, d, t, s))
             fine_success = Summary.of(run_rollouts(part, f.gains, chunk_size=chunk_size, devices=devices,
@@ -189,8 +208,8 @@ def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution) 
             "dt": float(np.max(s.dt)), "dt_fine": resolution.dt_fine, "boundary_draws": int(resolution.boundary.sum()),
             "rerun": int(resolution.rerun.size), "agree": int(agree.sum()),
             "agreement": float(agree.mean()) if agree.size else float("nan"),
-            "lost_only_at_dt": int((rerun_ok & ~resolution.fine_success).sum()),
-            "kept_only_at_dt": int((~rerun_ok & resolution.fine_success).sum()),
+            "kept_at_dt_lost_at_fine": int((rerun_ok & ~resolution.fine_success).sum()),
+            "lost_at_dt_kept_at_fine": int((~rerun_ok & resolution.fine_success).sum()),
         },
         "max_ratio": percentiles(s.metrics.max_ratio),
         "settling_time_max": percentiles(s.settling_time_max),
