@@ -9,9 +9,11 @@ from nbclient import NotebookClient
 from helpers import SHORT
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+# the tuning notebook compiles its own gradient program in the kernel (≈ 1–2 min on 2 cores): slow
+EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if "tuning" in p.name else p for p in NOTEBOOKS]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", EXECUTED, ids=lambda p: p.name)
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("UASNN_NB_DURATION", str(SHORT))  # the tests' horizon: compiled rollouts are shared
     monkeypatch.setenv("UASNN_NB_SMALL", "1")

@@ -17,11 +17,12 @@ from uasnn_jax.output.records import result_folder
 # --- checks inside the trace ------------------------------------------------------------------
 
 _flown = jax.jit(jax.vmap(lambda sc, g: u.simulate(sc, g, metrics_only=True)))  # validation cannot run here
+CHECKED = 1.0  # s: the in-trace checks act at t = 0; under vmap every sub-stepping level runs, so keep it short
 
 
 def _bad_cases(rng, n):
     """n (scenario, gains, what) triples, each with one random field set to a random bad value."""
-    good = short_scenario("straight", "abrupt")
+    good = short_scenario("straight", "abrupt", duration=CHECKED)
     eta_d0 = np.asarray(good.eta0) - np.asarray(u.sim.PAPER_INITIAL_ERROR)
     cases = []
     for _ in range(n):
@@ -61,7 +62,7 @@ def test_random_bad_inputs_give_an_error_or_an_invalid_flag_never_a_nan():
     for sc, g, what in cases[:60]:  # eager: the message names the field
         with pytest.raises(ValueError, match=r"gains\.|dt|initial error|non-finite|eta0|nu0"):
             u.simulate(sc, g, metrics_only=True)
-    good = short_scenario("straight", "abrupt")
+    good = short_scenario("straight", "abrupt", duration=CHECKED)
     scenarios = u.stack_scenarios([good] + [c[0] for c in cases])
     gains = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), GAINS, *[c[1] for c in cases])
     ro = _flown(scenarios, gains)
