@@ -29,7 +29,7 @@ def test_sampler_respects_ranges(sampled):
     sev = np.asarray(p["fault_severity"])
     assert np.all(sev[~faulty] == 0) and np.all((sev[faulty] >= 0.1) & (sev[faulty] <= 1.0))
     onset = np.asarray(p["fault_onset"])
-    assert onset.min() >= 5 and onset.max() <= 80
+    assert onset.min() >= SAMPLER.onset[0] and onset.max() <= SAMPLER.onset[1]
     thr = np.asarray(p["fault_thruster"])
     assert thr.min() == 0 and thr.max() == 7
     second = np.asarray(p["second_fault_thruster"])
@@ -41,9 +41,9 @@ def test_sampler_respects_ranges(sampled):
     others[np.arange(len(thr)), thr] = False
     assert np.all(k[~has_second][others[~has_second]] == 0.0)
     A = np.asarray(p["current_amplitude"])
-    assert A.min() >= 0 and A.max() <= 1.0
-    e0 = np.abs(np.asarray(p["initial_error"])) / 1.8
-    assert e0.min() >= 0.3 - 1e-12 and e0.max() <= 0.95 + 1e-12
+    assert A.min() >= SAMPLER.current_amplitude[0] and A.max() <= SAMPLER.current_amplitude[1]
+    e0 = np.abs(np.asarray(p["initial_error"])) / 1.8  # ρ₀ of the table3 envelope
+    assert e0.min() >= SAMPLER.initial_error[0] - 1e-12 and e0.max() <= SAMPLER.initial_error[1] + 1e-12
     assert np.abs(np.asarray(p["initial_error"])[:, 4]).max() <= 1.5
     for name in ("model_error_mass", "model_error_damping_linear", "model_error_added_mass"):
         d = np.asarray(p[name])

@@ -74,6 +74,7 @@ def test_save_every_and_metrics_only_agree(straight_incipient):
     assert_trees_close(full.status, lean.status)
 
 
+@pytest.mark.slow  # under vmap every sub-stepping level runs (a cond becomes a select); the SoA test below covers vmap
 def test_vmap_equals_python_loop():
     kw = dict(duration=SHORT)
     scenarios = [

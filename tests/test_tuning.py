@@ -80,6 +80,7 @@ def test_barrier_is_measured_from_the_starting_ratio():
     assert float(at_start["barrier"][1]) == pytest.approx(-np.log1p(-float(metrics.max_ratio[1])), rel=1e-12)
 
 
+@pytest.mark.slow  # forward mode compiles its own (36-direction) program: ≈ 40 s on 2 cores
 def test_forward_and_reverse_gradients_agree():
     scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), TINY.batch, TINY.spec())
     reference = {"int_epsilon2": 1.0, "int_uc2": 1e4}
