@@ -130,8 +130,9 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
         "no held-out rollout diverged or singular": t["diverged"] + t["singular"],
     }
     verdicts = {
-        "within-budget losses after a fault's onset at least halved": after["tuned"] <= ACCEPTANCE["after_fault_cut"]
-        * after["paper"] and (after["paper"] > 0 or after["tuned"] == 0),
+        # None: not testable (the paper gains lose nothing after an onset: there is nothing to halve)
+        "within-budget losses after a fault's onset at least halved": None if after["paper"] == 0 and after["tuned"] == 0
+        else after["tuned"] <= ACCEPTANCE["after_fault_cut"] * after["paper"],
         "mean ∫‖ε‖² cut ≥ 30 %": checks["mean ∫‖ε‖² cut ≥ 30 %"] >= ACCEPTANCE["tracking_cut"],
         "effort ∫‖u_c‖² rise ≤ 20 %": checks["effort ∫‖u_c‖² rise ≤ 20 %"] <= ACCEPTANCE["effort_rise"],
         "κ₁, κ₂, κ₃ > 0 on every held-out rollout": checks["κ₁, κ₂, κ₃ > 0 on every held-out rollout"] > 0,
@@ -236,7 +237,8 @@ def _markdown(r):
     for k, v in r["acceptance"].items():
         value = v["value"]
         shown = f"{value[0]} vs {value[1]}" if isinstance(value, (list, tuple)) else f(value)
-        lines.append(f"| {k} | {shown} | **{'holds' if v['holds'] else 'fails'}** |")
+        verdict = "not testable (nothing to halve)" if v["holds"] is None else "holds" if v["holds"] else "fails"
+        lines.append(f"| {k} | {shown} | **{verdict}** |")
     b = r["best_of_many"]
     lines += ["", f"Best of many: each of the {len(b['draws'])} draws lost after a fault's onset by some flight, flown "
               f"with {b['gain_sets']} gain sets around the paper and tuned gains: {b['saved_by_some_set']} kept by at "
