@@ -15,7 +15,7 @@ from jax.flatten_util import ravel_pytree
 
 from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, run_rollouts, simulate
 from uasnn_jax.analysis import percentiles
-from uasnn_jax.output import (flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
+from uasnn_jax.output import (fault_penalty_rows, flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
                               write_npz_atomic, write_text_atomic)
 from uasnn_jax.physics import FAULT_TYPES
 from uasnn_jax.sim import scenario_of_draw
@@ -210,11 +210,7 @@ def _markdown(r):
                      + f" | {wb['lost_after_fault_onset']} |")
     lines += ["", "| flight | " + " | ".join(f"fault penalty, {t}" for t in FAULT_TYPES[1:]) + " |",
               "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
-    for label in flights:
-        pen = mcs["flights"][label]["within_budget"]["fault_penalty"]
-        lines.append(f"| {label} | " + " | ".join(
-            f"{pen[t]['difference']:+.4f} [{pen[t]['interval_95'][0]:+.4f}, {pen[t]['interval_95'][1]:+.4f}]"
-            for t in FAULT_TYPES[1:]) + " |")
+    lines += fault_penalty_rows({label: mcs["flights"][label] for label in flights})
     lines += ["", "## Paired (same draws; exact McNemar)", "",
               "| pair | both kept | only first | only second | neither | p |", "|---|---|---|---|---|---|"]
     for pair, d in mcs["paired"].items():

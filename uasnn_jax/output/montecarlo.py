@@ -73,6 +73,13 @@ def write_montecarlo(result: MonteCarloResult, out, config: dict, force=False):
     return stats
 
 
+def fault_penalty_rows(flight_stats: dict) -> list:
+    """Markdown rows `| flight | penalty [interval] | …` of every flight's within-budget fault penalty."""
+    cell = lambda d: f"{d['difference']:+.4f} [{d['interval_95'][0]:+.4f}, {d['interval_95'][1]:+.4f}]"
+    return [f"| {label} | " + " | ".join(cell(st["within_budget"]["fault_penalty"][t]) for t in FAULT_TYPES[1:]) + " |"
+            for label, st in flight_stats.items()]
+
+
 def _pct(r):
     lo, hi = r["interval_95"]
     return f"{r['rate']:.4f} [{lo:.4f}, {hi:.4f}] (n = {r['n']})"
@@ -92,11 +99,7 @@ def render_report(stats: dict, result: MonteCarloResult) -> str:
                      + f" | {wb['lost_after_fault_onset']} |")
     lines += ["", "## Fault penalty (no-fault success − success with the fault; within budget, Newcombe 95 %)", "",
               "| flight | " + " | ".join(FAULT_TYPES[1:]) + " |", "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
-    for label, st in stats["flights"].items():
-        pen = st["within_budget"]["fault_penalty"]
-        lines.append(f"| {label} | " + " | ".join(
-            f"{pen[t]['difference']:+.4f} [{pen[t]['interval_95'][0]:+.4f}, {pen[t]['interval_95'][1]:+.4f}]"
-            for t in FAULT_TYPES[1:]) + " |")
+    lines += fault_penalty_rows(stats["flights"])
     lines += ["", "## Paired comparisons (same draws; exact McNemar)", "",
               "| pair | draws | both kept | only first | only second | neither | p |", "|---|---|---|---|---|---|---|"]
     for pair, d in stats["paired"].items():
