@@ -102,8 +102,12 @@ def test_tune_cli_writes_every_output(tmp_path):
     out = tmp_path / "tuning"
     assert main(["tune", "--iterations", "1", "--batch", "2", "--heldout", "2", "--duration", "1",
                  "--out", str(out)]) == 0
-    for name in ("tuned_gains.json", "history.csv", "loss_curve.png", "before_after.png", "comparison.md",
-                 "comparison.json", "config.json", "checkpoint.npz"):
+    for name in ("tuned_gains.json", "es_gains.json", "history.csv", "es_history.csv", "loss_curve.png",
+                 "before_after.png", "budget.png", "comparison.md", "comparison.json", "config.json",
+                 "checkpoint.npz", "heldout_metrics.npz"):
         assert (out / name).exists(), name
     result = json.loads((out / "comparison.json").read_text())
-    assert set(result["heldout"]) == {"paper", "tuned"} and len(result["acceptance"]) == 6
+    assert set(result["heldout"]["flights"]) == {"paper", "tuned", "es_baseline"} and len(result["acceptance"]) == 5
+    assert result["heldout"]["n"] == 2 and result["heldout"]["within_budget_only"]
+    assert set(result["heldout"]["montecarlo"]["paired"]) == {"paper vs tuned", "paper vs es_baseline",
+                                                              "tuned vs es_baseline"}
