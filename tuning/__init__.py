@@ -2,7 +2,7 @@
 
 from .objective import ObjectiveWeights, objective, scenario_losses
 from .params import Margins, RawParams, from_gains, initial_raw, to_gains
-from .train import TuneConfig, evaluate_scenarios, train
+from .train import TuneConfig, train
 
 __all__ = ["Margins", "RawParams", "to_gains", "from_gains", "initial_raw", "ObjectiveWeights", "objective",
-           "scenario_losses", "TuneConfig", "train", "evaluate_scenarios"]
+           "scenario_losses", "TuneConfig", "train"]

@@ -40,7 +40,7 @@ def _stats(gains, summary: Summary, scenarios, reference, weights):
     start = jax.vmap(initial_envelope_ratio)(scenarios)
     metrics = jax.tree_util.tree_map(jnp.asarray, summary.metrics)
     terms, total = scenario_losses(metrics, reference, start, weights, nominal_stiffness(gains, scenarios))
-    weight = {k: getattr(weights, "track" if k == "track" else k) for k in terms}
+    weight = {k: getattr(weights, k) for k in terms}
     pct = lambda x: percentiles(x, (50, 90, 99))
     m = summary.metrics
     return {

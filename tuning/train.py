@@ -19,8 +19,8 @@ from uasnn_jax.analysis import sample_feasible
 from uasnn_jax.sim import SPEC_PRESETS
 from uasnn_jax.output import jsonable, write_json, write_npz_atomic
 
-from .objective import OBJECTIVES, batch_metrics, objective, reference_values, with_envelope
-from .params import Margins, RawParams, initial_raw, to_gains
+from .objective import OBJECTIVES, batch_metrics, objective, reference_values
+from .params import Margins, initial_raw, to_gains
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,13 +247,3 @@ def write_history(path, history):
         writer = csv.DictWriter(fh, fieldnames=list(history[0]))
         writer.writeheader()
         writer.writerows(history)
-
-
-def evaluate_scenarios(cfg: TuneConfig, raw: RawParams | None = None):
-    """The held-out scenarios (``cfg.heldout`` of them, from the held-out key) and their parameters;
-    with a trained envelope, the tuned k and t_f are applied."""
-    _, held_key = keys(cfg)
-    scenarios, params = cfg.draw(held_key, cfg.heldout)
-    if raw is not None and raw.log_k is not None:
-        scenarios = with_envelope(scenarios, raw)
-    return scenarios, params

@@ -162,13 +162,13 @@ def stiffness_indicator(dt, r, gains):
     return dt * jnp.max(r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
 
 
-def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid, substepped):
+def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid, stiff):
+    """One step's reductions; ``stiff``: the step's stiffness indicator (computed once, in the step)."""
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
     abs_e = jnp.abs(obs.e)
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
-    stiff = stiffness_indicator(dt, obs.r, gains)
     past_t0 = obs.t >= cfg.observer_t0
     first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
@@ -193,7 +193,7 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid, subs
         stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
         stiff_since=jnp.where(first_stiff, obs.t, m.stiff_since),
         ratio_when_stiff=jnp.where(first_stiff, jnp.max(ratio, axis=0), m.ratio_when_stiff),
-        substepped_steps=m.substepped_steps + w * substepped,
+        substepped_steps=m.substepped_steps + w * (stiff > SUBSTEPPING[0][0]),
         za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
         int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
         int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
@@ -341,7 +341,6 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         x_new, out = rk4_step(rhs, t, carry.state, dt, (sig0, sig_half, sig1))
         stiff = stiffness_indicator(dt, out.r, gains)
         x_new = _substepped(t, carry, sc, gains, const, stiff, x_new)
-        substep = carry.status.alive & (stiff > SUBSTEPPING[0][0])
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)
@@ -349,7 +348,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, z_a=carry.z_a,
                           kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
                           alive=carry.status.alive)
-        metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive, substep)
+        metrics = _accumulate(carry.metrics, obs, sc, gains, const, cfg, carry.status.alive, stiff)
         status = _end_of_rollout(carry.status, x_new, t + dt, sig1, sc, const)
         new = Carry(state=_hold(status.alive, x_new, carry.state), z_a=_hold(status.alive, z_a_new, carry.z_a),
                     status=status, metrics=metrics)
