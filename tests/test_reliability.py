@@ -156,8 +156,11 @@ def test_ctrl_c_through_the_cli_keeps_previous_results(tmp_path):
     out.mkdir()
     (out / "metrics.npz").write_bytes(b"previous results")
     before = _snapshot(out)
-    proc = subprocess.Popen([sys.executable, "-m", "uasnn_jax.cli", "montecarlo", "--n", "64", "--duration", "20",
-                             "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default disposition in the child: a test run started in the background of a
+    # non-interactive shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
+    proc = subprocess.Popen([sys.executable, "-m", "uasnn_jax", "montecarlo", "--n", "64", "--duration", "20",
+                             "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert "flights" in proc.stdout.readline()  # running: the spec is read, the draws are being flown
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
@@ -166,6 +169,38 @@ def test_ctrl_c_through_the_cli_keeps_previous_results(tmp_path):
     assert lines == ["uasnn montecarlo: interrupted; no partial result was written"], err
     assert _snapshot(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mc"]
+
+
+def test_an_interrupt_that_native_code_swallowed_still_keeps_previous_results(tmp_path):
+    """A SIGINT whose KeyboardInterrupt is caught on its way (as JAX's callbacks and worker threads
+    can drop it) still keeps the result folder from being committed: the handler of
+    ``runtime.record_interrupts`` remembers it. In a child process (the flag is process-wide)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import os, signal
+        from uasnn_jax.runtime import interrupt_requested, record_interrupts
+        from uasnn_jax.output import result_folder
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        assert record_interrupts() and not interrupt_requested()
+        try:
+            with result_folder({str(tmp_path / "out")!r}, force=True) as tmp:
+                try:
+                    os.kill(os.getpid(), signal.SIGINT)
+                except KeyboardInterrupt:
+                    pass  # swallowed, as native code may
+                (tmp / "metrics.npz").write_bytes(b"partial")
+        except KeyboardInterrupt:
+            print("refused", interrupt_requested())
+    """)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "metrics.npz").write_bytes(b"previous results")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["refused", "True"], done.stderr
+    assert (tmp_path / "out" / "metrics.npz").read_bytes() == b"previous results"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
 def test_gains_file_round_trip_and_cli(tmp_path, capsys):

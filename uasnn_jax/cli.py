@@ -291,8 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .runtime import configure_cpu
+    from .runtime import configure_cpu, interrupt_requested, record_interrupts
 
+    record_interrupts()
     configure_cpu(warn=False)  # every core and XLA's multi-output fusion, before JAX starts (a no-op once it has)
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -306,7 +307,10 @@ def main(argv=None) -> int:
                                  "UASNN_PROCESS_ID)")
             initialize_distributed(args.coordinator, int(args.num_processes), int(args.process_id))
         _enable_precision(args)
-        return args.func(args)
+        code = args.func(args)
+        if interrupt_requested():  # a SIGINT that native code swallowed: the command did not finish as asked
+            raise KeyboardInterrupt
+        return code
     except ValueError as exc:  # bad values and bad input files
         print(f"{prefix} {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -319,5 +323,18 @@ def main(argv=None) -> int:
         return EXIT_INTERRUPTED
 
 
+def run() -> None:
+    """The console entry point (``uasnn``, ``python -m uasnn_jax``): ``main``'s exit code. After an
+    interruption the process ends at once (``os._exit``, the streams flushed): the temporary result
+    folder is already gone, and finalising the interpreter while XLA's worker threads still run the
+    interrupted computations can crash it (a segmentation fault instead of exit code 130)."""
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -18,6 +18,8 @@ ignored by the GPU backend and the fusion option is CPU-only, so the call is har
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import warnings
 
 MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"
@@ -75,3 +77,31 @@ def initialize_distributed(coordinator, num_processes, process_id):
         raise ValueError(f"coordinator: must be host:port, got {coordinator!r}")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+
+
+_interrupted = threading.Event()
+
+
+def record_interrupts() -> bool:
+    """In a process the project owns (the CLI): make SIGINT raise KeyboardInterrupt as Python's
+    default handler does, and also remember that it came, so that an interrupt swallowed on its
+    way through native code (JAX's callbacks and worker threads can drop the exception) still
+    keeps a result folder from being committed (``output.records.result_folder``) and still ends
+    the command with its interrupted exit code. A SIGINT that the parent set to be ignored stays
+    ignored. Returns whether the handler was installed."""
+    if threading.current_thread() is not threading.main_thread():
+        return False  # only the main thread may set a signal handler
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return False
+
+    def handler(signum, frame):
+        _interrupted.set()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    return True
+
+
+def interrupt_requested() -> bool:
+    """Whether a SIGINT came since ``record_interrupts`` (False where it was never called)."""
+    return _interrupted.is_set()

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from ..control.gains import Gains
+from ..runtime import interrupt_requested
 from ..sim.sampling import SamplerSpec
 from ..sim.validation import check_gains
 
@@ -130,6 +131,8 @@ def result_folder(target, force=False):
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
     try:
         yield tmp
+        if interrupt_requested():  # an interrupt that native code swallowed: the results may be partial
+            raise KeyboardInterrupt
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
