@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 
 def _axpy(x, a, k):
@@ -26,3 +27,26 @@ def rk4_step(f, t, x, dt, inputs=None):
     k4, _ = stage(t + dt, _axpy(x, dt, k3), u1)
     step = lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d)
     return jax.tree_util.tree_map(step, x, k1, k2, k3, k4), aux
+
+
+RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # c_i: stage i is at t + c_i dt with state x + c_i dt k_{i−1}
+RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)  # 6 b_i
+
+
+def rk4_step_looped(f, t, x, dt):
+    """``rk4_step`` (without inputs) with its four stages in a ``fori_loop`` over the tableau
+    ``RK4_NODES``, ``RK4_WEIGHTS``, so that ``f`` appears once in the compiled program instead of
+    four times: for rarely taken paths (the sub-steps of docs/model.md §8), whose compile time
+    counts more than their run time. The same operations in the same order as ``rk4_step`` (stage 1
+    adds 0·k and 1·k to zeros, which is exact). Returns x(t + dt)."""
+    dtype = jnp.result_type(dt)
+    nodes, weights = jnp.asarray(RK4_NODES, dtype), jnp.asarray(RK4_WEIGHTS, dtype)
+
+    def stage(i, carry):
+        k, acc = carry
+        k, _ = f(t + nodes[i] * dt, _axpy(x, nodes[i] * dt, k))
+        return k, _axpy(acc, weights[i], k)
+
+    zero = jax.tree_util.tree_map(jnp.zeros_like, x)
+    _, acc = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+    return jax.tree_util.tree_map(lambda xi, a: xi + (dt / 6.0) * a, x, acc)

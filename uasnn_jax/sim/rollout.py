@@ -8,6 +8,7 @@ singularity or is non-finite ends the rollout: later steps hold the last valid s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import warnings
@@ -23,7 +24,7 @@ from ..control.envelope import band, envelope_value
 from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
 from ..control.trajectory import desired_pose
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
-from .integrator import rk4_step
+from .integrator import rk4_step, rk4_step_looped
 from .signals import Sharing, TimeSignals, tabulate
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario, is_concrete
 
@@ -280,12 +281,19 @@ def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEP
     return best * save_every
 
 
+@functools.partial(jax.checkpoint, static_argnums=(6,))
 def _substeps(t, state, z_a, sc, gains, const, count) -> LoopState:
     """The state after one step taken as ``count`` RK4 steps of dt / count (the time-only signals
-    evaluated at the sub-stage times, z_a held as in every step): docs/model.md §8."""
+    evaluated at the sub-stage times, z_a held as in every step): docs/model.md §8.
+
+    Rematerialised in reverse mode (``jax.checkpoint``): a ``lax.cond`` saves the residuals of
+    every branch at every step, zeros where the branch was not taken, so without it a gradient
+    stores 8 and 64 sub-steps' intermediates per step (measured: 11× the run time of the gradient
+    of a 3-scenario batch). The stages run in a loop (``rk4_step_looped``): one copy of the vector
+    field per level in the compiled program (the tuning gradient's first call fell from 99 s to 46 s)."""
     h = sc.dt / count
     rhs = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
-    return jax.lax.fori_loop(0, count, lambda k, x: rk4_step(rhs, t + k * h, x, h)[0], state)
+    return jax.lax.fori_loop(0, count, lambda k, x: rk4_step_looped(rhs, t + k * h, x, h), state)
 
 
 def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
