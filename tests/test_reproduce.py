@@ -85,7 +85,7 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
     metrics = Metrics(
         n_valid=np.full(n, 10000.0), t_last=np.full(n, 99.99), max_ratio=np.asarray(max_ratio, float),
         max_ratio_after_onset=np.asarray(max_ratio, float),
-        min_signed_ratio=vec([[0.1]]), last_unsettled=vec(last_unsettled), final_abs_error=vec(final),
+        min_signed_ratio=vec([[0.1]]), last_unsettled=vec(last_unsettled), int_unsettled2=np.zeros(n), final_abs_error=vec(final),
         saturated_steps=np.zeros(n), observer_sq=vec(observer_sq), disturbance_sq=vec(disturbance_sq),
         observer_n=np.full(n, 8000.0), kappa1_min=np.full(n, 0.05), kappa2_min=np.full(n, 0.5),
         kappa3=np.full(n, 0.095), stiffness=np.full(n, 1.4), stiff_since=np.full(n, np.inf),

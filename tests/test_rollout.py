@@ -74,6 +74,23 @@ def test_save_every_and_metrics_only_agree(straight_incipient):
     assert_trees_close(full.status, lean.status)
 
 
+def test_unsettled_integral_is_the_sum_over_the_trace():
+    """int_unsettled2 = Σ over recorded steps with t ≥ settle_by of dt Σ_i (|e_i| − 0.01)₊², and 0 from
+    the last unsettled time on (tf20: settles inside the short horizon)."""
+    sc = short_scenario("straight", "abrupt", envelope="tf20")
+    r = u.simulate(sc, GAINS, settle_by=5.0)
+    t, e, alive = np.asarray(r.trace.t), np.asarray(r.trace.e), np.asarray(r.trace.alive)
+    late = (t >= 5.0) & alive
+    expected = float(sc.dt) * np.sum(np.maximum(np.abs(e[late]) - 0.01, 0.0) ** 2)
+    assert expected > 0  # not settled 5 s in
+    assert float(r.metrics.int_unsettled2) == pytest.approx(expected, rel=1e-12)
+    last = float(np.max(r.metrics.last_unsettled))
+    assert last < SHORT - 1.0
+    settled = u.simulate(sc, GAINS, settle_by=last + float(sc.dt), metrics_only=True)
+    assert float(settled.metrics.int_unsettled2) == 0.0
+    assert float(u.simulate(sc, GAINS, settle_by=last, metrics_only=True).metrics.int_unsettled2) > 0
+
+
 @pytest.mark.slow  # under vmap every sub-stepping level runs (a cond becomes a select); the SoA test below covers vmap
 def test_vmap_equals_python_loop():
     kw = dict(duration=SHORT)
@@ -119,7 +136,7 @@ def _objective_and_gradient(scenarios):
     from tuning import from_gains
 
     _, grad = tiny_tuning()
-    (value, (_, _, metrics)), g = grad(from_gains(GAINS), scenarios, {"int_epsilon2": 10.0, "int_uc2": 3e4})
+    (value, (_, _, metrics)), g = grad(from_gains(GAINS), scenarios, {"int_epsilon2": 10.0, "int_uc2": 3e4, "int_unsettled2": 1.0})
     return value, g, metrics
 
 
@@ -136,7 +153,7 @@ def test_gradient_matches_central_differences():
     asymmetry = jax.random.split(jax.random.PRNGKey(1), 6)
     raw = jax.tree_util.tree_map(lambda x, k: x + 0.2 * jax.random.normal(k, x.shape, x.dtype), from_gains(GAINS),
                                  type(from_gains(GAINS))(*asymmetry))
-    reference = {"int_epsilon2": 10.0, "int_uc2": 3e4}
+    reference = {"int_epsilon2": 10.0, "int_uc2": 3e4, "int_unsettled2": 1.0}
     value_at = lambda r: float(grad(r, sc, reference)[0][0])
     g = grad(raw, sc, reference)[1]
     leaves = jax.tree_util.tree_leaves(g)

@@ -74,7 +74,7 @@ def test_barrier_is_measured_from_the_starting_ratio():
     np.testing.assert_allclose(np.asarray(excess), [0.0, 0.0, (0.9 - r0) / (1 - r0), (0.999 - r0) / (1 - r0)],
                                rtol=1e-12)
     metrics = u.simulate_batch(u.stack_scenarios([sc, sc]), u.paper_gains(), metrics_only=True).metrics
-    reference = {"int_epsilon2": 1.0, "int_uc2": 1.0}
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1.0, "int_unsettled2": 1.0}
     at_start, _ = scenario_losses(metrics, reference, jnp.array([metrics.max_ratio[0], 0.0]))
     assert float(at_start["barrier"][0]) == 0.0
     assert float(at_start["barrier"][1]) == pytest.approx(-np.log1p(-float(metrics.max_ratio[1])), rel=1e-12)
@@ -83,7 +83,7 @@ def test_barrier_is_measured_from_the_starting_ratio():
 @pytest.mark.slow  # forward mode compiles its own (36-direction) program: ≈ 40 s on 2 cores
 def test_forward_and_reverse_gradients_agree():
     scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), TINY.batch, TINY.spec())
-    reference = {"int_epsilon2": 1.0, "int_uc2": 1e4}
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1e4, "int_unsettled2": 1.0}
     raw = from_gains(u.paper_gains())
     rev = gradient_fn(TINY, ObjectiveWeights(), Margins())(raw, scenarios, reference)
     fwd = gradient_fn(dataclasses.replace(TINY, mode="forward"), ObjectiveWeights(), Margins())(raw, scenarios,

@@ -6,6 +6,7 @@ Per scenario j:
         + w_barrier (−log(1 − x)),  x = (max|e|/ρ − r₀)₊/(1 − r₀)     the envelope barrier
         + w_fault (−log(1 − y/(1 + 10⁻³))),  y = max|e|/ρ from the first fault's onset on
                                                                   the fault-tolerance barrier
+        + w_settle ∫_{t ≥ 20 s} Σ_i (|e_i| − 0.01)₊² dt/ref           settled within the paper's 20 s
         + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
         + w_stiff relu(dt · (2/ρ_∞) · max(K₁, K₂, λ) − s_max)²     keeps RK4 at dt stable
 Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
@@ -33,6 +34,7 @@ class ObjectiveWeights:
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
     barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
     fault: float = 1.0  # −log(1 − max|e|/ρ after the first fault's onset): keep the envelope after a fault
+    settle: float = 0.0  # ∫ after 20 s of the error above 0.01 (the "settling" objective, with --tune-envelope)
     kappa: float = 100.0  # dynamic parts of (26)
     kappa_margin: float = 0.01
     stiffness: float = 100.0
@@ -47,6 +49,9 @@ FAULT_EPS = 1e-3  # the fault barrier is −log(10⁻³/(1 + 10⁻³)) ≈ 6.9 a
 OBJECTIVES = {
     "fault_tolerance": ObjectiveWeights(),  # issue 13: the envelope kept after a fault's onset counts
     "tracking": ObjectiveWeights(fault=0.0),  # the earlier objective: tracking, effort and the barrier only
+    # fault tolerance and the paper's "settles within 20 s": for envelope co-tuning (--tune-envelope),
+    # where without it nothing asks for a faster envelope and a wider, slower one only lowers ∫‖ε‖²
+    "settling": ObjectiveWeights(settle=1.0),
 }
 
 
@@ -93,12 +98,14 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
         # smooth up to y = 1 (a rollout ends at the band, so its valid part has y < 1): its gradient
         # reaches the draws that are lost after a fault, where a clipped barrier would be flat
         "fault": -jnp.log1p(-jnp.clip(metrics.max_ratio_after_onset, 0.0, 1.0) / (1.0 + FAULT_EPS)),
+        "settle": metrics.int_unsettled2 / reference["int_unsettled2"],
         "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
         + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
         "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
     }
     total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
-             + w.barrier * terms["barrier"] + w.fault * terms["fault"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
+             + w.barrier * terms["barrier"] + w.fault * terms["fault"] + w.settle * terms["settle"]
+             + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
     return terms, total
 
 
@@ -122,4 +129,7 @@ def objective(raw, scenarios, reference, to_gains, w: ObjectiveWeights = Objecti
 
 def reference_values(metrics):
     """Per-scenario normalisers from a rollout under the reference (paper) gains."""
-    return {"int_epsilon2": jnp.maximum(metrics.int_epsilon2, 1e-9), "int_uc2": jnp.maximum(metrics.int_uc2, 1e-9)}
+    return {name: jnp.maximum(getattr(metrics, name), 1e-9) for name in REFERENCED}
+
+
+REFERENCED = ("int_epsilon2", "int_uc2", "int_unsettled2")  # the metrics the terms are normalised by

@@ -19,6 +19,7 @@ from .control.envelope import ENVELOPE_PRESETS
 from .control.trajectory import PAPER_TRAJECTORIES
 from .physics.thrusters import PAPER_FAULT_PARAMETERS, U_MAX
 from .sim.runner import CHUNK_SIZE
+from .sim.sampling import SPEC_PRESETS
 from .sim.scenario import DEFAULT_CURRENT, DT, DURATION
 
 EXIT_BAD_INPUT, EXIT_OS_ERROR, EXIT_INTERRUPTED = 2, 3, 130
@@ -123,7 +124,6 @@ def cmd_montecarlo(args) -> int:
 
     from .output.montecarlo import write_montecarlo
     from .output.records import load_spec, prepare_output, pytree_to_dict, run_metadata
-    from .sim.sampling import SPEC_PRESETS
     from .studies.montecarlo import Flight, run_montecarlo
 
     from .sim.runner import is_writer
@@ -176,7 +176,8 @@ def cmd_tune(args) -> int:
 
     cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
                      learning_rate=args.lr, duration=args.duration, mode=args.mode,
-                     tune_envelope=args.tune_envelope, objective=args.objective, spec_preset=args.spec,
+                     tune_envelope=args.tune_envelope, spec_preset=args.spec,
+                     objective=args.objective or ("settling" if args.tune_envelope else "fault_tolerance"),
                      within_budget=not args.all_draws)
     tune_study(cfg, out=args.out, resume=args.resume, force=args.force, es=ESConfig(population=args.es_population,
                                                                                      seed=args.seed),
@@ -209,6 +210,8 @@ def _add_common(p, out=None):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tuning.objective import OBJECTIVES  # the CLI sits on top of the library and of tuning/
+
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__.split("\n\n")[0],
                                 epilog="exit codes: 0 ok, 2 bad value or input file, 3 OS error, 130 interrupted")
     sub = p.add_subparsers(dest="command", required=True)
@@ -270,9 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch", type=_positive_int, default=32, help="training scenarios per iteration (default 32)")
     t.add_argument("--heldout", type=_positive_int, default=4096,
                    help="held-out draws, within the thrust budget unless --all-draws (default 4096)")
-    t.add_argument("--objective", default="fault_tolerance", choices=["fault_tolerance", "tracking"],
-                   help="fault_tolerance (with the after-onset barrier) or tracking (the earlier objective)")
-    t.add_argument("--spec", default="fault_tolerance", choices=["fault_tolerance", "wide"],
+    t.add_argument("--objective", default=None, choices=sorted(OBJECTIVES),
+                   help="fault_tolerance (with the after-onset barrier), tracking (the earlier objective) or "
+                        "settling (fault_tolerance and the error settled within 20 s); default settling with "
+                        "--tune-envelope, fault_tolerance otherwise")
+    t.add_argument("--spec", default="fault_tolerance", choices=sorted(SPEC_PRESETS),
                    help="sampler preset of the training and held-out draws (default fault_tolerance)")
     t.add_argument("--all-draws", action="store_true", help="train and evaluate on all draws, not only within budget")
     t.add_argument("--no-baseline", action="store_true", help="skip the gradient-free (ES) baseline")

@@ -9,11 +9,12 @@ import dataclasses
 
 import numpy as np
 
+from ..sim.rollout import SETTLE_BY, SETTLE_TOL
 from .summary import Summary
 
 THRESHOLDS = {
-    "steady_state_error": 0.01,  # Section V: steady-state tracking error < 0.01
-    "settling_time": 20.0,  # Section V: convergence within 20 s
+    "steady_state_error": SETTLE_TOL,  # Section V: steady-state tracking error < 0.01
+    "settling_time": SETTLE_BY,  # Section V: convergence within 20 s
     "observer_relative_rms": 0.1,  # ‖D − D̂‖_rms / ‖D‖_rms after 20 s
     "aux_effect": 0.01,  # the auxiliary system changes ∫‖e‖² by more than 1 %
 }

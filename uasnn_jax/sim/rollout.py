@@ -29,6 +29,7 @@ from .signals import Sharing, TimeSignals, tabulate
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario, is_concrete
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
+SETTLE_BY = 20.0  # s: the paper's convergence requirement, every axis settled within 20 s
 RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negative real axis (docs/model.md §4)
 # a step whose stiffness indicator at its start exceeds a threshold is taken as that many RK4 steps of
 # dt / count (docs/model.md §8): (threshold, count), the second level overriding the first
@@ -42,6 +43,7 @@ class MetricsConfig:
     mu2: jnp.ndarray
     settle_tol: jnp.ndarray
     observer_t0: jnp.ndarray
+    settle_by: jnp.ndarray
 
 
 @pytree_dataclass
@@ -65,6 +67,7 @@ class Metrics:
     max_ratio_after_onset: jnp.ndarray  # the same from the first fault's onset on (0: no fault, or never reached)
     min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
     last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
+    int_unsettled2: jnp.ndarray  # ∫_{t ≥ settle_by} Σ_i (|e_i| − tol)₊² dt: 0 iff settled by settle_by (smooth in the gains)
     final_abs_error: jnp.ndarray  # (6,)
     saturated_steps: jnp.ndarray  # steps with any |u_i| > u_max
     observer_sq: jnp.ndarray  # (6,) Σ (D − D̂)² after observer_t0
@@ -149,7 +152,7 @@ def _initial_metrics(like, gains):
     vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
         n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
-        min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), final_abs_error=vec(0.0),
+        min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), int_unsettled2=zero, final_abs_error=vec(0.0),
         saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
         kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
         kappa3=kappa3(gains) + zero, stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
@@ -183,6 +186,8 @@ def _accumulate(m: Metrics, obs: Observation, sc, gains, const, cfg, valid, stif
                                         m.max_ratio_after_onset),
         min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
+        int_unsettled2=m.int_unsettled2 + w * dt * (obs.t >= cfg.settle_by)
+        * jnp.sum(jax.nn.relu(abs_e - cfg.settle_tol) ** 2, axis=0),
         final_abs_error=keep(abs_e, m.final_abs_error),
         saturated_steps=m.saturated_steps + w * saturated,
         observer_sq=m.observer_sq + jnp.where(valid & past_t0, (obs.D - obs.D_hat) ** 2, 0.0),
@@ -537,38 +542,39 @@ def check_batching(scenario, gains, batched: bool):
                          "shared gains, or jax.vmap(simulate) for per-scenario gains)")
 
 
-def _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0):
+def _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by):
     """Validate the rollout options; returns the MetricsConfig."""
     n = scenario.n_steps
     for name, k in (("save_every", save_every), ("checkpoint_every", checkpoint_every)):
         if k is not None and (not isinstance(k, int) or k < 1 or n % k):
             raise ValueError(f"{name}: must be a positive integer dividing n_steps = {n}, got {k!r}")
     dtype = jnp.asarray(scenario.dt).dtype
-    return MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0)))
+    return MetricsConfig(*(jnp.asarray(v, dtype) for v in (mu2, settle_tol, observer_t0, settle_by)))
 
 
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
-             mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+             mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
     """Roll out the closed loop of ``scenario`` under ``gains`` (pure; jit/vmap/grad-able).
 
     save_every: record every k-th step (k must divide n_steps).
     metrics_only: record nothing along time; keep only running reductions (flat memory).
     checkpoint_every: with metrics_only, rematerialise chunks of this many steps in the
         backward pass (``jax.checkpoint``) so reverse-mode memory stays bounded.
-    mu2, settle_tol, observer_t0: the μ₂ of κ₂, the settling threshold, the observer window.
+    mu2, settle_tol, observer_t0, settle_by: the μ₂ of κ₂, the settling threshold, the start of the
+        observer's window, the time by which the error should have settled (``int_unsettled2``).
     Concrete inputs are validated first (ValueError naming the field and the bound).
     """
     check_batching(scenario, gains, batched=False)
     check_scenario(scenario)
     check_gains(gains)
-    cfg = _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
+    cfg = _options(scenario, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenario, save_every, metrics_only)
     check_step_size(scenario, gains)
     return _rollout_jit(scenario, gains, cfg, save_every, metrics_only, checkpoint_every)
 
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
-                   mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+                   mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
     """``simulate`` over a batched Scenario (leading axis, ``stack_scenarios``), shared gains.
 
     Equal to ``jax.vmap(simulate)`` (a test checks it) but faster: the scan runs on a
@@ -580,7 +586,7 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     check_batching(scenarios, gains, batched=True)
     check_scenario(scenarios)
     check_gains(gains, shared=True)
-    cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0)
+    cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, save_every, metrics_only)
     check_step_size(scenarios, gains)
     return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
@@ -588,9 +594,9 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
 
 
 def rollout_batch_unchecked(scenarios, gains, *, metrics_only=True, sharing=Sharing(), mu2=MU2,
-                            settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0) -> Rollout:
+                            settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
     """``simulate_batch`` without the eager checks, for callers that validated the whole batch
     once (the chunked runner): it only dispatches the compiled rollout, so chunks sent to
     several devices run at the same time."""
-    cfg = MetricsConfig(*(jnp.asarray(v, jnp.asarray(scenarios.dt).dtype) for v in (mu2, settle_tol, observer_t0)))
+    cfg = MetricsConfig(*(jnp.asarray(v, jnp.asarray(scenarios.dt).dtype) for v in (mu2, settle_tol, observer_t0, settle_by)))
     return _rollout_batch_jit(scenarios, gains, cfg, 1, metrics_only, None, sharing=sharing)
