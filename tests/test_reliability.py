@@ -156,11 +156,12 @@ def test_ctrl_c_through_the_cli_keeps_previous_results(tmp_path):
     out.mkdir()
     (out / "metrics.npz").write_bytes(b"previous results")
     before = _snapshot(out)
-    # SIGINT at its default disposition in the child: a test run started in the background of a
-    # non-interactive shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
-    proc = subprocess.Popen([sys.executable, "-m", "uasnn_jax", "montecarlo", "--n", "64", "--duration", "20",
-                             "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Python's KeyboardInterrupt handler set in the child: a test run started in the background of a
+    # non-interactive shell inherits SIGINT ignored, and Python then installs none (the CLI keeps an
+    # ignored SIGINT ignored)
+    entry = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from uasnn_jax.cli import run; run()"
+    proc = subprocess.Popen([sys.executable, "-c", entry, "montecarlo", "--n", "64", "--duration", "20",
+                             "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert "flights" in proc.stdout.readline()  # running: the spec is read, the draws are being flown
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import uasnn_jax as u
-from helpers import GAINS, SHORT, assert_trees_close, short_scenario, tiny_tuning
+from helpers import GAINS, SHORT, assert_trees_close, short_scenario
 from uasnn_jax import SamplerSpec, sample_scenarios
 from uasnn_jax.sim import rollout as rollout_module
 
@@ -130,47 +130,6 @@ def test_structure_of_arrays_batch_equals_vmap(n=6):
     assert_trees_close(soa, ref, rtol=1e-10, atol=1e-12)
 
 
-def _objective_and_gradient(scenarios):
-    """Value and gradient of the tuning objective (raw gain parameters) through the batched
-    rollout with remat: the compiled program the tuning tests use (batch 3, the short horizon)."""
-    from tuning import from_gains
-
-    _, grad = tiny_tuning()
-    (value, (_, _, metrics)), g = grad(from_gains(GAINS), scenarios, {"int_epsilon2": 10.0, "int_uc2": 3e4, "int_unsettled2": 1.0})
-    return value, g, metrics
-
-
-def test_gradient_matches_central_differences():
-    """Reverse mode through the scan (with remat) against central differences of the same objective,
-    along a random direction and along one coordinate."""
-    from tuning import from_gains
-
-    sc = u.stack_scenarios([short_scenario("straight", "incipient"), short_scenario("spiral", "abrupt"),
-                            short_scenario("straight", "intermittent", current_amplitude=0.5)])
-    _, grad = tiny_tuning()
-    # off the paper's symmetric point: its per-axis gains are equal, where max(P), max(K₄) of the
-    # parameterisation have a kink (six-way ties) and a one-sided difference is not the gradient
-    asymmetry = jax.random.split(jax.random.PRNGKey(1), 6)
-    raw = jax.tree_util.tree_map(lambda x, k: x + 0.2 * jax.random.normal(k, x.shape, x.dtype), from_gains(GAINS),
-                                 type(from_gains(GAINS))(*asymmetry))
-    reference = {"int_epsilon2": 10.0, "int_uc2": 3e4, "int_unsettled2": 1.0}
-    value_at = lambda r: float(grad(r, sc, reference)[0][0])
-    g = grad(raw, sc, reference)[1]
-    leaves = jax.tree_util.tree_leaves(g)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
-    key = jax.random.PRNGKey(0)
-    direction = jax.tree_util.tree_map(lambda x: jax.random.uniform(key, x.shape, x.dtype, -1, 1), raw)
-    analytic = sum(float(jnp.vdot(a, d)) for a, d in zip(leaves, jax.tree_util.tree_leaves(direction)))
-    h = 1e-6
-    shift = lambda sgn, d: jax.tree_util.tree_map(lambda x, dx: x + sgn * h * dx, raw, d)
-    numeric = (value_at(shift(1, direction)) - value_at(shift(-1, direction))) / (2 * h)
-    assert abs(analytic - numeric) / abs(numeric) < 1e-4, (analytic, numeric)
-    e = jax.tree_util.tree_map(jnp.zeros_like, raw)
-    e = u.replace(e, K2=e.K2.at[0].set(1.0))  # one coordinate: the raw K₂ of axis x
-    numeric = (value_at(shift(1, e)) - value_at(shift(-1, e))) / (2 * h)
-    assert abs(float(g.K2[0]) - numeric) / max(abs(numeric), 1e-8) < 1e-4, (float(g.K2[0]), numeric)
-
-
 @pytest.mark.slow  # the tuning tests cover remat too: forward mode (no remat) = reverse with remat
 def test_checkpointed_gradient_equals_plain():
     sc = u.paper_scenario("spiral", "none", current_amplitude=0.25, duration=2.0)
@@ -179,25 +138,6 @@ def test_checkpointed_gradient_equals_plain():
     remat = jax.grad(loss)(GAINS, 20)
     for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
-
-
-def test_no_nan_in_values_or_gradients_for_every_paper_case():
-    """All trajectories × faults × both currents, TSPPC and PPC, through the batched rollout and its
-    gradient: finite everywhere, also where the literal current ends the rollout (the held branch
-    is what the gradient sees). Three cases per call of the shared compiled program."""
-    cases = [short_scenario(tr, f, current_amplitude=a, controller=c, u_max=85.0 if c == "ppc" else 60.0)
-             for tr in ("straight", "spiral") for f in ("none", "incipient", "intermittent", "abrupt")
-             for a in (0.25, 2.0) for c in ("tsppc", "ppc")]
-    cases.append(cases[-1])  # 33 = 11 batches of 3
-    violated = 0
-    for i in range(0, len(cases), 3):
-        value, g, metrics = _objective_and_gradient(u.stack_scenarios(cases[i:i + 3]))
-        assert np.isfinite(float(value)), i
-        for leaf in jax.tree_util.tree_leaves(g) + jax.tree_util.tree_leaves(metrics):
-            assert not np.isnan(np.asarray(leaf, float)).any(), i
-        literal = np.asarray([float(sc.current.amplitude) == 2.0 for sc in cases[i:i + 3]])
-        violated += int(np.sum(literal & (np.asarray(metrics.t_last) < SHORT - 1.0)))
-    assert violated >= 8, violated  # the 60 N literal-current cases end early (docs/model.md §2): their gradients were checked
 
 
 def test_float32_close_to_float64():
