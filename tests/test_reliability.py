@@ -254,8 +254,8 @@ def test_resume_refuses_what_it_cannot_continue(tmp_path, capsys):
     meta["config"]["learning_rate"] = 0.5
     (out / "checkpoint.json").write_text(json.dumps(meta))
     fails("config.learning_rate: checkpoint 0.5, now 0.05; config.seed: checkpoint 5, now 0")
-    meta["config"]["seed"], meta["config"]["learning_rate"], meta["iteration"] = 0, 0.05, 3
+    meta["config"]["seed"], meta["config"]["learning_rate"], meta["iteration"] = 0, 0.05, 4
     (out / "checkpoint.json").write_text(json.dumps(meta))
-    fails("is at iteration 3, at or past --iterations 3: nothing to train")
+    fails("is at iteration 4, past --iterations 3")  # at 3 of 3 a resume reruns the evaluation
     assert main(args) == 2  # without --resume or --force, the folder is not overwritten
     assert "already holds results" in capsys.readouterr().err

@@ -171,3 +171,25 @@ def test_tune_cli_writes_every_output(tmp_path):
     assert result["heldout"]["n"] == 2 and result["heldout"]["within_budget_only"]
     assert set(result["heldout"]["montecarlo"]["paired"]) == {"paper vs tuned", "paper vs es_baseline",
                                                               "tuned vs es_baseline"}
+
+
+@pytest.mark.slow  # ≈ 1 min: a second tiny tune run
+def test_tune_envelope_writes_the_envelope_and_resumes_into_the_evaluation(tmp_path):
+    """--tune-envelope: the settling objective by default, the tuned envelope in tuned_gains.json
+    (loadable), and a --resume at the last iteration reruns the evaluation only."""
+    import json
+
+    from uasnn_jax.cli import main
+    from uasnn_jax.output import load_gains
+    out = tmp_path / "tuning"
+    args = ["tune", "--tune-envelope", "--iterations", "1", "--batch", "2", "--heldout", "2", "--duration", "1",
+            "--no-baseline", "--out", str(out)]
+    assert main(args) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["objective"] == "settling" and config["config"]["tune_envelope"]
+    _, record = load_gains(out / "tuned_gains.json")
+    assert set(record["envelope"]) == {"k", "tf"} and len(record["envelope"]["tf"]) == 6
+    assert all(t > 0 for t in record["envelope"]["tf"])
+    (out / "comparison.md").unlink()
+    assert main(args + ["--resume"]) == 0
+    assert (out / "comparison.md").exists()

@@ -101,6 +101,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
     paper = paper_gains()
     envelope = ((np.exp(np.asarray(raw.log_k)), np.exp(np.asarray(raw.log_tf))) if raw.log_k is not None else None)
     flights = [Flight("paper", "tsppc", paper), Flight("tuned", "tsppc", tuned, envelope)]
+    envelope_record = None if envelope is None else {"k": envelope[0], "tf": envelope[1]}
     es_history, es_raw = [], None
     budget_s = history[-1]["seconds"] - history[0]["seconds"]  # after the first (compiling) iteration
     if baseline:
@@ -163,7 +164,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
                          "es": {"iterations": len(es_history), "seconds": es_history[-1]["seconds"] if es_history else 0,
                                 "rollouts": es_history[-1]["rollouts"] if es_history else 0}},
               "gains": {f.label: pytree_to_dict(f.gains) for f in flights},
-              "envelope": None if envelope is None else {"k": envelope[0], "tf": envelope[1]}}
+              "envelope": envelope_record}
     # every output into a temporary folder (with the checkpoint), swapped in at the end
     with result_folder(out, force=True) as tmp:
         for name in ("checkpoint.json", "checkpoint.npz"):
@@ -171,7 +172,7 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
         provenance = dict(command="uasnn tune", seed=cfg.seed, git_revision=started["git_revision"],
                           config=result["config"], spec=cfg.spec().to_dict(), weights=result["weights"],
                           objective=cfg.objective, heldout_seed=heldout_seed(cfg))
-        save_gains(tmp / "tuned_gains.json", tuned, envelope, **provenance,
+        save_gains(tmp / "tuned_gains.json", tuned, envelope_record, **provenance,
                    final_training_objective=history[-1]["loss"], heldout_objective=t["objective"])
         if baseline:
             save_gains(tmp / "es_gains.json", to_gains(es_raw, margins), None, **provenance, method="antithetic ES",

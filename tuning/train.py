@@ -170,9 +170,9 @@ def _load_checkpoint(path, raw, opt_state, record, target_iterations):
     if diffs:
         raise ValueError(f"--resume: the checkpoint in {path} was written with another configuration "
                          f"({'; '.join(diffs)}); only --iterations may change")
-    if meta["iteration"] >= target_iterations:
-        raise ValueError(f"--resume: the checkpoint in {path} is at iteration {meta['iteration']}, at or past "
-                         f"--iterations {target_iterations}: nothing to train (raise --iterations to continue)")
+    if meta["iteration"] > target_iterations:  # equal: training is done, the evaluation runs again
+        raise ValueError(f"--resume: the checkpoint in {path} is at iteration {meta['iteration']}, past "
+                         f"--iterations {target_iterations} (raise --iterations to continue)")
     try:
         with np.load(data_path) as data:
             leaves = [jnp.asarray(data[f"arr_{i}"]) for i in range(len(data.files))]
