@@ -67,7 +67,7 @@ def main(argv=None):
     scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(1), cfg.batch, cfg.spec())
     grad = gradient_fn(cfg, ObjectiveWeights(), Margins())
     raw = from_gains(gains)
-    reference = {"int_epsilon2": 10.0, "int_uc2": 3e4}
+    reference = {"int_epsilon2": 10.0, "int_uc2": 3e4, "int_unsettled2": 1.0}
     g_first, g_best = _best(lambda: grad(raw, scenarios, reference)[1].K2)
     f_first, f_best = _best(lambda: u.simulate_batch(scenarios, gains, metrics_only=True).metrics.max_ratio)
     gradient = {"batch": cfg.batch, "gradient_s": g_best, "forward_s": f_best, "ratio": g_best / f_best,

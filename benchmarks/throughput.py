@@ -70,7 +70,7 @@ from tuning.train import gradient_fn
 cfg = TuneConfig(mode=mode if mode != "forward_rollout" else "reverse", batch=batch, duration=steps * 0.01,
                  checkpoint_every=100)
 scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(0), batch, cfg.spec())
-reference = {"int_epsilon2": 20.0, "int_uc2": 4e4}
+reference = {"int_epsilon2": 20.0, "int_uc2": 4e4, "int_unsettled2": 1.0}
 raw = from_gains(u.paper_gains())
 if mode == "forward_rollout":
     f = jax.jit(lambda r, s: objective(r, s, reference, to_gains, ObjectiveWeights())[0])
