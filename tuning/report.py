@@ -18,7 +18,7 @@ from uasnn_jax.analysis import percentiles
 from uasnn_jax.output import (fault_penalty_rows, flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
                               write_npz_atomic, write_text_atomic)
 from uasnn_jax.physics import FAULT_TYPES
-from uasnn_jax.sim import scenario_of_draw
+from uasnn_jax.sim import SETTLE_BY, scenario_of_draw
 from uasnn_jax.studies import Flight, first_onset, outcome, run_montecarlo, study_statistics
 
 from .es import ESConfig, es_train
@@ -52,7 +52,7 @@ def _stats(gains, summary: Summary, scenarios, reference, weights):
         "envelope_kept_rate": float(summary.success.mean()),
         "max_ratio": pct(m.max_ratio),
         "settling_time_max": pct(summary.settling_time_max),
-        "settled_within_20s": float(np.mean(summary.settling_time_max <= 20.0)),
+        "settled_within_20s": float(np.mean(summary.settling_time_max <= SETTLE_BY)),
         "saturation_fraction": pct(summary.saturation_fraction),
         "kappa1_min": float(np.min(m.kappa1_min)),
         "kappa2_min": float(np.min(m.kappa2_min)),
@@ -185,7 +185,8 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
         write_json(tmp / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
         _figures(tmp, history, paper, tuned, cfg)
         _budget_figure(tmp, history, es_history, cfg)
-    print(f"wrote {out}/: tuned_gains.json, es_gains.json, history.csv, comparison.md/json, heldout_metrics.npz, "
+    gains_files = "tuned_gains.json, es_gains.json" if baseline else "tuned_gains.json"
+    print(f"wrote {out}/: {gains_files}, history.csv, comparison.md/json, heldout_metrics.npz, "
           f"figures in {time.perf_counter() - t0:.0f} s")
     return result
 
