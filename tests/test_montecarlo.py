@@ -50,7 +50,7 @@ def test_sampler_respects_ranges(sampled):
         assert d.min() >= -0.2 and d.max() <= 0.2 and d.std() > 0.05
     np.testing.assert_allclose(np.asarray(sc.truth.mass), 200.0 * (1 + np.asarray(p["model_error_mass"])))
     assert set(np.unique(np.asarray(p["trajectory"]))) == {0, 1}
-    u.simulate_batch(mc.take(sc, 0, 4), GAINS, metrics_only=True)  # validation passes
+    u.simulate_batch(mc.take(sc, 0, 6), GAINS, metrics_only=True)  # validation passes (the batch-6 program of the chunked test)
 
 
 def test_sampler_is_reproducible_and_common_across_controllers(sampled):

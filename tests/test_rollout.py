@@ -119,15 +119,17 @@ def test_vmap_equals_python_loop():
         assert u.summarize(batched)[i]["max_ratio"] == pytest.approx(u.summarize(single)["max_ratio"])
 
 
-def test_structure_of_arrays_batch_equals_vmap(n=6):
-    """simulate_batch (batch axis last inside) equals vmap(simulate) field by field. A batch of 6
-    is the size where a (6,)-shaped array mistaken for a batch would broadcast silently instead
-    of failing (a batch of 8, the thruster axis, is in test_vmap_equals_python_loop)."""
-    key = jax.random.PRNGKey(n)
-    batch, _ = sample_scenarios(key, n, SamplerSpec(duration=SHORT))
-    soa = u.simulate_batch(batch, GAINS, save_every=50)
-    ref = jax.jit(jax.vmap(lambda sc: u.simulate(sc, GAINS, save_every=50)))(batch)
-    assert_trees_close(soa, ref, rtol=1e-10, atol=1e-12)
+def test_structure_of_arrays_batch_equals_one_by_one(n=6):
+    """simulate_batch (batch axis last inside) on sampled scenarios equals simulate on each,
+    field by field. A batch of 6 is the size where a (6,)-shaped array mistaken for a batch would
+    broadcast silently instead of failing (a batch of 8, the thruster axis, and vmap(simulate)
+    are in test_vmap_equals_python_loop, whose compiled single rollout this test reuses)."""
+    batch, _ = sample_scenarios(jax.random.PRNGKey(n), n, SamplerSpec(duration=SHORT))
+    soa = u.simulate_batch(batch, GAINS, save_every=10)
+    for i in range(n):
+        one = u.simulate(jax.tree_util.tree_map(lambda x: x[i], batch), GAINS, save_every=10)
+        assert_trees_close(jax.tree_util.tree_map(lambda x: x[i], (soa.trace, soa.metrics, soa.status)),
+                           (one.trace, one.metrics, one.status), rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.slow  # the tuning tests cover remat too: forward mode (no remat) = reverse with remat

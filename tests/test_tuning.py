@@ -76,9 +76,10 @@ def test_barrier_is_measured_from_the_starting_ratio():
     excess = envelope_excess(jnp.array([0.5, r0, 0.9, 0.999]), r0)
     np.testing.assert_allclose(np.asarray(excess), [0.0, 0.0, (0.9 - r0) / (1 - r0), (0.999 - r0) / (1 - r0)],
                                rtol=1e-12)
-    metrics = u.simulate_batch(u.stack_scenarios([sc, sc]), u.paper_gains(), metrics_only=True).metrics
+    # the rollout's metrics from the shared compiled program (batch 3 on the short horizon)
+    _, _, metrics = _objective_and_gradient(u.stack_scenarios([sc, sc, sc2]))
     reference = {"int_epsilon2": 1.0, "int_uc2": 1.0, "int_unsettled2": 1.0}
-    at_start, _ = scenario_losses(metrics, reference, jnp.array([metrics.max_ratio[0], 0.0]))
+    at_start, _ = scenario_losses(metrics, reference, jnp.array([metrics.max_ratio[0], 0.0, 0.0]))
     assert float(at_start["barrier"][0]) == 0.0
     assert float(at_start["barrier"][1]) == pytest.approx(-np.log1p(-float(metrics.max_ratio[1])), rel=1e-12)
 

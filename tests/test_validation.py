@@ -179,5 +179,5 @@ def test_trace_memory_is_estimated_and_guarded(monkeypatch):
     monkeypatch.setattr(rollout, "machine_memory", lambda: 2 * real - 8)
     with pytest.raises(ValueError, match=r"trace: recording 10 samples.*save_every.*metrics_only=True.*run_rollouts"):
         u.simulate(sc, GAINS, save_every=5)
-    u.simulate(sc, GAINS, save_every=10)  # half the samples fit
-    u.simulate(sc, GAINS, metrics_only=True)
+    rollout.check_trace_memory(sc, save_every=10, metrics_only=False)  # half the samples fit
+    rollout.check_trace_memory(sc, save_every=5, metrics_only=True)  # no trace: nothing to guard
