@@ -6,11 +6,16 @@ It appends to ``XLA_FLAGS``:
 - ``--xla_force_host_platform_device_count=N``: N host devices (default: one per core), so a
   batch sharded over ``jax.devices()`` uses every core (one CPU device runs this loop on one core);
 - ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true``: lets XLA:CPU fuse the
-  loop body's many small elementwise kernels (measured in ``benchmarks/throughput.py``).
+  loop body's many small elementwise kernels (measured in ``benchmarks/throughput.py``);
+- ``--xla_cpu_experimental_ynn_fusion_type=-reduce`` (jaxlib ≥ 0.10.2, where it was measured; older
+  versions do not get it, an unknown flag would stop XLA): keeps the step's small component sums
+  (``physics.linalg``) in XLA's own fused loops instead of handing each to a YNNPACK kernel, which
+  costs more than the sum itself. Measured at 1000 steps: float32 2.4× (batch 128) and 4.5× (batch
+  1024) faster, float64 1.1× and 1.4×; without it float32 is slower than float64.
 
 The CLI and the benchmarks call it; a library user gets the same with
 ``import uasnn_jax; uasnn_jax.configure_cpu()`` first thing, or with the environment line
-``XLA_FLAGS="--xla_force_host_platform_device_count=$(nproc) --xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"``.
+``XLA_FLAGS="--xla_force_host_platform_device_count=$(nproc) --xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true --xla_cpu_experimental_ynn_fusion_type=-reduce"``.
 Flags already present in ``XLA_FLAGS`` are kept as they are. On a GPU the device-count flag is
 ignored by the GPU backend and the fusion option is CPU-only, so the call is harmless there.
 """
@@ -24,6 +29,17 @@ import warnings
 
 MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"
 DEVICE_COUNT = "--xla_force_host_platform_device_count"
+NO_YNN_REDUCE = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
+NO_YNN_REDUCE_SINCE = (0, 10, 2)  # the jaxlib version where the flag was measured (it is new in XLA)
+
+
+def _jaxlib_version() -> tuple:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return tuple(int(p) for p in version("jaxlib").split(".")[:3] if p.isdigit())
+    except (PackageNotFoundError, ValueError):
+        return ()
 
 
 def recommended_flags(devices=None, multi_output_fusion=True) -> list:
@@ -31,6 +47,8 @@ def recommended_flags(devices=None, multi_output_fusion=True) -> list:
     flags = [f"{DEVICE_COUNT}={int(n)}"]
     if multi_output_fusion:
         flags.append(MULTI_OUTPUT_FUSION)
+    if _jaxlib_version() >= NO_YNN_REDUCE_SINCE:
+        flags.append(NO_YNN_REDUCE)
     return flags
 
 
