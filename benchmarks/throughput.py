@@ -119,7 +119,10 @@ def main():
     ap.add_argument("--quick", action="store_true", help="fewer batch sizes")
     ap.add_argument("--out", default="results/benchmarks.json")
     ap.add_argument("--rows-from", help="reuse the batched rows of an earlier run's log (JSON lines)")
+    ap.add_argument("--force", action="store_true", help="replace an existing --out file")
     args = ap.parse_args()
+    if Path(args.out).exists() and not args.force:
+        raise SystemExit(f"--out: {args.out} exists; pass --force to replace it")
     batches = (64, 1024) if args.quick else (1, 64, 256, 1024, 4096)
     steps = 1000
     env = {"UASNN_BASELINE": str(baseline_path()), "XLA_FLAGS": ""}
@@ -141,7 +144,9 @@ def main():
     result = {"baseline_commit": BASELINE, "steps": steps, "batched": rows, "gradient": gradient,
               "single_100s_rollout": single, "numpy_loop": numpy_rate,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}}
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    from uasnn_jax.output import write_json
+
+    write_json(args.out, result)  # written to a temporary file and renamed
     print(f"wrote {args.out}")
 
 
