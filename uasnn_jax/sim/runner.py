@@ -71,6 +71,9 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     mine = list(range(me, n_chunks, n_proc))
     total = sum(min((k + 1) * chunk, n) - k * chunk for k in mine)
     gains_on = [jax.device_put(gains, d) for d in devices]
+    # what the whole batch shares, every chunk shares (padding repeats a row): one sharing pattern,
+    # hence one compiled program per device for every chunk (a chunk's own pattern would vary by chance)
+    sharing = Sharing.detect(host)
     parts, in_flight = [], collections.deque()
     start, done = time.perf_counter(), 0
 
@@ -88,7 +91,7 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
         part = _pad(take(host, lo, hi), chunk)
         device = i % len(devices)
         rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), gains_on[device],
-                                          sharing=Sharing.detect(part))
+                                          sharing=sharing)
         in_flight.append((lo, hi, rollout))
         if len(in_flight) >= len(devices):
             collect()
