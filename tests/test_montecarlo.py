@@ -11,6 +11,7 @@ import pytest
 import uasnn_jax as u
 from helpers import GAINS, SHORT, assert_trees_close
 from uasnn_jax import sim as mc
+from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit
 from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
 SAMPLER = mc.SamplerSpec(duration=SHORT)
@@ -84,10 +85,13 @@ def test_every_device_gives_the_same_bits(sampled):
     sc, _ = sampled
     sub = mc.take(sc, 0, 8)
     both = mc.run_rollouts(sub, GAINS, chunk_size=3)  # 3 + 3 + 2 (padded)
+    programs = rollout_batch_jit._cache_size()
     for device in jax.local_devices()[:2]:
         alone = mc.run_rollouts(sub, GAINS, chunk_size=3, devices=[device])
         for x, y in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(alone)):
             np.testing.assert_array_equal(x, y)
+    # one sharing pattern for the whole batch: the program each device compiled serves every chunk
+    assert rollout_batch_jit._cache_size() == programs
 
 
 def test_wilson_interval():
