@@ -34,12 +34,11 @@ NO_YNN_REDUCE_SINCE = (0, 10, 2)  # the jaxlib version where the flag was measur
 
 
 def _jaxlib_version() -> tuple:
-    from importlib.metadata import PackageNotFoundError, version
+    """jaxlib's version as a tuple (the version ``run_metadata`` records); importing jaxlib does not
+    start the backend, so the flags can still be set."""
+    import jaxlib
 
-    try:
-        return tuple(int(p) for p in version("jaxlib").split(".")[:3] if p.isdigit())
-    except (PackageNotFoundError, ValueError):
-        return ()
+    return tuple(int(p) for p in jaxlib.__version__.split(".")[:3] if p.isdigit())
 
 
 def recommended_flags(devices=None, multi_output_fusion=True) -> list:
