@@ -76,6 +76,12 @@ def test_chunked_equals_unchunked_and_simulate(sampled):
     one = jax.tree_util.tree_map(lambda x: x[5], sub)
     single = Summary.of(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 5 alone
     assert_trees_close(Summary.of(whole)[5].metrics, single.metrics, rtol=1e-10)
+    # one gain set per scenario: the runner cuts the gains into the same chunks as the scenarios
+    sets = [u.make_gains(K1=0.5 + 0.1 * j, K2=0.8 + 0.2 * j) for j in range(6)]
+    swept = Summary.of(mc.run_rollouts(sub, u.stack_gains(sets), chunk_size=4))  # 4 + 2 (padded)
+    for j in (0, 5):
+        own = Summary.of(u.simulate(jax.tree_util.tree_map(lambda x: x[j], sub), sets[j], metrics_only=True))
+        assert_trees_close(swept[j].metrics, own.metrics, rtol=1e-10)
 
 
 def test_every_device_gives_the_same_bits(sampled):

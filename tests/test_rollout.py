@@ -120,16 +120,21 @@ def test_vmap_equals_python_loop():
 
 
 def test_structure_of_arrays_batch_equals_one_by_one(n=6):
-    """simulate_batch (batch axis last inside) on sampled scenarios equals simulate on each,
-    field by field. A batch of 6 is the size where a (6,)-shaped array mistaken for a batch would
-    broadcast silently instead of failing (a batch of 8, the thruster axis, and vmap(simulate)
-    are in test_vmap_equals_python_loop, whose compiled single rollout this test reuses)."""
+    """simulate_batch (batch axis last inside) on sampled scenarios, each under its own gains
+    ((n, 6) fields: a sweep over gains), equals simulate of each under its gains, field by field.
+    A batch of 6 is the size where a (6,)-shaped array mistaken for a batch would broadcast
+    silently instead of failing (a batch of 8 with shared gains, the thruster axis, and
+    vmap(simulate) are in test_vmap_equals_python_loop, whose compiled single rollout this test
+    reuses)."""
     batch, _ = sample_scenarios(jax.random.PRNGKey(n), n, SamplerSpec(duration=SHORT))
-    soa = u.simulate_batch(batch, GAINS, save_every=10)
+    scale = np.linspace(0.6, 1.6, n)
+    sets = [u.make_gains(lam=0.125 * c, P=0.1 / c, K1=0.5 * c, K2=0.8 * c**2, K3=0.6 + c, K4=0.1 * c) for c in scale]
+    soa = u.simulate_batch(batch, u.stack_gains(sets), save_every=10)
     for i in range(n):
-        one = u.simulate(jax.tree_util.tree_map(lambda x: x[i], batch), GAINS, save_every=10)
+        one = u.simulate(jax.tree_util.tree_map(lambda x: x[i], batch), sets[i], save_every=10)
         assert_trees_close(jax.tree_util.tree_map(lambda x: x[i], (soa.trace, soa.metrics, soa.status)),
                            (one.trace, one.metrics, one.status), rtol=1e-10, atol=1e-12)
+    assert len({float(m) for m in soa.metrics.kappa3}) == n  # each scenario ran under its own gains
 
 
 @pytest.mark.slow  # the tuning tests cover remat too: forward mode (no remat) = reverse with remat

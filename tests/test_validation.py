@@ -114,11 +114,18 @@ def test_batched_scenarios_name_the_bad_one():
         u.simulate_batch(u.stack_scenarios([good, bad]), GAINS)
 
 
-def test_simulate_batch_refuses_per_scenario_gains():
+def test_simulate_batch_gains_shared_or_one_set_per_scenario():
     batch = u.stack_scenarios([short(), short()])
-    stacked = jax.tree_util.tree_map(lambda g: jnp.stack([g, g]), GAINS)
-    with pytest.raises(ValueError, match=r"gains.lam: simulate_batch shares one gain set, shape \(6,\)"):
-        u.simulate_batch(batch, stacked)
+    three = jax.tree_util.tree_map(lambda g: jnp.stack([g, g, g]), GAINS)
+    with pytest.raises(ValueError, match=r"gains.lam: shape \(3, 6\); a batch of 2 scenarios takes one gain set "
+                                         r"shared by all \(every field \(6,\)\) or one per scenario"):
+        u.simulate_batch(batch, three)
+    mixed = u.replace(u.stack_gains([GAINS, GAINS]), K2=GAINS.K2)
+    with pytest.raises(ValueError, match=r"gains.K2: shape \(6,\); a batch of 2"):
+        u.simulate_batch(batch, mixed)
+    bad = u.stack_gains([GAINS, u.replace(GAINS, K1=GAINS.K1.at[2].set(-0.5))])
+    with pytest.raises(ValueError, match=r"gains.K1 \(scenario 1, axis z\): -0.5 violates > 0"):
+        u.simulate_batch(batch, bad)
 
 
 def test_step_size_unstable_at_the_start_is_refused():

@@ -11,9 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax.flatten_util import ravel_pytree
-
-from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, run_rollouts, simulate
+from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, simulate
 from uasnn_jax.analysis import percentiles
 from uasnn_jax.output import (fault_penalty_rows, flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
                               write_npz_atomic, write_text_atomic)
@@ -21,6 +19,7 @@ from uasnn_jax.physics import FAULT_TYPES
 from uasnn_jax.sim import SETTLE_BY, scenario_of_draw
 from uasnn_jax.studies import Flight, first_onset, outcome, run_montecarlo, study_statistics
 
+from .best_of_many import best_of_many, random_gain_sets
 from .es import ESConfig, es_train
 from .objective import OBJECTIVES, aggregate, nominal_stiffness, reference_values, scenario_losses
 from .params import Margins, from_gains, to_gains
@@ -62,28 +61,6 @@ def _stats(gains, summary: Summary, scenarios, reference, weights):
         "diverged": int(np.sum(summary.status.diverged)),
         "singular": int(np.sum(summary.status.singular)),
     }
-
-
-def best_of_many(params, indices, spec, gains_sets, envelope=None):
-    """For each draw in ``indices``: does any of ``gains_sets`` keep the envelope? (a per-draw check
-    of whether a loss is the gains' fault or the draw's). Returns {index: number of sets that keep it}."""
-    if len(indices) == 0:
-        return {}
-    build = functools.partial(scenario_of_draw, spec=spec, controller="tsppc")
-    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[indices]) for k, v in params.items()})
-    scenarios = Flight("check", "tsppc", paper_gains(), envelope).scenarios(scenarios)
-    kept = np.zeros(len(indices), int)
-    for g in gains_sets:
-        kept += Summary.of(run_rollouts(scenarios, g, chunk_size=len(indices))).success
-    return {int(i): int(k) for i, k in zip(indices, kept)}
-
-
-def random_gain_sets(raw, margins, n, scale=0.5, seed=0):
-    """n gain sets around ``raw`` (log-normal perturbations of the raw parameters, ±50 %)."""
-    flat, unravel = ravel_pytree(dataclasses.replace(raw, log_k=None, log_tf=None))
-    key = jax.random.PRNGKey(seed)
-    return [to_gains(unravel(flat + scale * jax.random.normal(jax.random.fold_in(key, i), flat.shape)), margins)
-            for i in range(n)]
 
 
 def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None, margins=Margins(),

@@ -10,7 +10,7 @@ from .runtime import configure_cpu
 from .analysis import Summary, summarize
 from .control import (CONTROLLERS, SIGMA, Envelope, Gains, Trajectory, band, exponential_envelope,
                       finite_time_envelope, kappa1, kappa2, kappa3, make_gains, paper_envelope, paper_gains,
-                      spiral, straight_line)
+                      spiral, stack_gains, straight_line)
 from .physics import (AXES, FAULT_TYPES, FaultProfile, OceanCurrent, VehicleParams, abrupt_fault, coriolis,
                       fault_effectiveness, fault_profile, fault_slot, incipient_fault, intermittent_fault,
                       kinematics, kinematics_inv, no_fault, nominal_vehicle, paper_current, paper_fault, perturb,
@@ -26,7 +26,7 @@ __all__ = [
     "Summary", "summarize",
     "CONTROLLERS", "SIGMA", "Envelope", "Gains", "Trajectory", "band", "exponential_envelope",
     "finite_time_envelope", "kappa1", "kappa2", "kappa3", "make_gains", "paper_envelope", "paper_gains", "spiral",
-    "straight_line",
+    "stack_gains", "straight_line",
     "AXES", "FAULT_TYPES", "FaultProfile", "OceanCurrent", "VehicleParams", "abrupt_fault", "coriolis",
     "fault_effectiveness", "fault_profile", "fault_slot", "incipient_fault", "intermittent_fault", "kinematics",
     "kinematics_inv", "no_fault", "nominal_vehicle", "paper_current", "paper_fault", "perturb", "thruster_matrix",

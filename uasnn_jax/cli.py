@@ -185,6 +185,13 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def cmd_best_of_many(args) -> int:
+    from tuning.best_of_many import run_best_of_many
+
+    run_best_of_many(args.source, args.out, per_centre=args.sets, force=args.force, seed=args.seed)
+    return 0
+
+
 def _int_at_least(lowest, what):
     """An argparse type: an integer ≥ ``lowest`` (``what`` names it in the message)."""
     def parse(text):
@@ -292,6 +299,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     _add_common(t, "results/tuning")
     t.set_defaults(func=cmd_tune)
+
+    b = sub.add_parser("best-of-many", help="fly the draws a Monte Carlo study lost after a fault's onset with "
+                                            "many gain sets: the gains' fault or the draw's?")
+    b.add_argument("--from", dest="source", required=True,
+                   help="a `uasnn montecarlo` result folder (its spec.json, config.json and metrics.npz)")
+    b.add_argument("--sets", type=_positive_int, default=1024,
+                   help="random gain sets around each of the folder's TSPPC gain sets (default 1024)")
+    b.add_argument("--seed", type=int, default=0, help="PRNG seed of the gain sets (default 0)")
+    _add_common(b, "results/best_of_many")
+    b.set_defaults(func=cmd_best_of_many)
     return p
 
 

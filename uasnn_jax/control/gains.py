@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
@@ -32,3 +33,9 @@ def make_gains(dtype=None, **values) -> Gains:
 def paper_gains(dtype=None) -> Gains:
     """Table 4: λ = 0.125 I, P = 0.1 I, K₁ = 0.5 I, K₂ = 0.8 I, K₃ = 0.6 I, K₄ = 0.1 I."""
     return make_gains(dtype=dtype)
+
+
+def stack_gains(gain_sets) -> Gains:
+    """Per-scenario gains (every field (n, 6)) from a list of n gain sets, for ``simulate_batch``
+    and ``run_rollouts`` (scenario j flown with ``gain_sets[j]``)."""
+    return jax.tree_util.tree_map(lambda *gs: jnp.stack(gs), *gain_sets)

@@ -400,10 +400,12 @@ def _batch_first(tree):
 
 def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
     """The same scan over a structure-of-arrays batch: the leading batch axis of every leaf
-    moved last (shared gains get a trailing axis of 1), and moved back in the result."""
+    moved last (shared gains, (6,), get a trailing axis of 1; per-scenario gains, (B, 6), become
+    (6, B)), and moved back in the result."""
     const = jax.vmap(loop_constants)(scenarios)
-    shared = jax.tree_util.tree_map(lambda g: g[..., None], gains)
-    rollout = _rollout(_batch_last(scenarios), shared, _batch_last(const), cfg, save_every, metrics_only,
+    per_scenario = jnp.ndim(gains.lam) == 2
+    gains = _batch_last(gains) if per_scenario else jax.tree_util.tree_map(lambda g: g[..., None], gains)
+    rollout = _rollout(_batch_last(scenarios), gains, _batch_last(const), cfg, save_every, metrics_only,
                        checkpoint_every, sharing)
     return _batch_first(rollout)
 
@@ -423,10 +425,10 @@ CHECK_BATCH = 32  # scenarios per call of the start linearisation (one compilati
 
 @jax.jit
 def _start_linearisation(sc, gains):
-    """At t = 0, for a (CHECK_BATCH,)-batch of scenarios: the stiffness indicator
+    """At t = 0, for a (CHECK_BATCH,)-batch of scenarios and their gains: the stiffness indicator
     dt·max_i r_i max(K₁, K₂, λ) and the Jacobian of the closed loop's vector field with respect to
     its 24 integrated states."""
-    def one(sc):
+    def one(sc, gains):
         const = loop_constants(sc)
         x0 = initial_state(sc, gains, const)
         t0, z_a = jnp.zeros_like(sc.dt), jnp.zeros_like(sc.eta0)
@@ -435,7 +437,7 @@ def _start_linearisation(sc, gains):
         flat, unravel = ravel_pytree(x0)
         field = lambda v: ravel_pytree(closed_loop_rhs(t0, unravel(v), z_a, sc, gains, const)[0])[0]
         return stiff, jax.jacfwd(field)(flat)
-    return jax.vmap(one)(sc)
+    return jax.vmap(one)(sc, gains)
 
 
 def check_step_size(sc, gains):
@@ -449,10 +451,12 @@ def check_step_size(sc, gains):
     n = int(np.prod(batch)) if batch else 1
     flat = jax.tree_util.tree_map(lambda x: np.reshape(np.asarray(x), (n,) + np.shape(x)[len(batch):]),
                                   replace(sc, n_steps=1))
+    per_scenario = jax.tree_util.tree_map(lambda g: np.broadcast_to(np.asarray(g), (n, 6)), gains)
     pieces = []
     for lo in range(0, n, CHECK_BATCH):
         idx = np.minimum(np.arange(lo, lo + CHECK_BATCH), n - 1)
-        pieces.append(jax.device_get(_start_linearisation(jax.tree_util.tree_map(lambda x: x[idx], flat), gains)))
+        rows = lambda tree: jax.tree_util.tree_map(lambda x: x[idx], tree)
+        pieces.append(jax.device_get(_start_linearisation(rows(flat), rows(per_scenario))))
     stiff = np.concatenate([p[0] for p in pieces])[:n]
     jac = np.concatenate([p[1] for p in pieces])[:n]
     dt = np.reshape(np.asarray(sc.dt, float), (n,))
@@ -575,7 +579,9 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
                    mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
-    """``simulate`` over a batched Scenario (leading axis, ``stack_scenarios``), shared gains.
+    """``simulate`` over a batched Scenario (leading axis, ``stack_scenarios``): with one gain set
+    shared by the batch (every field (6,)) or one per scenario (every field (B, 6): a sweep over
+    gains, e.g. ``stack_gains``).
 
     Equal to ``jax.vmap(simulate)`` (a test checks it) but faster: the scan runs on a
     structure-of-arrays batch (batch axis last, contiguous), which XLA:CPU vectorises,
@@ -585,7 +591,7 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     """
     check_batching(scenarios, gains, batched=True)
     check_scenario(scenarios)
-    check_gains(gains, shared=True)
+    check_gains(gains, batch=np.shape(scenarios.dt)[0])
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, save_every, metrics_only)
     check_step_size(scenarios, gains)

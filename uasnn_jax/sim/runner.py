@@ -52,15 +52,20 @@ def is_writer() -> bool:
 def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progress=None):
     """The metrics-only rollouts of a batched Scenario, concatenated on the host (numpy leaves).
 
+    ``gains``: one set shared by the batch (every field (6,)) or one per scenario ((n, 6), chunked
+    with the scenarios).
+
     ``devices``: this process's devices to use (default every local device). ``progress(done,
     total, seconds)`` is called as this process's chunks complete. With several processes
     (``jax.distributed``) each runs its share of the chunks and every process gets all metrics."""
     check_scenario(scenarios)
-    check_gains(gains, shared=True)
+    n = int(np.shape(scenarios.dt)[0])
+    check_gains(gains, batch=n)
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
     host = jax.device_get(scenarios)
-    n = int(np.shape(host.eta0)[0])
+    per_scenario = np.ndim(gains.lam) == 2
+    gains_host = jax.device_get(gains) if per_scenario else None
     devices = list(devices if devices is not None else jax.local_devices())
     foreign = [d for d in devices if d.process_index != jax.process_index()]
     if foreign:
@@ -70,7 +75,7 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     n_chunks, n_proc, me = math.ceil(n / chunk), jax.process_count(), jax.process_index()
     mine = list(range(me, n_chunks, n_proc))
     total = sum(min((k + 1) * chunk, n) - k * chunk for k in mine)
-    gains_on = [jax.device_put(gains, d) for d in devices]
+    gains_on = None if per_scenario else [jax.device_put(gains, d) for d in devices]
     # what the whole batch shares, every chunk shares (padding repeats a row): one sharing pattern,
     # hence one compiled program per device for every chunk (a chunk's own pattern would vary by chance)
     sharing = Sharing.detect(host)
@@ -90,8 +95,9 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
         lo, hi = k * chunk, min((k + 1) * chunk, n)
         part = _pad(take(host, lo, hi), chunk)
         device = i % len(devices)
-        rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), gains_on[device],
-                                          sharing=sharing)
+        chunk_gains = (jax.device_put(_pad(take(gains_host, lo, hi), chunk), devices[device]) if per_scenario
+                       else gains_on[device])
+        rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), chunk_gains, sharing=sharing)
         in_flight.append((lo, hi, rollout))
         if len(in_flight) >= len(devices):
             collect()

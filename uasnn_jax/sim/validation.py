@@ -73,14 +73,17 @@ def _finite(prefix, tree, allow_inf=()):
             raise ValueError(f"{name}: non-finite value {arr[bad].ravel()[0]} (must be a finite number)")
 
 
-def check_gains(gains, shared=False):
-    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors (exactly (6,) if ``shared``:
-    one gain set for a whole batch, as ``simulate_batch`` takes)."""
-    if shared:
-        for name in ("lam", "P", "K1", "K2", "K3", "K4"):
-            if np.ndim(getattr(gains, name)) != 1:
-                raise ValueError(f"gains.{name}: simulate_batch shares one gain set, shape (6,), got "
-                                 f"{np.shape(getattr(gains, name))}; for per-scenario gains use jax.vmap(simulate)")
+def check_gains(gains, batch=None):
+    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors. ``batch``: the batch size of a
+    ``simulate_batch`` call, where the gains are either one set shared by the batch (every field
+    (6,)) or one set per scenario (every field (batch, 6))."""
+    if batch is not None:
+        names = ("lam", "P", "K1", "K2", "K3", "K4")
+        shapes = {name: tuple(np.shape(getattr(gains, name))) for name in names}
+        if not (all(s == (6,) for s in shapes.values()) or all(s == (batch, 6) for s in shapes.values())):
+            name = next(n for n in names if shapes[n] not in ((6,), (batch, 6)) or shapes[n] != shapes["lam"])
+            raise ValueError(f"gains.{name}: shape {shapes[name]}; a batch of {batch} scenarios takes one gain set "
+                             f"shared by all (every field (6,)) or one per scenario (every field ({batch}, 6))")
     if not is_concrete(gains):
         return
     _finite("gains", gains)

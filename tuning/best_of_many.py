@@ -1,0 +1,212 @@
+"""Best of many gains, draw by draw: is a loss the gains' fault or the draw's? (docs/tuning.md)
+
+For each draw a study lost after a fault's onset within the thrust budget, fly the same draw
+under many gain sets that satisfy the static conditions of (26) by construction (``to_gains``):
+the study's own gains and random sets around them, log-normal in the raw parameters at several
+spreads. A draw that no set keeps is lost to the draw (the thrusters), not to the gains; a draw
+that some set keeps is one that tuning could in principle save, and every such rescue is checked
+at dt / 5 (a verdict of the simulator is only as good as its step) and against κ₁, κ₂, κ₃ > 0.
+
+All sets of all draws fly as one batch with one gain set per scenario (``run_rollouts`` with
+(n, 6) gains): the draw's scenario repeated once per set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from uasnn_jax import AXES, Gains, Summary, run_rollouts, stack_gains
+from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, write_json, write_npz_atomic, write_text_atomic
+from uasnn_jax.sim import scenario_of_draw
+from uasnn_jax.studies import TAXONOMY, Flight, first_onset
+from uasnn_jax.studies.montecarlo import RESOLVE_FACTOR
+
+from .params import Margins, from_gains, to_gains
+
+SCALES = (0.5, 1.0, 2.0)  # spreads of the raw parameters (≈ gains × e^±scale at one standard deviation)
+AFTER_FAULT = TAXONOMY.index("after_fault")
+
+
+def random_gain_sets(raw, margins, n, scale=0.5, seed=0):
+    """n gain sets around ``raw`` (log-normal perturbations of the raw parameters with standard
+    deviation ``scale``), each satisfying the static parts of (26) with ``margins``."""
+    flat, unravel = ravel_pytree(dataclasses.replace(raw, log_k=None, log_tf=None))
+    key = jax.random.PRNGKey(seed)
+    return [to_gains(unravel(flat + scale * jax.random.normal(jax.random.fold_in(key, i), flat.shape)), margins)
+            for i in range(n)]
+
+
+def gain_family(centres, per_centre, scales=SCALES, margins=Margins(), seed=0):
+    """The centres themselves, then ``per_centre`` random sets around each, spread evenly over
+    ``scales``. Returns (list of Gains, list of labels such as 'tuned ±1.0 #3')."""
+    sets, labels = [], []
+    for label, gains in centres.items():
+        sets.append(gains)
+        labels.append(label)
+    for c, (label, gains) in enumerate(centres.items()):
+        raw = from_gains(gains, margins)
+        for s, scale in enumerate(scales):
+            count = per_centre // len(scales) + (s < per_centre % len(scales))
+            sets += random_gain_sets(raw, margins, count, scale, seed=seed + 1000 * c + s)
+            labels += [f"{label} ±{scale:g} #{i}" for i in range(count)]
+    return sets, labels
+
+
+def fly_each_draw(params, indices, spec, gain_sets, envelope=None, chunk_size=128, progress=None):
+    """Every draw of ``indices`` under every gain set: a Summary of len(indices) × len(gain_sets)
+    rollouts, draw-major (row d·G + g is draw d under set g)."""
+    build = functools.partial(scenario_of_draw, spec=spec, controller="tsppc")
+    g = len(gain_sets)
+    rows = np.repeat(np.asarray(indices), g)
+    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rows]) for k, v in params.items()})
+    scenarios = Flight("best_of_many", "tsppc", gain_sets[0], envelope).scenarios(scenarios)
+    gains = stack_gains(list(gain_sets) * len(indices))
+    return Summary.of(run_rollouts(scenarios, gains, chunk_size=chunk_size, progress=progress))
+
+
+def best_of_many(params, indices, spec, gain_sets, envelope=None):
+    """For each draw in ``indices``: how many of ``gain_sets`` keep the envelope?
+    Returns {index: number of sets that keep it}."""
+    if len(indices) == 0:
+        return {}
+    kept = fly_each_draw(params, indices, spec, gain_sets, envelope).success.reshape(len(indices), -1)
+    return {int(i): int(k) for i, k in zip(indices, kept.sum(axis=1))}
+
+
+def _rescues_confirmed(params, indices, spec, gain_sets, kept, envelope, cap, chunk_size, progress):
+    """For each draw, up to ``cap`` of the sets that kept it, flown again at dt / RESOLVE_FACTOR:
+    (draws, sets) bool, True where the finer step confirms the rescue (False where not rerun)."""
+    fine = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
+    confirmed = np.zeros_like(kept)
+    pairs = [(d, s) for d in range(len(indices)) for s in np.flatnonzero(kept[d])[:cap]]
+    if not pairs:
+        return confirmed, 0
+    build = functools.partial(scenario_of_draw, spec=fine, controller="tsppc")
+    rows = np.asarray([indices[d] for d, _ in pairs])
+    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rows]) for k, v in params.items()})
+    scenarios = Flight("fine", "tsppc", gain_sets[0], envelope).scenarios(scenarios)
+    s = Summary.of(run_rollouts(scenarios, stack_gains([gain_sets[j] for _, j in pairs]), chunk_size=chunk_size,
+                                progress=progress))
+    for (d, j), ok in zip(pairs, s.success):
+        confirmed[d, j] = ok
+    return confirmed, len(pairs)
+
+
+def lost_after_onset(folder: Path):
+    """(indices, {flight label: bool (n,)}) of the draws some TSPPC flight of a Monte Carlo result
+    folder lost after a fault's onset within the budget (outcome 'after_fault')."""
+    data = np.load(folder / "metrics.npz")
+    config = json.loads((folder / "config.json").read_text())
+    labels = [f["label"] for f in config["flights"] if f["controller"] == "tsppc"]
+    lost = {label: np.asarray(data[f"{label}_outcome"]) == AFTER_FAULT for label in labels}
+    return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
+
+
+def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, chunk_size=128, seed=0,
+                     margins=Margins()):
+    """The study on a Monte Carlo result folder ``source`` (``uasnn montecarlo``): the draws its
+    TSPPC flights lost after a fault's onset, each flown with the flights' gains and ``per_centre``
+    random sets around each; rescues confirmed at dt / 5. Writes ``out``/ (best_of_many.json,
+    best_of_many.npz, report.md, config.json)."""
+    source, out = Path(source), prepare_output(out, force)
+    t0 = time.perf_counter()
+    started = run_metadata("uasnn best-of-many", source=str(source), per_centre=per_centre, seed=seed,
+                           scales=list(SCALES), confirm_cap=confirm_cap,
+                           margins={k: float(getattr(margins, k)) for k in ("kappa1_static", "kappa3")})
+    spec = load_spec(source / "spec.json")
+    config = json.loads((source / "config.json").read_text())
+    data = np.load(source / "metrics.npz")
+    params = {k[len("param_"):]: data[k] for k in data.files if k.startswith("param_")}
+    indices, lost = lost_after_onset(source)
+    centres = {f["label"]: Gains(**{k: jnp.asarray(v) for k, v in f["gains"].items()})
+               for f in config["flights"] if f["controller"] == "tsppc"}
+    sets, labels = gain_family(centres, per_centre, margins=margins, seed=seed)
+    print(f"{len(indices)} draws lost after a fault's onset × {len(sets)} gain sets", flush=True)
+
+    def progress(done, total, seconds):
+        eta = (total - done) * seconds / done if done else float("nan")
+        print(f"  {done}/{total} rollouts ({seconds:.0f} s, ETA {eta:.0f} s)", flush=True)
+
+    draws, arrays = [], {"gain_labels": np.asarray(labels), "indices": indices}
+    if len(indices):
+        s = fly_each_draw(params, indices, spec, sets, chunk_size=chunk_size, progress=progress)
+        shape = (len(indices), len(sets))
+        kept = s.success.reshape(shape)
+        after = np.asarray(s.metrics.max_ratio_after_onset).reshape(shape)
+        kappa = np.minimum(np.minimum(s.metrics.kappa1_min, s.metrics.kappa2_min), s.metrics.kappa3).reshape(shape)
+        saturation = np.asarray(s.saturation_fraction).reshape(shape)
+        print(f"confirming rescues at dt/{RESOLVE_FACTOR} (at most {confirm_cap} per draw)", flush=True)
+        confirmed, rerun = _rescues_confirmed(params, indices, spec, sets, kept, None, confirm_cap, chunk_size,
+                                              progress)
+        arrays.update(kept=kept, max_ratio_after_onset=after, kappa_min=kappa, saturation_fraction=saturation,
+                      t_end=np.asarray(s.status.t_end).reshape(shape), confirmed_at_fine_dt=confirmed,
+                      gains=np.stack([np.stack([np.asarray(getattr(g, k)) for k in ("lam", "P", "K1", "K2", "K3", "K4")])
+                                      for g in sets]))
+        margin = np.asarray(data["budget_margin"])
+        onset = first_onset(params)
+        t_end = arrays["t_end"]
+        for d, i in enumerate(indices):
+            reached = t_end[d] > onset[i]  # the set's rollout lived to the first fault's onset
+            best = int(np.argmin(np.where(kept[d], -np.inf, np.where(reached, after[d], np.inf))))
+            draws.append({
+                "index": int(i), "lost_by": [label for label, m in lost.items() if m[i]],
+                "budget_margin": float(margin[i]),
+                "fault": {k: float(params[f"fault_{k}"][i]) for k in ("type", "thruster", "onset", "severity")},
+                "second_fault_type": int(params["second_fault_type"][i]),
+                "sets_keeping_it": int(kept[d].sum()),
+                "sets_losing_it_before_onset": int((~reached).sum()),
+                "sets_keeping_it_with_kappa_positive": int((kept[d] & (kappa[d] > 0)).sum()),
+                "rescues_rerun_at_fine_dt": int(min(kept[d].sum(), confirm_cap)),
+                "rescues_confirmed_at_fine_dt": int(confirmed[d].sum()),
+                "how_lost": {k: int((~kept[d] & getattr(s.status, k).reshape(shape)[d]).sum())
+                             for k in ("violated", "singular", "diverged")},
+                "axis_out": {a: int(n) for a, n in zip(AXES, np.asarray(s.status.axis_out).reshape(shape + (6,))[d].sum(0))},
+                "t_end_range": [float(np.min(t_end[d])), float(np.max(t_end[d]))],
+                "lowest_max_ratio_after_onset": float(np.min(np.where(reached, after[d], np.inf))),
+                "best_set": labels[best],
+                "saturation_fraction": {"flights": {label: float(saturation[d, labels.index(label)]) for label in centres},
+                                        "median_over_sets": float(np.median(saturation[d]))},
+            })
+    result = {"source": str(source), "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
+              "per_centre": per_centre, "draws": draws, "seconds": time.perf_counter() - t0,
+              "saved_by_some_set": int(sum(d["rescues_confirmed_at_fine_dt"] > 0 for d in draws))}
+    with result_folder(out, force=True) as tmp:
+        write_json(tmp / "best_of_many.json", result)
+        write_npz_atomic(tmp / "best_of_many.npz", **arrays)
+        write_text_atomic(tmp / "report.md", _markdown(result))
+        write_json(tmp / "config.json", {**started, "spec": spec.to_dict(), "seconds": result["seconds"]})
+    print(f"wrote {out}/: best_of_many.json/npz, report.md, config.json in {result['seconds']:.0f} s")
+    return result
+
+
+def _markdown(r):
+    lines = [f"# Best of many gains on {r['source']}", "",
+             f"Each draw that a TSPPC flight lost after a fault's onset within the thrust budget, flown with "
+             f"{r['gain_sets']} gain sets: the flights' gains ({', '.join(r['centres'])}) and {r['per_centre']} random "
+             f"sets around each (raw-parameter spreads {', '.join(f'±{s:g}' for s in r['scales'])}), all satisfying the "
+             "static conditions of (26). A rescue counts when the finer step dt/5 confirms it.", "",
+             "| draw | lost by | budget margin | fault (type, thruster, onset, severity) | sets keeping it | "
+             "with κ > 0 | confirmed at dt/5 | lost before the onset | lowest max\\|e\\|/ρ after onset (sets that reached it) | "
+             "saturated share (flights) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for d in r["draws"]:
+        f = d["fault"]
+        sat = ", ".join(f"{v:.2f}" for v in d["saturation_fraction"]["flights"].values())
+        lines.append(f"| {d['index']} | {', '.join(d['lost_by'])} | {d['budget_margin']:.4f} | "
+                     f"{int(f['type'])}, {int(f['thruster']) + 1}, {f['onset']:.1f} s, {f['severity']:.3f} | "
+                     f"{d['sets_keeping_it']}/{r['gain_sets']} | {d['sets_keeping_it_with_kappa_positive']} | "
+                     f"{d['rescues_confirmed_at_fine_dt']}/{d['rescues_rerun_at_fine_dt']} | "
+                     f"{d['sets_losing_it_before_onset']} | "
+                     f"{d['lowest_max_ratio_after_onset']:.4f} | {sat} |")
+    lines += ["", f"Draws kept by at least one gain set (confirmed at dt/5): {r['saved_by_some_set']} of "
+              f"{len(r['draws'])}. Wall time {r['seconds']:.0f} s."]
+    return "\n".join(lines) + "\n"
