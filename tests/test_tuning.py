@@ -42,6 +42,22 @@ def test_from_gains_refuses_gains_outside_the_margins():
         from_gains(u.make_gains(K3=0.4))
 
 
+def test_best_of_many_gain_family_keeps_the_centres_and_the_static_conditions():
+    from tuning.best_of_many import gain_family
+
+    tuned = u.make_gains(lam=0.2, K1=0.9, K2=1.5, K3=0.9)
+    sets, labels = gain_family({"paper": GAINS, "tuned": tuned}, per_centre=7, scales=(0.5, 2.0))
+    assert len(sets) == len(labels) == 2 + 2 * 7 and labels[:2] == ["paper", "tuned"]
+    assert sum(lab.startswith("tuned ±2") for lab in labels) == 3  # 7 sets over 2 spreads: 4 + 3
+    for a, b in zip(jax.tree_util.tree_leaves(sets[1]), jax.tree_util.tree_leaves(tuned)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    m = Margins()
+    for g in sets[2:]:
+        assert float(kappa3(g)) >= m.kappa3 - 1e-12 and float(kappa1_static(g)) >= m.kappa1_static - 1e-12
+    spread = np.std([np.log(np.asarray(g.K1)) for g in sets[2:]])
+    assert spread > 0.3  # the random sets do spread (log K₁ varies)
+
+
 TINY, _ = tiny_tuning()  # the notebook 03 and the gradient checks run the same program
 
 
