@@ -155,8 +155,9 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
         onset = first_onset(params)
         t_end = arrays["t_end"]
         for d, i in enumerate(indices):
-            reached = t_end[d] > onset[i]  # the set's rollout lived to the first fault's onset
-            best = int(np.argmin(np.where(kept[d], -np.inf, np.where(reached, after[d], np.inf))))
+            reached = after[d] > 0  # the set's rollout was still alive at the first fault's onset
+            survived = t_end[d][reached] - onset[i]  # how long it kept the envelope after the onset
+            best = int(np.argmax(np.where(kept[d], np.inf, np.where(reached, t_end[d], -np.inf))))
             draws.append({
                 "index": int(i), "lost_by": [label for label, m in lost.items() if m[i]],
                 "budget_margin": float(margin[i]),
@@ -171,8 +172,9 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
                              for k in ("violated", "singular", "diverged")},
                 "axis_out": {a: int(n) for a, n in zip(AXES, np.asarray(s.status.axis_out).reshape(shape + (6,))[d].sum(0))},
                 "t_end_range": [float(np.min(t_end[d])), float(np.max(t_end[d]))],
-                "lowest_max_ratio_after_onset": float(np.min(np.where(reached, after[d], np.inf))),
-                "best_set": labels[best],
+                "kept_after_onset_s": {"median": float(np.median(survived)) if survived.size else None,
+                                       "longest": float(np.max(survived)) if survived.size else None},
+                "best_set": labels[best],  # a set that kept it, else the one that kept the envelope longest
                 "saturation_fraction": {"flights": {label: float(saturation[d, labels.index(label)]) for label in centres},
                                         "median_over_sets": float(np.median(saturation[d]))},
             })
@@ -188,6 +190,10 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     return result
 
 
+def _seconds(kept):
+    return "—" if kept["median"] is None else f"{kept['median']:.1f} s / {kept['longest']:.1f} s"
+
+
 def _markdown(r):
     lines = [f"# Best of many gains on {r['source']}", "",
              f"Each draw that a TSPPC flight lost after a fault's onset within the thrust budget, flown with "
@@ -195,7 +201,7 @@ def _markdown(r):
              f"sets around each (raw-parameter spreads {', '.join(f'±{s:g}' for s in r['scales'])}), all satisfying the "
              "static conditions of (26). A rescue counts when the finer step dt/5 confirms it.", "",
              "| draw | lost by | budget margin | fault (type, thruster, onset, severity) | sets keeping it | "
-             "with κ > 0 | confirmed at dt/5 | lost before the onset | lowest max\\|e\\|/ρ after onset (sets that reached it) | "
+             "with κ > 0 | confirmed at dt/5 | lost before the onset | envelope kept after the onset, median / longest | "
              "saturated share (flights) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for d in r["draws"]:
@@ -205,8 +211,7 @@ def _markdown(r):
                      f"{int(f['type'])}, {int(f['thruster']) + 1}, {f['onset']:.1f} s, {f['severity']:.3f} | "
                      f"{d['sets_keeping_it']}/{r['gain_sets']} | {d['sets_keeping_it_with_kappa_positive']} | "
                      f"{d['rescues_confirmed_at_fine_dt']}/{d['rescues_rerun_at_fine_dt']} | "
-                     f"{d['sets_losing_it_before_onset']} | "
-                     f"{d['lowest_max_ratio_after_onset']:.4f} | {sat} |")
+                     f"{d['sets_losing_it_before_onset']} | {_seconds(d['kept_after_onset_s'])} | {sat} |")
     lines += ["", f"Draws kept by at least one gain set (confirmed at dt/5): {r['saved_by_some_set']} of "
               f"{len(r['draws'])}. Wall time {r['seconds']:.0f} s."]
     return "\n".join(lines) + "\n"
