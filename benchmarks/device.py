@@ -63,7 +63,7 @@ def main(argv=None):
     from tuning.params import Margins
     from tuning.train import gradient_fn
 
-    cfg = TuneConfig(batch=32, duration=args.steps * u.sim.DT, checkpoint_every=100)
+    cfg = TuneConfig(batch=32, duration=args.steps * u.sim.DT, checkpoint_every=10)
     scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(1), cfg.batch, cfg.spec())
     grad = gradient_fn(cfg, ObjectiveWeights(), Margins())
     raw = from_gains(gains)

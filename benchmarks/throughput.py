@@ -68,7 +68,7 @@ from tuning.objective import ObjectiveWeights, objective, reference_values
 from tuning.params import Margins, to_gains
 from tuning.train import gradient_fn
 cfg = TuneConfig(mode=mode if mode != "forward_rollout" else "reverse", batch=batch, duration=steps * 0.01,
-                 checkpoint_every=100)
+                 checkpoint_every=10)
 scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(0), batch, cfg.spec())
 reference = {"int_epsilon2": 20.0, "int_uc2": 4e4, "int_unsettled2": 1.0}
 raw = from_gains(u.paper_gains())

@@ -370,6 +370,13 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
     n = sc.n_steps
     chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
 
+    if metrics_only and checkpoint_every:
+        # two-level rematerialisation (docs/model.md §8): the backward pass reruns a chunk saving only
+        # each step's carry, then reruns each step for its residuals just before transposing it, so no
+        # chunk-long stacks of residuals are written (a 32 × 1000-step tuning gradient: 1.5× faster at
+        # 10- and at 100-step chunks, first call 52 s → 42 s; with 10-step chunks 2.1× faster in all)
+        step = jax.checkpoint(step, prevent_cse=False)  # inside a scan CSE cannot merge the reruns
+
     def run_chunk(carry, start):
         steps = start + jnp.arange(chunk)
         carry, obs = jax.lax.scan(step, carry, (steps, tabulate(sc, steps, sharing)))
