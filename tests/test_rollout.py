@@ -196,3 +196,25 @@ def test_stiff_steps_are_substepped_and_converge():
     assert float(a.int_e2) == pytest.approx(float(b.int_e2), rel=3e-3)  # a left Riemann sum: first order in dt
     np.testing.assert_allclose(np.asarray(a.final_abs_error), np.asarray(b.final_abs_error), rtol=1e-3, atol=1e-7)
     assert float(u.simulate(short_scenario(), GAINS, metrics_only=True).metrics.substepped_steps) == 0
+
+
+def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
+    """Ten scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
+    sub-stepping level, some at the second), in one batch: more stiff scenarios than a round's
+    ``SUBSTEP_SLOTS``, so they are sub-stepped over several rounds. Each equals simulate of that
+    scenario alone under its gains (the compiled rollout of the test above)."""
+    from uasnn_jax.sim.rollout import SUBSTEP_SLOTS, SUBSTEPPING
+
+    n = SUBSTEP_SLOTS + 2
+    k2 = np.geomspace(1e2, 1e4, n)
+    sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in k2]
+    faults = ("abrupt", "incipient", "intermittent")
+    scenarios = [short_scenario("straight", faults[j % 3], duration=5.0, current_amplitude=0.1 * j) for j in range(n)]
+    with pytest.warns(RuntimeWarning, match="stiffness indicator"):
+        batch = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True)
+        singles = [u.simulate(sc, g, metrics_only=True) for sc, g in zip(scenarios, sets)]
+    assert np.all(np.asarray(batch.metrics.substepped_steps) > 100)
+    assert np.sum(np.asarray(batch.metrics.stiffness) > SUBSTEPPING[1][0]) >= 2  # the second level is exercised
+    for j, one in enumerate(singles):
+        assert_trees_close(jax.tree_util.tree_map(lambda x: x[j], (batch.metrics, batch.status)),
+                           (one.metrics, one.status), rtol=1e-10, atol=1e-12)

@@ -33,8 +33,8 @@ SETTLE_BY = 20.0  # s: the paper's convergence requirement, every axis settled w
 RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negative real axis (docs/model.md §4)
 # a step whose stiffness indicator at its start exceeds a threshold is taken as that many RK4 steps of
 # dt / count (docs/model.md §8): (threshold, count), the second level overriding the first
-SUBSTEPPING = ((2.0, 8), (16.0, 64))
-SECOND_LEVEL_SLOTS = 8  # in a batch, the stiffest scenarios (at most this many per step) get the second level
+SUBSTEPPING = ((2.0, 8), (16.0, 64))  # the second count is the square of the first (``_substeps``)
+SUBSTEP_SLOTS = 8  # in a batch, stiff scenarios are sub-stepped in rounds of this many
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
 
@@ -286,47 +286,61 @@ def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEP
     return best * save_every
 
 
-@functools.partial(jax.checkpoint, static_argnums=(6,))
-def _substeps(t, state, z_a, sc, gains, const, count) -> LoopState:
-    """The state after one step taken as ``count`` RK4 steps of dt / count (the time-only signals
-    evaluated at the sub-stage times, z_a held as in every step): docs/model.md §8.
+@functools.partial(jax.checkpoint, static_argnums=(7,))
+def _substeps(t, state, z_a, sc, gains, const, fine, count) -> LoopState:
+    """The state after one step taken as ``count`` RK4 steps of dt / count, or, where ``fine``, as
+    count² RK4 steps of dt / count² (``count`` blocks of ``count``; the time-only signals evaluated at
+    the sub-stage times, z_a held as in every step): docs/model.md §8. Both levels are one body, so
+    the vector field appears once in the compiled program for all sub-stepping.
 
     Rematerialised in reverse mode (``jax.checkpoint``): a ``lax.cond`` saves the residuals of
     every branch at every step, zeros where the branch was not taken, so without it a gradient
-    stores 8 and 64 sub-steps' intermediates per step (measured: 11× the run time of the gradient
-    of a 3-scenario batch). The stages run in a loop (``rk4_step_looped``): one copy of the vector
-    field per level in the compiled program (the tuning gradient's first call fell from 99 s to 46 s)."""
-    h = sc.dt / count
+    stores the sub-steps' intermediates at every step (measured: 11× the run time of the gradient
+    of a 3-scenario batch). The stages run in a loop (``rk4_step_looped``)."""
+    blocks = jnp.where(fine, count, 1)
+    h = sc.dt / jnp.where(fine, count * count, count)
     rhs = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
-    return jax.lax.fori_loop(0, count, lambda k, x: rk4_step_looped(rhs, t + k * h, x, h), state)
+
+    def block(j, x):
+        def run():
+            x_b = jax.lax.fori_loop(0, count, lambda k, xx: rk4_step_looped(rhs, t + (j * count + k) * h, xx, h), x)
+            return _hold(j < blocks, x_b, x)
+        return jax.lax.cond(jnp.any(j < blocks), run, lambda: x)
+
+    return jax.lax.fori_loop(0, count, block, state)
 
 
 def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
-    """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``). Each level runs only
-    when some alive scenario needs it (``lax.cond``); in a batch (batch-last arrays) the second
-    level is taken for the ``SECOND_LEVEL_SLOTS`` stiffest scenarios only, gathered into a small
-    batch, so its cost stays bounded however large the batch."""
+    """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``), under a ``lax.cond``
+    that runs only when some alive scenario needs it. In a batch (batch-last arrays) the stiff
+    scenarios are gathered, stiffest first, into rounds of ``SUBSTEP_SLOTS`` scenarios, so a step
+    costs in proportion to how many scenarios are stiff, not to the batch."""
     (t1, n1), (t2, n2) = SUBSTEPPING
     alive = carry.status.alive
     need1, need2 = alive & (stiff > t1), alive & (stiff > t2)
     args = (carry.state, carry.z_a, sc, gains, const)
-    x_new = jax.lax.cond(jnp.any(need1), lambda: _hold(need1, _substeps(t, *args, n1), x_new), lambda: x_new)
     if jnp.ndim(stiff) == 0:
-        return jax.lax.cond(need2, lambda: _substeps(t, *args, n2), lambda: x_new)
+        return jax.lax.cond(need1, lambda: _substeps(t, *args, need2, n1), lambda: x_new)
     size = stiff.shape[-1]
-    _, idx = jax.lax.top_k(jnp.where(need2, stiff, -1.0), min(SECOND_LEVEL_SLOTS, size))
+    slots = min(SUBSTEP_SLOTS, size)
     take = lambda tree, index: jax.tree_util.tree_map(
         lambda x: jnp.take(x, index, axis=-1) if jnp.ndim(x) and x.shape[-1] == size else x, tree)
-    # where each scenario sits in the gathered batch (gathers only, no scatter: XLA:CPU's fusion
-    # emitter mis-compiles a scatter inside this cond with multi-output fusion on)
-    hit = idx[:, None] == jnp.arange(size)[None, :]  # (slots, B)
-    slot, chosen = jnp.argmax(hit, axis=0), jnp.any(hit, axis=0) & need2
 
-    def second_level():
-        x_sub = _substeps(take(t, idx), *take(args, idx), n2)
-        return _hold(chosen, jax.tree_util.tree_map(lambda x: jnp.take(x, slot, axis=-1), x_sub), x_new)
+    def one_round(_, acc):
+        x_acc, todo = acc
 
-    return jax.lax.cond(jnp.any(need2), second_level, lambda: x_new)
+        def run():
+            _, idx = jax.lax.top_k(jnp.where(todo, stiff, -1.0), slots)
+            # where each scenario sits in the gathered round (gathers only, no scatter: XLA:CPU's fusion
+            # emitter mis-compiles a scatter inside this cond with multi-output fusion on)
+            hit = idx[:, None] == jnp.arange(size)[None, :]  # (slots, B)
+            slot, chosen = jnp.argmax(hit, axis=0), jnp.any(hit, axis=0) & todo
+            x_sub = _substeps(take(t, idx), *take(args, idx), take(need2, idx), n1)
+            return _hold(chosen, jax.tree_util.tree_map(lambda x: jnp.take(x, slot, axis=-1), x_sub), x_acc), todo & ~chosen
+
+        return jax.lax.cond(jnp.any(todo), run, lambda: (x_acc, todo))
+
+    return jax.lax.fori_loop(0, -(-size // slots), one_round, (x_new, need1))[0]
 
 
 def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
