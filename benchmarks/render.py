@@ -37,16 +37,22 @@ for dtype in ("float64", "float32"):
             continue
         lines.append(f"| {dtype} | {n} | {by[('baseline', dtype, n)]['first_call_s']:.1f} | "
                      f"{by[('current', dtype, n)]['first_call_s']:.1f} |")
-g = {r["mode"]: r for r in b["gradient"]}
-fwd = g["forward_rollout"]["run_s"]
-lines += ["", f"## Gradient of the tuning objective (batch {g['reverse']['batch']}, {g['reverse']['steps']} steps, "
-          "remat every 100 steps, one device)", "",
-          "| pass | run (s) | / forward rollout | first call (s) | peak RSS (MB) |", "|---|---|---|---|---|"]
-for mode, label in (("forward_rollout", "forward rollout (the objective's value)"),
-                    ("reverse", "reverse-mode gradient"), ("forward", "forward-mode gradient (36 jvps)")):
-    r = g[mode]
-    lines.append(f"| {label} | {r['run_s']:.3f} | {r['run_s'] / fwd:.1f} | {r['first_call_s']:.1f} | "
-                 f"{r['peak_rss_mb']:.0f} |")
+if b.get("batched_rows_from"):
+    lines += ["", f"The batched rows above come from an earlier run's log (`--rows-from {b['batched_rows_from']}`); "
+              f"the rest of this page from revision `{b.get('revision')}`."]
+for batch in sorted({r["batch"] for r in b["gradient"]}, reverse=True):
+    g = {r["mode"]: r for r in b["gradient"] if r["batch"] == batch}
+    fwd = g["forward_rollout"]["run_s"]
+    lines += ["", f"## Gradient of the tuning objective (batch {batch}, {g['reverse']['steps']} steps, one device)", "",
+              "Reverse mode rematerialises chunks of 10 steps and every step inside them (docs/model.md §8).", "",
+              "| pass | run (s) | / forward rollout | first call (s) | peak RSS (MB) |", "|---|---|---|---|---|"]
+    for mode, label in (("forward_rollout", "forward rollout (the objective's value)"),
+                        ("reverse", "reverse-mode gradient"), ("forward", "forward-mode gradient (36 jvps)")):
+        if mode not in g:
+            continue
+        r = g[mode]
+        lines.append(f"| {label} | {r['run_s']:.3f} | {r['run_s'] / fwd:.1f} | {r['first_call_s']:.1f} | "
+                     f"{r['peak_rss_mb']:.0f} |")
 s = b["single_100s_rollout"]
 n = b["numpy_loop"]
 best64 = max(r["scenario_steps_per_s"] for r in rows if r["dtype"] == "float64" and r["variant"] != "baseline")

@@ -135,13 +135,18 @@ def main():
             for batch in batches:
                 for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
                     rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
-    gradient = [_child(GRADIENT, mode, 32, steps, env={"XLA_FLAGS": ""})
-                for mode in ("forward_rollout", "reverse", "forward")]
+    # batch 32 (the CLI's default) with forward mode too; batch 8 (the committed tuning run's)
+    gradient = [_child(GRADIENT, mode, batch, steps, env={"XLA_FLAGS": ""})
+                for batch, modes in ((32, ("forward_rollout", "reverse", "forward")), (8, ("forward_rollout", "reverse")))
+                for mode in modes]
     single = _child(SINGLE, env={"XLA_FLAGS": ""})
     import numpy_loop
 
     numpy_rate = numpy_loop.benchmark()
-    result = {"baseline_commit": BASELINE, "steps": steps, "batched": rows, "gradient": gradient,
+    from uasnn_jax.output.records import git_revision
+
+    result = {"baseline_commit": BASELINE, "revision": git_revision(ROOT), "steps": steps,
+              "batched_rows_from": args.rows_from, "batched": rows, "gradient": gradient,
               "single_100s_rollout": single, "numpy_loop": numpy_rate,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}}
     from uasnn_jax.output import write_json

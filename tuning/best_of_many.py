@@ -27,8 +27,7 @@ from jax.flatten_util import ravel_pytree
 from uasnn_jax import AXES, Gains, Summary, run_rollouts, stack_gains
 from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, write_json, write_npz_atomic, write_text_atomic
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import TAXONOMY, Flight, first_onset
-from uasnn_jax.studies.montecarlo import RESOLVE_FACTOR
+from uasnn_jax.studies import RESOLVE_FACTOR, TAXONOMY, Flight, first_onset
 
 from .params import Margins, from_gains, to_gains
 
