@@ -34,6 +34,7 @@ RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negat
 # a step whose stiffness indicator at its start exceeds a threshold is taken as that many RK4 steps of
 # dt / count (docs/model.md §8): (threshold, count), the second level overriding the first
 SUBSTEPPING = ((2.0, 8), (16.0, 64))  # the second count is the square of the first (``_substeps``)
+assert SUBSTEPPING[1][1] == SUBSTEPPING[0][1] ** 2, "the second level is count blocks of the first's count"
 SUBSTEP_SLOTS = 8  # in a batch, stiff scenarios are sub-stepped in rounds of this many
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
