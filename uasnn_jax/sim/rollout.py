@@ -341,7 +341,8 @@ def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
 
         return jax.lax.cond(jnp.any(todo), run, lambda: (x_acc, todo))
 
-    return jax.lax.fori_loop(0, -(-size // slots), one_round, (x_new, need1))[0]
+    rounds = lambda: jax.lax.fori_loop(0, -(-size // slots), one_round, (x_new, need1))[0]
+    return jax.lax.cond(jnp.any(need1), rounds, lambda: x_new)  # one cond, not one per round, when none is stiff
 
 
 def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
