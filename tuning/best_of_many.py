@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from uasnn_jax import AXES, Gains, Summary, run_rollouts, stack_gains
+from uasnn_jax import AXES, Summary, make_gains, run_rollouts, stack_gains
 from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, write_json, write_npz_atomic, write_text_atomic
 from uasnn_jax.sim import scenario_of_draw
 from uasnn_jax.studies import RESOLVE_FACTOR, TAXONOMY, Flight, first_onset
@@ -60,16 +60,19 @@ def gain_family(centres, per_centre, scales=SCALES, margins=Margins(), seed=0):
     return sets, labels
 
 
+def _fly(params, rows, spec, gain_sets, envelope=None, chunk_size=128, progress=None):
+    """Draw ``rows[j]`` of ``params`` under ``gain_sets[j]``, for every j, in one batch: a Summary."""
+    build = functools.partial(scenario_of_draw, spec=spec, controller="tsppc")
+    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rows]) for k, v in params.items()})
+    scenarios = Flight("best_of_many", "tsppc", gain_sets[0], envelope).scenarios(scenarios)
+    return Summary.of(run_rollouts(scenarios, stack_gains(gain_sets), chunk_size=chunk_size, progress=progress))
+
+
 def fly_each_draw(params, indices, spec, gain_sets, envelope=None, chunk_size=128, progress=None):
     """Every draw of ``indices`` under every gain set: a Summary of len(indices) × len(gain_sets)
     rollouts, draw-major (row d·G + g is draw d under set g)."""
-    build = functools.partial(scenario_of_draw, spec=spec, controller="tsppc")
-    g = len(gain_sets)
-    rows = np.repeat(np.asarray(indices), g)
-    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rows]) for k, v in params.items()})
-    scenarios = Flight("best_of_many", "tsppc", gain_sets[0], envelope).scenarios(scenarios)
-    gains = stack_gains(list(gain_sets) * len(indices))
-    return Summary.of(run_rollouts(scenarios, gains, chunk_size=chunk_size, progress=progress))
+    rows = np.repeat(np.asarray(indices), len(gain_sets))
+    return _fly(params, rows, spec, list(gain_sets) * len(indices), envelope, chunk_size, progress)
 
 
 def best_of_many(params, indices, spec, gain_sets, envelope=None):
@@ -89,22 +92,17 @@ def _rescues_confirmed(params, indices, spec, gain_sets, kept, envelope, cap, ch
     pairs = [(d, s) for d in range(len(indices)) for s in np.flatnonzero(kept[d])[:cap]]
     if not pairs:
         return confirmed, 0
-    build = functools.partial(scenario_of_draw, spec=fine, controller="tsppc")
     rows = np.asarray([indices[d] for d, _ in pairs])
-    scenarios = jax.vmap(build)({k: jnp.asarray(np.asarray(v)[rows]) for k, v in params.items()})
-    scenarios = Flight("fine", "tsppc", gain_sets[0], envelope).scenarios(scenarios)
-    s = Summary.of(run_rollouts(scenarios, stack_gains([gain_sets[j] for _, j in pairs]), chunk_size=chunk_size,
-                                progress=progress))
+    s = _fly(params, rows, fine, [gain_sets[j] for _, j in pairs], envelope, chunk_size, progress)
     for (d, j), ok in zip(pairs, s.success):
         confirmed[d, j] = ok
     return confirmed, len(pairs)
 
 
-def lost_after_onset(folder: Path):
+def lost_after_onset(data, config):
     """(indices, {flight label: bool (n,)}) of the draws some TSPPC flight of a Monte Carlo result
-    folder lost after a fault's onset within the budget (outcome 'after_fault')."""
-    data = np.load(folder / "metrics.npz")
-    config = json.loads((folder / "config.json").read_text())
+    folder (its metrics.npz ``data`` and config.json ``config``) lost after a fault's onset within
+    the budget (outcome 'after_fault')."""
     labels = [f["label"] for f in config["flights"] if f["controller"] == "tsppc"]
     lost = {label: np.asarray(data[f"{label}_outcome"]) == AFTER_FAULT for label in labels}
     return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
@@ -125,8 +123,8 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     config = json.loads((source / "config.json").read_text())
     data = np.load(source / "metrics.npz")
     params = {k[len("param_"):]: data[k] for k in data.files if k.startswith("param_")}
-    indices, lost = lost_after_onset(source)
-    centres = {f["label"]: Gains(**{k: jnp.asarray(v) for k, v in f["gains"].items()})
+    indices, lost = lost_after_onset(data, config)
+    centres = {f["label"]: make_gains(**f["gains"])
                for f in config["flights"] if f["controller"] == "tsppc"}
     sets, labels = gain_family(centres, per_centre, margins=margins, seed=seed)
     print(f"{len(indices)} draws lost after a fault's onset × {len(sets)} gain sets", flush=True)
