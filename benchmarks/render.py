@@ -47,7 +47,9 @@ for batch in sorted({r["batch"] for r in b["gradient"]}, reverse=True):
               "Reverse mode rematerialises chunks of 10 steps and every step inside them (docs/model.md §8).", "",
               "| pass | run (s) | / forward rollout | first call (s) | peak RSS (MB) |", "|---|---|---|---|---|"]
     for mode, label in (("forward_rollout", "forward rollout (the objective's value)"),
-                        ("reverse", "reverse-mode gradient"), ("forward", "forward-mode gradient (36 jvps)")):
+                        ("reverse", "reverse-mode gradient"),
+                        ("reverse_warm_cache", "reverse-mode gradient, warm compilation cache (a later process)"),
+                        ("forward", "forward-mode gradient (36 jvps)")):
         if mode not in g:
             continue
         r = g[mode]

@@ -18,6 +18,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -67,7 +68,7 @@ from tuning import TuneConfig, from_gains
 from tuning.objective import ObjectiveWeights, objective, reference_values
 from tuning.params import Margins, to_gains
 from tuning.train import gradient_fn
-cfg = TuneConfig(mode=mode if mode != "forward_rollout" else "reverse", batch=batch, duration=steps * 0.01,
+cfg = TuneConfig(mode="forward" if mode == "forward" else "reverse", batch=batch, duration=steps * 0.01,
                  checkpoint_every=10)
 scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(0), batch, cfg.spec())
 reference = {"int_epsilon2": 20.0, "int_uc2": 4e4, "int_unsettled2": 1.0}
@@ -136,9 +137,16 @@ def main():
                 for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
                     rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
     # batch 32 (the CLI's default) with forward mode too; batch 8 (the committed tuning run's)
-    gradient = [_child(GRADIENT, mode, batch, steps, env={"XLA_FLAGS": ""})
-                for batch, modes in ((32, ("forward_rollout", "reverse", "forward")), (8, ("forward_rollout", "reverse")))
-                for mode in modes]
+    # every gradient child compiles from scratch, except the last: the reverse-mode gradient again in a
+    # fresh process whose persistent compilation cache (runtime.configure_compilation_cache) holds the
+    # program the cold reverse-mode child wrote
+    with tempfile.TemporaryDirectory(prefix="uasnn-bench-cache-") as cache:
+        cold = {"XLA_FLAGS": "", "JAX_COMPILATION_CACHE_DIR": ""}
+        gradient = [_child(GRADIENT, mode, batch, steps,
+                           env={**cold, "JAX_COMPILATION_CACHE_DIR": cache} if (batch, mode) == (32, "reverse") else cold)
+                    for batch, modes in ((32, ("forward_rollout", "reverse", "forward")), (8, ("forward_rollout", "reverse")))
+                    for mode in modes]
+        gradient.append(_child(GRADIENT, "reverse_warm_cache", 32, steps, env={**cold, "JAX_COMPILATION_CACHE_DIR": cache}))
     single = _child(SINGLE, env={"XLA_FLAGS": ""})
     import numpy_loop
 

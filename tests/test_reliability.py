@@ -259,3 +259,38 @@ def test_resume_refuses_what_it_cannot_continue(tmp_path, capsys):
     fails("is at iteration 4, past --iterations 3")  # at 3 of 3 a resume reruns the evaluation
     assert main(args) == 2  # without --resume or --force, the folder is not overwritten
     assert "already holds results" in capsys.readouterr().err
+
+
+def test_compilation_cache_persists_programs_and_can_be_turned_off(tmp_path):
+    """configure_compilation_cache (the CLI calls it) points JAX's persistent cache at
+    UASNN_COMPILATION_CACHE, so a compiled program is written there and a second process loads it
+    instead of compiling (JAX's own cache-hit event); ``off`` leaves it off."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import jax, uasnn_jax as u\n"
+        "from jax._src import monitoring\n"
+        "hits = []\n"
+        "monitoring.register_event_listener(lambda event, **kw: hits.append(event) if event.endswith('cache_hits') else None)\n"
+        "print(u.configure_compilation_cache())\n"
+        "f = jax.jit(lambda x: jax.lax.fori_loop(0, 10, lambda i, y: jax.numpy.sin(y) * x, x))\n"
+        "f(1.0).block_until_ready()\n"
+        "print(len(hits))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env.update(UASNN_COMPILATION_CACHE=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    run = lambda extra={}: subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                                          env={**env, **extra})
+    first = run()
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.splitlines()[0] == str(tmp_path / "cache")
+    assert list((tmp_path / "cache").iterdir()), "nothing was written to the cache"
+    assert first.stdout.splitlines()[1] == "0"  # compiled
+    second = run()
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.splitlines()[1] == "1"  # loaded from the cache
+    off = run({"UASNN_COMPILATION_CACHE": "off"})
+    assert off.returncode == 0, off.stderr
+    assert off.stdout.splitlines()[0] == "None"

@@ -199,13 +199,14 @@ def test_stiff_steps_are_substepped_and_converge():
 
 
 def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
-    """Ten scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
-    sub-stepping level, some at the second), in one batch: more stiff scenarios than a round's
-    ``SUBSTEP_SLOTS``, so they are sub-stepped over several rounds. Each equals simulate of that
-    scenario alone under its gains (the compiled rollout of the test above)."""
-    from uasnn_jax.sim.rollout import SUBSTEP_SLOTS, SUBSTEPPING
+    """Scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
+    sub-stepping level, some at the second), in one batch: more stiff scenarios than a group of
+    ``SUBSTEP_GROUP`` rounds of ``SUBSTEP_SLOTS`` holds, so they are sub-stepped over several rounds
+    and groups. Each equals simulate of that scenario alone under its gains (the compiled rollout of
+    the test above)."""
+    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS, SUBSTEPPING
 
-    n = SUBSTEP_SLOTS + 2
+    n = SUBSTEP_SLOTS * SUBSTEP_GROUP + 2
     k2 = np.geomspace(1e2, 1e4, n)
     sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in k2]
     faults = ("abrupt", "incipient", "intermittent")

@@ -6,7 +6,7 @@ Layers (each imports only from the ones before it): ``physics`` → ``control`` 
 """
 
 from ._pytree import pytree_dataclass, replace, static_field
-from .runtime import configure_cpu
+from .runtime import configure_compilation_cache, configure_cpu
 from .analysis import Summary, summarize
 from .control import (CONTROLLERS, SIGMA, Envelope, Gains, Trajectory, band, exponential_envelope,
                       finite_time_envelope, kappa1, kappa2, kappa3, make_gains, paper_envelope, paper_gains,
@@ -22,7 +22,7 @@ from .sim import (Metrics, Observation, Rollout, SamplerSpec, Scenario, Status, 
 __version__ = "0.2.0"
 
 __all__ = [
-    "pytree_dataclass", "replace", "static_field", "configure_cpu",
+    "pytree_dataclass", "replace", "static_field", "configure_cpu", "configure_compilation_cache",
     "Summary", "summarize",
     "CONTROLLERS", "SIGMA", "Envelope", "Gains", "Trajectory", "band", "exponential_envelope",
     "finite_time_envelope", "kappa1", "kappa2", "kappa3", "make_gains", "paper_envelope", "paper_gains", "spiral",

@@ -313,10 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .runtime import configure_cpu, interrupt_requested, record_interrupts
+    from .runtime import configure_compilation_cache, configure_cpu, interrupt_requested, record_interrupts
 
     record_interrupts()
     configure_cpu(warn=False)  # every core and XLA's multi-output fusion, before JAX starts (a no-op once it has)
+    configure_compilation_cache()  # compiled programs persist across runs (UASNN_COMPILATION_CACHE=off: not)
     parser = build_parser()
     args = parser.parse_args(argv)
     prefix = f"uasnn {args.command}: error:"

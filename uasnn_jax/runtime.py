@@ -18,6 +18,16 @@ The CLI and the benchmarks call it; a library user gets the same with
 ``XLA_FLAGS="--xla_force_host_platform_device_count=$(nproc) --xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true --xla_cpu_experimental_ynn_fusion_type=-reduce"``.
 Flags already present in ``XLA_FLAGS`` are kept as they are. On a GPU the device-count flag is
 ignored by the GPU backend and the fusion option is CPU-only, so the call is harmless there.
+
+``configure_compilation_cache()`` turns on JAX's persistent compilation cache, so a program
+compiled once (a rollout, the tuning gradient) is loaded from disk by every later process instead
+of being compiled again: the tuning gradient's first call takes 37 s in a fresh process with an
+empty cache and 11 s with a warm one (benchmarks/). The folder is ``UASNN_COMPILATION_CACHE``, or
+``$XDG_CACHE_HOME/uasnn_jax/xla`` (``~/.cache/uasnn_jax/xla``); ``UASNN_COMPILATION_CACHE=off`` turns it
+off, and a cache folder the user gave JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every
+entry on the program, the XLA flags, the devices and the jax/jaxlib versions, so a stale entry is
+never loaded; the folder can be deleted at any time. The CLI calls it; a library user calls
+``uasnn_jax.configure_compilation_cache()`` (any time before the first compilation to be cached).
 """
 
 from __future__ import annotations
@@ -73,6 +83,37 @@ def configure_cpu(devices=None, multi_output_fusion=True, warn=True) -> str:
             current.append(flag)
     os.environ["XLA_FLAGS"] = " ".join(current)
     return os.environ["XLA_FLAGS"]
+
+
+CACHE_ENV = "UASNN_COMPILATION_CACHE"
+
+
+def default_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "uasnn_jax", "xla")
+
+
+def configure_compilation_cache(path=None):
+    """Turn on JAX's persistent compilation cache in ``path`` (default: ``UASNN_COMPILATION_CACHE``,
+    else ``default_cache_dir()``); returns the folder in use, or None when it is off
+    (``UASNN_COMPILATION_CACHE=off``) or cannot be created. A folder already set in JAX's config
+    (e.g. by ``JAX_COMPILATION_CACHE_DIR``) is kept."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    path = path or os.environ.get(CACHE_ENV) or default_cache_dir()
+    if path == "off":
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as err:
+        warnings.warn(f"uasnn_jax.configure_compilation_cache: cannot create {path} ({err}); compiling without "
+                      "a persistent cache", stacklevel=2)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 DISTRIBUTED_ENV = ("UASNN_COORDINATOR", "UASNN_NUM_PROCESSES", "UASNN_PROCESS_ID")

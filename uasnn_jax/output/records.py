@@ -176,7 +176,8 @@ def run_metadata(command, **extra):
                      "numpy": np.__version__, "optax": optax.__version__, "matplotlib": matplotlib.__version__},
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
                     "devices": [str(d) for d in jax.devices()], "x64": bool(jax.config.jax_enable_x64),
-                    "xla_flags": os.environ.get("XLA_FLAGS", "")},
+                    "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                    "compilation_cache": jax.config.jax_compilation_cache_dir},
         **extra,
     }
 

@@ -35,7 +35,11 @@ RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negat
 # dt / count (docs/model.md §8): (threshold, count), the second level overriding the first
 SUBSTEPPING = ((2.0, 8), (16.0, 64))  # the second count is the square of the first (``_substeps``)
 assert SUBSTEPPING[1][1] == SUBSTEPPING[0][1] ** 2, "the second level is count blocks of the first's count"
-SUBSTEP_SLOTS = 8  # in a batch, stiff scenarios are sub-stepped in rounds of this many
+# in a batch, stiff scenarios are sub-stepped in rounds of SUBSTEP_SLOTS scenarios, SUBSTEP_GROUP rounds
+# under one cond: a sub-step's cost grows with the scenarios in its round, and a step rarely has more
+# than one stiff scenario (Monte Carlo chunks of 128, 10⁴ steps: rounds of 1 cost 0.7× rounds of 8)
+SUBSTEP_SLOTS = 1
+SUBSTEP_GROUP = 8
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
 
@@ -314,8 +318,9 @@ def _substeps(t, state, z_a, sc, gains, const, fine, count) -> LoopState:
 def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
     """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``), under a ``lax.cond``
     that runs only when some alive scenario needs it. In a batch (batch-last arrays) the stiff
-    scenarios are gathered, stiffest first, into rounds of ``SUBSTEP_SLOTS`` scenarios, so a step
-    costs in proportion to how many scenarios are stiff, not to the batch."""
+    scenarios are gathered, stiffest first, into rounds of ``SUBSTEP_SLOTS`` scenarios (groups of
+    ``SUBSTEP_GROUP`` rounds under one cond each), so a step costs in proportion to how many
+    scenarios are stiff, not to the batch."""
     (t1, n1), (t2, n2) = SUBSTEPPING
     alive = carry.status.alive
     need1, need2 = alive & (stiff > t1), alive & (stiff > t2)
@@ -341,7 +346,15 @@ def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
 
         return jax.lax.cond(jnp.any(todo), run, lambda: (x_acc, todo))
 
-    rounds = lambda: jax.lax.fori_loop(0, -(-size // slots), one_round, (x_new, need1))[0]
+    # the rounds in groups of SUBSTEP_GROUP, each group under one cond: a step with few stiff scenarios
+    # pays one group and one cond per later group, not one cond per possible round
+    n_rounds = -(-size // slots)
+    group = min(SUBSTEP_GROUP, n_rounds)
+
+    def one_group(_, acc):
+        return jax.lax.cond(jnp.any(acc[1]), lambda: jax.lax.fori_loop(0, group, one_round, acc), lambda: acc)
+
+    rounds = lambda: jax.lax.fori_loop(0, -(-n_rounds // group), one_group, (x_new, need1))[0]
     return jax.lax.cond(jnp.any(need1), rounds, lambda: x_new)  # one cond, not one per round, when none is stiff
 
 

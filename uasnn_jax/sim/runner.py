@@ -1,7 +1,8 @@
 """The chunked runner for large batches (Monte Carlo, held-out evaluation), on every local device.
 
 ``run_rollouts(scenarios, gains)`` validates the batch once, cuts it into fixed-size chunks
-(the last one padded, so one compilation serves all), and sends the chunks round-robin to the
+(the last one padded, so one compilation serves all; a batch of fewer than ``chunk_size`` per
+device is cut into one chunk per device), and sends the chunks round-robin to the
 local devices (``configure_cpu`` gives one per core): each device runs the same compiled
 single-device rollout on its chunk while the others run theirs, and the metrics come back to
 the host in order. A chunk's numbers are therefore the same, bit for bit, whichever device ran
@@ -29,6 +30,7 @@ from .signals import Sharing
 from .validation import check_gains, check_scenario
 
 CHUNK_SIZE = 128  # scenarios per chunk and device: the best measured rate on this CPU (benchmarks/)
+CHUNK_ALIGN = 8  # a smaller chunk's size is a multiple of this
 
 
 def take(tree, start, stop):
@@ -71,7 +73,10 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     if foreign:
         raise ValueError(f"devices: {len(foreign)} of them belong to other processes; pass this process's "
                          "jax.local_devices() (each process runs its own share of the chunks)")
-    chunk = min(chunk_size, n)
+    # a batch smaller than a chunk per device is split across the devices (rounded up to a multiple of
+    # CHUNK_ALIGN, so that nearby sizes, e.g. two flights' dt/5 reruns, share one compiled program)
+    per_device = -(-n // (len(devices) * jax.process_count()))
+    chunk = min(chunk_size, n, -(-per_device // CHUNK_ALIGN) * CHUNK_ALIGN)
     n_chunks, n_proc, me = math.ceil(n / chunk), jax.process_count(), jax.process_index()
     mine = list(range(me, n_chunks, n_proc))
     total = sum(min((k + 1) * chunk, n) - k * chunk for k in mine)
