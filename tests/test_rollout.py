@@ -137,14 +137,21 @@ def test_structure_of_arrays_batch_equals_one_by_one(n=6):
     assert len({float(m) for m in soa.metrics.kappa3}) == n  # each scenario ran under its own gains
 
 
-@pytest.mark.slow  # the tuning tests cover remat too: forward mode (no remat) = reverse with remat
-def test_checkpointed_gradient_equals_plain():
+@pytest.mark.slow  # the tuning tests cover step remat too: forward mode (no remat) = reverse with remat
+def test_checkpointed_gradient_equals_plain(monkeypatch):
+    """No remat, every step rematerialised (the default under STEP_REMAT_BYTES), and steps and
+    chunks rematerialised (forced by a zero budget): the same gradient."""
+    from uasnn_jax.sim import rollout
+
     sc = u.paper_scenario("spiral", "none", current_amplitude=0.25, duration=2.0)
     loss = lambda gains, k: u.simulate(sc, gains, metrics_only=True, checkpoint_every=k).metrics.int_epsilon2
     plain = jax.grad(loss)(GAINS, None)
-    remat = jax.grad(loss)(GAINS, 20)
-    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
+    steps = jax.grad(loss)(GAINS, 20)
+    monkeypatch.setattr(rollout, "STEP_REMAT_BYTES", 0)
+    chunks = jax.grad(loss)(GAINS, 10)  # another chunk length: a new trace, under the zero budget
+    for remat in (steps, chunks):
+        for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
 
 
 def test_float32_close_to_float64():

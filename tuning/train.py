@@ -32,7 +32,7 @@ class TuneConfig:
     learning_rate: float = 0.05
     clip: float = 1.0  # global-norm gradient clipping
     duration: float = 100.0
-    checkpoint_every: int = 10  # at most this many steps per rematerialised chunk in reverse mode (the fastest measured)
+    checkpoint_every: int = 10  # at most this many steps per chunk (rematerialised in reverse mode when the saved steps would pass 1 GiB)
     mode: str = "reverse"  # or "forward" (jacfwd, 36 directions)
     tune_envelope: bool = False  # also train k and t_f of (5)
     save_every: int = 10  # iterations between checkpoints

@@ -276,6 +276,20 @@ def _hold(alive, new, old):
 
 
 CHUNK_STEPS = 100  # steps per tabulated chunk (the signals of a chunk stay small next to the state)
+# reverse mode saves every step's carry and time signals up to this many bytes for the whole horizon;
+# beyond it the chunks are rematerialised as well (docs/model.md §8)
+STEP_REMAT_BYTES = 2**30
+
+
+def _nbytes(tree):
+    return sum(int(np.prod(x.shape)) * jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
+
+
+def saved_step_bytes(carry, sc, chunk, sharing=Sharing()):
+    """Bytes that reverse mode saves per step when only the steps are rematerialised: the step's
+    carry and its tabulated signals (shapes only; nothing is computed)."""
+    signals = jax.eval_shape(lambda: tabulate(sc, jnp.arange(chunk), sharing))
+    return _nbytes(carry) + _nbytes(signals) / chunk
 
 
 def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEPS):
@@ -376,6 +390,9 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         metrics=_initial_metrics(dt, gains),
     )
 
+    n = sc.n_steps
+    chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
+
     def step(carry: Carry, xs):
         i, (sig0, sig_half, sig1) = xs
         t = i.astype(dt.dtype) * dt
@@ -396,15 +413,15 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
                     status=status, metrics=metrics)
         return new, (None if metrics_only else obs)
 
-    n = sc.n_steps
-    chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
 
+    remat_chunks = False
     if metrics_only and checkpoint_every:
-        # two-level rematerialisation (docs/model.md §8): the backward pass reruns a chunk saving only
-        # each step's carry, then reruns each step for its residuals just before transposing it, so no
-        # chunk-long stacks of residuals are written (a 32 × 1000-step tuning gradient: 1.5× faster at
-        # 10- and at 100-step chunks, first call 52 s → 42 s; with 10-step chunks 2.1× faster in all)
+        # rematerialisation in reverse mode (docs/model.md §8): every step is rerun for its residuals just
+        # before it is transposed, so the forward pass saves only each step's carry and signals; when
+        # those would exceed STEP_REMAT_BYTES, the chunks are rematerialised too (the forward pass saves
+        # one carry per chunk and the backward pass reruns each chunk once more)
         step = jax.checkpoint(step, prevent_cse=False)  # inside a scan CSE cannot merge the reruns
+        remat_chunks = saved_step_bytes(carry0, sc, chunk, sharing) * n > STEP_REMAT_BYTES
 
     def run_chunk(carry, start):
         steps = start + jnp.arange(chunk)
@@ -413,7 +430,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
             obs = jax.tree_util.tree_map(lambda x: x[::save_every], obs)
         return carry, obs
 
-    if metrics_only and checkpoint_every:
+    if remat_chunks:
         run_chunk = jax.checkpoint(run_chunk)
     carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
     if trace is not None:  # (chunks, samples per chunk, …) → (samples, …)
@@ -598,8 +615,9 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
 
     save_every: record every k-th step (k must divide n_steps).
     metrics_only: record nothing along time; keep only running reductions (flat memory).
-    checkpoint_every: with metrics_only, rematerialise chunks of this many steps in the
-        backward pass (``jax.checkpoint``) so reverse-mode memory stays bounded.
+    checkpoint_every: with metrics_only, rematerialise every step in the backward pass
+        (``jax.checkpoint``), and chunks of this many steps as well when the saved steps would
+        exceed ``STEP_REMAT_BYTES``, so reverse-mode memory stays bounded (docs/model.md §8).
     mu2, settle_tol, observer_t0, settle_by: the μ₂ of κ₂, the settling threshold, the start of the
         observer's window, the time by which the error should have settled (``int_unsettled2``).
     Concrete inputs are validated first (ValueError naming the field and the bound).
