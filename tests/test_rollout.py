@@ -209,8 +209,8 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     """Scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
     sub-stepping level, some at the second), in one batch: more stiff scenarios than a group of
     ``SUBSTEP_GROUP`` rounds of ``SUBSTEP_SLOTS`` holds, so they are sub-stepped over several rounds
-    and groups. Each equals simulate of that scenario alone under its gains (the compiled rollout of
-    the test above)."""
+    and groups (and, in the gradient's rollout, over rounds of ``SUBSTEP_SLOTS_REVERSE``). Each equals
+    simulate of that scenario alone under its gains (the compiled rollout of the test above)."""
     from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS, SUBSTEPPING
 
     n = SUBSTEP_SLOTS * SUBSTEP_GROUP + 2
@@ -223,6 +223,10 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
         singles = [u.simulate(sc, g, metrics_only=True) for sc, g in zip(scenarios, sets)]
     assert np.all(np.asarray(batch.metrics.substepped_steps) > 100)
     assert np.sum(np.asarray(batch.metrics.stiffness) > SUBSTEPPING[1][0]) >= 2  # the second level is exercised
+    # with checkpoint_every (the gradient's rollout) the rounds hold SUBSTEP_SLOTS_REVERSE scenarios
+    with pytest.warns(RuntimeWarning, match="stiffness indicator"):
+        wide = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True, checkpoint_every=10)
     for j, one in enumerate(singles):
-        assert_trees_close(jax.tree_util.tree_map(lambda x: x[j], (batch.metrics, batch.status)),
-                           (one.metrics, one.status), rtol=1e-10, atol=1e-12)
+        for rollout in (batch, wide):
+            assert_trees_close(jax.tree_util.tree_map(lambda x: x[j], (rollout.metrics, rollout.status)),
+                               (one.metrics, one.status), rtol=1e-10, atol=1e-12)

@@ -40,6 +40,10 @@ assert SUBSTEPPING[1][1] == SUBSTEPPING[0][1] ** 2, "the second level is count b
 # than one stiff scenario (Monte Carlo chunks of 128, 10⁴ steps: rounds of 1 cost 0.7× rounds of 8)
 SUBSTEP_SLOTS = 1
 SUBSTEP_GROUP = 8
+# in reverse mode (``checkpoint_every``) the rounds hold 8: a gradient's batch shares its gains, and the
+# gains make the loop stiff, so its scenarios turn stiff together (8 stiff draws × 3000 steps: 4.8 s
+# per gradient with rounds of 8, 9.5 s with rounds of 1)
+SUBSTEP_SLOTS_REVERSE = 8
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 
 
@@ -329,10 +333,10 @@ def _substeps(t, state, z_a, sc, gains, const, fine, count) -> LoopState:
     return jax.lax.fori_loop(0, count, block, state)
 
 
-def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
+def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new, slots=SUBSTEP_SLOTS) -> LoopState:
     """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``), under a ``lax.cond``
     that runs only when some alive scenario needs it. In a batch (batch-last arrays) the stiff
-    scenarios are gathered, stiffest first, into rounds of ``SUBSTEP_SLOTS`` scenarios (groups of
+    scenarios are gathered, stiffest first, into rounds of ``slots`` scenarios (groups of
     ``SUBSTEP_GROUP`` rounds under one cond each), so a step costs in proportion to how many
     scenarios are stiff, not to the batch."""
     (t1, n1), (t2, n2) = SUBSTEPPING
@@ -342,7 +346,7 @@ def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
     if jnp.ndim(stiff) == 0:
         return jax.lax.cond(need1, lambda: _substeps(t, *args, need2, n1), lambda: x_new)
     size = stiff.shape[-1]
-    slots = min(SUBSTEP_SLOTS, size)
+    slots = min(slots, size)
     take = lambda tree, index: jax.tree_util.tree_map(
         lambda x: jnp.take(x, index, axis=-1) if jnp.ndim(x) and x.shape[-1] == size else x, tree)
 
@@ -392,6 +396,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
 
     n = sc.n_steps
     chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
+    slots = SUBSTEP_SLOTS_REVERSE if metrics_only and checkpoint_every else SUBSTEP_SLOTS
 
     def step(carry: Carry, xs):
         i, (sig0, sig_half, sig1) = xs
@@ -399,7 +404,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
         x_new, out = rk4_step(rhs, t, carry.state, dt, (sig0, sig_half, sig1))
         stiff = stiffness_indicator(dt, out.r, gains)
-        x_new = _substepped(t, carry, sc, gains, const, stiff, x_new)
+        x_new = _substepped(t, carry, sc, gains, const, stiff, x_new, slots)
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)
