@@ -193,14 +193,6 @@ def training_reference(cfg: TuneConfig) -> dict:
     return {k: float(jnp.mean(v)) for k, v in reference_values(batch_metrics(ref_batch, paper_gains())).items()}
 
 
-def _draw_on(cfg: TuneConfig, key, device):
-    """A training batch drawn on ``device``: with several local devices (``configure_cpu`` gives one per
-    core) the last one, so that the next batch's sampling and feasibility check run beside the current
-    gradient, which runs on the first. The same draws on any device."""
-    with jax.default_device(device):
-        return cfg.draw(key, cfg.batch)[0]
-
-
 def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False, stop_after=None, log=print):
     """Optimise the gains; returns (raw params, history). ``weights``: default the objective
     ``cfg.objective`` names (``OBJECTIVES``). ``stop_after`` interrupts (for tests)."""
@@ -224,14 +216,9 @@ def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False
     reference = training_reference(cfg)
     grad = gradient_fn(cfg, weights, margins)
     t0 = time.perf_counter()
-    devices = jax.local_devices()
-    batch_of = lambda it: _draw_on(cfg, jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), devices[-1])
-    scenarios = batch_of(first) if first < cfg.iterations else None
     for it in range(first, cfg.iterations):
-        pending = grad(raw, jax.device_put(scenarios, devices[0]), reference)  # dispatched: runs while the next draw is made
-        if it + 1 < cfg.iterations:
-            scenarios = batch_of(it + 1)
-        (value, (terms, total, metrics)), g = pending
+        scenarios, _ = cfg.draw(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch)
+        (value, (terms, total, metrics)), g = grad(raw, scenarios, reference)
         updates, opt_state = opt.update(g, opt_state, raw)
         record = {
             "iteration": it, "loss": float(value), "mean_loss": float(jnp.mean(total)),
