@@ -44,7 +44,10 @@ for batch in sorted({r["batch"] for r in b["gradient"]}, reverse=True):
     g = {r["mode"]: r for r in b["gradient"] if r["batch"] == batch}
     fwd = g["forward_rollout"]["run_s"]
     lines += ["", f"## Gradient of the tuning objective (batch {batch}, {g['reverse']['steps']} steps, one device)", "",
-              "Reverse mode rematerialises chunks of 10 steps and every step inside them (docs/model.md §8).", "",
+              "Reverse mode rematerialises every step, and chunks of 10 steps as well only when the saved steps "
+              "would pass 1 GiB (not at these sizes; docs/model.md §8). Each row is its own process, and this "
+              "machine's speed drifts between processes: a ratio measured by alternating forward and reverse in "
+              "one process is in docs/model.md §8.", "",
               "| pass | run (s) | / forward rollout | first call (s) | peak RSS (MB) |", "|---|---|---|---|---|"]
     for mode, label in (("forward_rollout", "forward rollout (the objective's value)"),
                         ("reverse", "reverse-mode gradient"),
