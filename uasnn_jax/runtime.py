@@ -21,8 +21,8 @@ ignored by the GPU backend and the fusion option is CPU-only, so the call is har
 
 ``configure_compilation_cache()`` turns on JAX's persistent compilation cache, so a program
 compiled once (a rollout, the tuning gradient) is loaded from disk by every later process instead
-of being compiled again: the tuning gradient's first call takes 37 s in a fresh process with an
-empty cache and 11 s with a warm one (benchmarks/). The folder is ``UASNN_COMPILATION_CACHE``, or
+of being compiled again: the tuning gradient's first call took 46 s in a fresh process with an
+empty cache and 12 s with a warm one (results/benchmarks.md). The folder is ``UASNN_COMPILATION_CACHE``, or
 ``$XDG_CACHE_HOME/uasnn_jax/xla`` (``~/.cache/uasnn_jax/xla``); ``UASNN_COMPILATION_CACHE=off`` turns it
 off, and a cache folder the user gave JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every
 entry on the program, the XLA flags, the devices and the jax/jaxlib versions, so a stale entry is
