@@ -136,17 +136,17 @@ def main():
             for batch in batches:
                 for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
                     rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
-    # batch 32 (the CLI's default) with forward mode too; batch 8 (the committed tuning run's)
-    # every gradient child compiles from scratch, except the last: the reverse-mode gradient again in a
-    # fresh process whose persistent compilation cache (runtime.configure_compilation_cache) holds the
-    # program the cold reverse-mode child wrote
+    # batch 32 (the CLI's default) with forward mode too, and batch 8 (the committed tuning run's). Every
+    # child compiles from scratch; the batch-32 reverse-mode child also fills a persistent compilation
+    # cache (runtime.configure_compilation_cache), and a last child runs that gradient again from it
     with tempfile.TemporaryDirectory(prefix="uasnn-bench-cache-") as cache:
         cold = {"XLA_FLAGS": "", "JAX_COMPILATION_CACHE_DIR": ""}
-        gradient = [_child(GRADIENT, mode, batch, steps,
-                           env={**cold, "JAX_COMPILATION_CACHE_DIR": cache} if (batch, mode) == (32, "reverse") else cold)
-                    for batch, modes in ((32, ("forward_rollout", "reverse", "forward")), (8, ("forward_rollout", "reverse")))
-                    for mode in modes]
-        gradient.append(_child(GRADIENT, "reverse_warm_cache", 32, steps, env={**cold, "JAX_COMPILATION_CACHE_DIR": cache}))
+        cached = {**cold, "JAX_COMPILATION_CACHE_DIR": cache}
+        runs = [(mode, 32) for mode in ("forward_rollout", "reverse", "forward")] + \
+               [(mode, 8) for mode in ("forward_rollout", "reverse")]
+        gradient = [_child(GRADIENT, mode, batch, steps, env=cached if (mode, batch) == ("reverse", 32) else cold)
+                    for mode, batch in runs]
+        gradient.append(_child(GRADIENT, "reverse_warm_cache", 32, steps, env=cached))
     single = _child(SINGLE, env={"XLA_FLAGS": ""})
     import numpy_loop
 

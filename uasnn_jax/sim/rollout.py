@@ -396,7 +396,8 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
 
     n = sc.n_steps
     chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
-    slots = SUBSTEP_SLOTS_REVERSE if metrics_only and checkpoint_every else SUBSTEP_SLOTS
+    reverse = bool(metrics_only and checkpoint_every)  # the rollout a reverse-mode gradient goes through
+    slots = SUBSTEP_SLOTS_REVERSE if reverse else SUBSTEP_SLOTS
 
     def step(carry: Carry, xs):
         i, (sig0, sig_half, sig1) = xs
@@ -418,15 +419,12 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
                     status=status, metrics=metrics)
         return new, (None if metrics_only else obs)
 
-
-    remat_chunks = False
-    if metrics_only and checkpoint_every:
+    if reverse:
         # rematerialisation in reverse mode (docs/model.md §8): every step is rerun for its residuals just
         # before it is transposed, so the forward pass saves only each step's carry and signals; when
         # those would exceed STEP_REMAT_BYTES, the chunks are rematerialised too (the forward pass saves
         # one carry per chunk and the backward pass reruns each chunk once more)
         step = jax.checkpoint(step, prevent_cse=False)  # inside a scan CSE cannot merge the reruns
-        remat_chunks = saved_step_bytes(carry0, sc, chunk, sharing) * n > STEP_REMAT_BYTES
 
     def run_chunk(carry, start):
         steps = start + jnp.arange(chunk)
@@ -435,7 +433,7 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
             obs = jax.tree_util.tree_map(lambda x: x[::save_every], obs)
         return carry, obs
 
-    if remat_chunks:
+    if reverse and saved_step_bytes(carry0, sc, chunk, sharing) * n > STEP_REMAT_BYTES:
         run_chunk = jax.checkpoint(run_chunk)
     carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
     if trace is not None:  # (chunks, samples per chunk, …) → (samples, …)
