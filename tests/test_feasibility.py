@@ -1,6 +1,7 @@
 """The thrust budget LP, the tracking demand, the feasibility margin and the Monte Carlo outcome
 taxonomy, each against something independent of the code under test."""
 
+import dataclasses
 import types
 
 import jax
@@ -16,6 +17,7 @@ from uasnn_jax.physics.kinematics import attitude
 from uasnn_jax.physics.current import body_frame_current, inertial_current
 from uasnn_jax.physics.thrusters import thruster_matrix
 from uasnn_jax.physics.vehicle import acceleration
+from uasnn_jax.sim import SPEC_PRESETS
 from uasnn_jax.studies.montecarlo import TAXONOMY, outcome, stratified_sample
 
 from helpers import short_scenario
@@ -132,3 +134,23 @@ def test_difference_interval_large_sample_is_the_normal_interval():
     half = 1.959963984540054 * np.sqrt(0.6 * 0.4 / 1e6 + 0.5 * 0.5 / 1e6)
     assert d["difference"] == pytest.approx(0.1)
     np.testing.assert_allclose(d["interval_95"], (0.1 - half, 0.1 + half), rtol=1e-4)
+
+
+def test_feasible_draws_are_the_first_feasible_candidates_with_their_feasibility():
+    """The screened draws are the candidates of the same key with margin ≥ 0, in order, and the
+    feasibility record handed back is the one ``feasibility`` gives the kept draws."""
+    spec = dataclasses.replace(SPEC_PRESETS["fault_tolerance"], duration=5.0)
+    key = jax.random.PRNGKey(4)
+    n = 10
+    scenarios, params, feas = u.analysis.feasible_draws(key, n, spec)
+    candidates, cand_params = u.sample_scenarios(key, int(np.ceil(1.25 * n)) + 8, spec)
+    order = np.flatnonzero(feasibility(candidates)["budget_margin"] >= 0)[:n]
+    assert order.size == n and np.all(feas["budget_margin"] >= 0)
+    np.testing.assert_array_equal(params["fault_type"], np.asarray(cand_params["fault_type"])[order])
+    np.testing.assert_array_equal(np.asarray(scenarios.eta0), np.asarray(candidates.eta0)[order])
+    again = feasibility(scenarios)
+    for k in again:
+        np.testing.assert_array_equal(feas[k], again[k])
+    np.testing.assert_array_equal(params["budget_margin"], feas["budget_margin"])
+    sc2, p2 = u.analysis.sample_feasible(key, n, spec)
+    np.testing.assert_array_equal(np.asarray(sc2.eta0), np.asarray(scenarios.eta0))

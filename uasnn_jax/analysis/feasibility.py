@@ -68,10 +68,12 @@ def feasibility(scenarios, grid_step=GRID_STEP, chunk=CHUNK) -> dict:
     n = int(np.shape(scenarios.dt)[0])
     duration = float(np.max(np.asarray(scenarios.dt)) * scenarios.n_steps)
     n_grid = int(np.ceil(duration / grid_step)) + 1
+    host = jax.tree_util.tree_map(np.asarray, scenarios)  # one transfer; each chunk is gathered in numpy
+    chunk = min(chunk, -(-n // 8) * 8)  # a small batch (a training batch's candidates) pads to a multiple of 8
     margin, peak_time, worst = [], [], []
     for lo in range(0, n, chunk):
         idx = np.minimum(np.arange(lo, lo + chunk), n - 1)  # the last chunk padded: one compilation
-        part = jax.tree_util.tree_map(lambda x: x[idx], scenarios)
+        part = jax.tree_util.tree_map(lambda x: x[idx], host)
         tau, k, B_eff = jax.device_get(_demand_and_loss(part, n_grid))
         t_star, _ = minimax_thrust(np.asarray(B_eff, float), np.asarray(tau, float))
         keep = slice(0, min(chunk, n - lo))
@@ -84,7 +86,31 @@ def feasibility(scenarios, grid_step=GRID_STEP, chunk=CHUNK) -> dict:
             "worst_k": np.concatenate(worst)}
 
 
-__all__ = ["tracking_demand", "worst_effectiveness_loss", "feasibility", "sample_feasible", "GRID_STEP"]
+__all__ = ["tracking_demand", "worst_effectiveness_loss", "feasibility", "feasible_draws", "sample_feasible", "GRID_STEP"]
+
+
+def feasible_draws(key, n, spec, controller="tsppc", dtype=None, oversample=1.25):
+    """``sample_feasible`` with the kept draws' whole ``feasibility`` record as a third value
+    (scenarios, params, feasibility), so that a study needs not compute it again."""
+    from ..sim.sampling import sample_scenarios
+
+    kept, params, feas, round_ = [], [], [], 0
+    while sum(len(f["budget_margin"]) for f in feas) < n:
+        m = int(np.ceil(oversample * n)) + 8
+        sc, p = sample_scenarios(jax.random.fold_in(key, round_) if round_ else key, m, spec, controller, dtype)
+        f = feasibility(sc)
+        idx = np.flatnonzero(f["budget_margin"] >= 0)
+        kept.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], sc))
+        params.append({**{k: np.asarray(v)[idx] for k, v in p.items()}, "budget_margin": f["budget_margin"][idx]})
+        feas.append({k: v[idx] for k, v in f.items()})
+        round_ += 1
+        if round_ > 20:
+            raise ValueError(f"sample_feasible: fewer than {n} draws within the budget after 20 rounds; the spec's "
+                             "ranges are mostly beyond the thrust budget")
+    cat = lambda *xs: np.concatenate(xs)[:n]
+    scenarios = jax.tree_util.tree_map(lambda *xs: jnp.asarray(cat(*xs)), *kept)
+    return (scenarios, {k: cat(*[p[k] for p in params]) for k in params[0]},
+            {k: cat(*[f[k] for f in feas]) for k in feas[0]})
 
 
 def sample_feasible(key, n, spec, controller="tsppc", dtype=None, oversample=1.25):
@@ -93,20 +119,5 @@ def sample_feasible(key, n, spec, controller="tsppc", dtype=None, oversample=1.2
     ``ceil(oversample·n) + 8`` candidates from ``key`` (then from ``fold_in(key, 1)``, … while
     too few are feasible) and keeps the first n feasible ones in order: deterministic for a key.
     Returns (scenarios, params), params with ``budget_margin`` added."""
-    from ..sim.sampling import sample_scenarios
-
-    kept, params, round_ = [], [], 0
-    while sum(len(p["budget_margin"]) for p in params) < n:
-        m = int(np.ceil(oversample * n)) + 8
-        sc, p = sample_scenarios(jax.random.fold_in(key, round_) if round_ else key, m, spec, controller, dtype)
-        margin = feasibility(sc)["budget_margin"]
-        idx = np.flatnonzero(margin >= 0)
-        kept.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], sc))
-        params.append({**{k: np.asarray(v)[idx] for k, v in p.items()}, "budget_margin": margin[idx]})
-        round_ += 1
-        if round_ > 20:
-            raise ValueError(f"sample_feasible: fewer than {n} draws within the budget after 20 rounds; the spec's "
-                             "ranges are mostly beyond the thrust budget")
-    cat = lambda *xs: np.concatenate(xs)[:n]
-    scenarios = jax.tree_util.tree_map(lambda *xs: jnp.asarray(cat(*xs)), *kept)
-    return scenarios, {k: cat(*[p[k] for p in params]) for k in params[0]}
+    scenarios, params, _ = feasible_draws(key, n, spec, controller, dtype, oversample)
+    return scenarios, params

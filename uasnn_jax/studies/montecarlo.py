@@ -11,14 +11,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis.feasibility import feasibility
+from ..analysis.feasibility import feasibility, feasible_draws
 from ..analysis.statistics import difference_interval, paired, percentiles, rate
 from ..analysis.summary import Summary
 from ..control.gains import Gains, paper_gains
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
 from ..sim.runner import CHUNK_SIZE, run_rollouts
 from .._pytree import replace
-from ..analysis.feasibility import sample_feasible
 from ..sim.sampling import SamplerSpec, sample_scenarios, scenario_of_draw
 
 
@@ -128,16 +127,19 @@ def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=No
     flights = tuple(flights or default_flights())
     key = jax.random.PRNGKey(seed)
     fine_spec = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
-    summaries, wall, params, resolutions, feasible = {}, {}, None, {}, None
+    summaries, wall, resolutions, drawn, feasible = {}, {}, {}, {}, None
     rng = np.random.default_rng(seed)
     for f in flights:
-        if within_budget:
-            scenarios, params = sample_feasible(key, n, spec, controller=f.controller)
-        else:
-            scenarios, params = sample_scenarios(key, n, spec, controller=f.controller)
-        scenarios = f.scenarios(scenarios)
+        if f.controller not in drawn:  # the same draws for every flight: drawn (and screened) once per controller
+            if within_budget:
+                drawn[f.controller] = feasible_draws(key, n, spec, controller=f.controller)
+            else:
+                sc, p = sample_scenarios(key, n, spec, controller=f.controller)
+                drawn[f.controller] = sc, p, None
+        scenarios, params, screened = drawn[f.controller]
         if feasible is None:
-            feasible = feasibility(scenarios)
+            feasible = feasibility(scenarios) if screened is None else screened
+        scenarios = f.scenarios(scenarios)
         report = None if progress is None else (lambda d, t, s, label=f.label: progress(label, d, t, s))
         t0 = time.perf_counter()
         s = Summary.of(run_rollouts(scenarios, f.gains, chunk_size=chunk_size, devices=devices, progress=report))
