@@ -40,10 +40,12 @@ for dtype in ("float64", "float32"):
 if b.get("batched_rows_from"):
     lines += ["", f"The batched rows above come from an earlier run's log (`--rows-from {b['batched_rows_from']}`); "
               f"the rest of this page from revision `{b.get('revision')}`."]
-for batch in sorted({r["batch"] for r in b["gradient"]}, reverse=True):
-    g = {r["mode"]: r for r in b["gradient"] if r["batch"] == batch}
+for batch, steps in sorted({(r["batch"], r["steps"]) for r in b["gradient"]}, key=lambda k: (-k[0], k[1])):
+    g = {r["mode"]: r for r in b["gradient"] if (r["batch"], r["steps"]) == (batch, steps)}
     fwd = g["forward_rollout"]["run_s"]
-    lines += ["", f"## Gradient of the tuning objective (batch {batch}, {g['reverse']['steps']} steps, one device)", "",
+    devices = g["reverse"].get("devices", 1)
+    where = "one device" if devices == 1 else f"split over {devices} devices by simulate_batch"
+    lines += ["", f"## Gradient of the tuning objective (batch {batch}, {steps} steps, {where})", "",
               "Reverse mode rematerialises every step, and chunks of 10 steps as well only when the saved steps "
               "would pass 1 GiB (not at these sizes; docs/model.md §8). Each row is its own process, and this "
               "machine's speed drifts between processes: a ratio measured by alternating forward and reverse in "

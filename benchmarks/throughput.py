@@ -44,8 +44,9 @@ sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=ste
 batch_sc = u.stack_scenarios([sc] * batch)
 if variant == "current_all_devices":  # the chunked runner: chunks round-robin over every core
     run = lambda: u.run_rollouts(batch_sc, gains, chunk_size=min(batch, 128)).metrics.max_ratio
-else:  # simulate_batch, one device
-    run = lambda: jax.block_until_ready(u.simulate_batch(batch_sc, gains, metrics_only=True).metrics.max_ratio)
+else:  # simulate_batch, one device (the current code would split the batch over every device by default)
+    one = {"devices": jax.devices()[:1]} if variant.startswith("current") else {}
+    run = lambda: jax.block_until_ready(u.simulate_batch(batch_sc, gains, metrics_only=True, **one).metrics.max_ratio)
 t0 = time.perf_counter(); run(); first = time.perf_counter() - t0
 best = float("inf")
 for _ in range(3):
@@ -83,7 +84,9 @@ t0 = time.perf_counter(); call(); first = time.perf_counter() - t0
 best = float("inf")
 for _ in range(3):
     t0 = time.perf_counter(); call(); best = min(best, time.perf_counter() - t0)
+mesh = u.sim.batch_mesh(batch, steps)  # simulate_batch's split of this batch (None: one device)
 print(json.dumps({"mode": mode, "batch": batch, "steps": steps, "first_call_s": first, "run_s": best,
+                  "devices": 1 if mesh is None else mesh.devices.size,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -136,16 +139,17 @@ def main():
             for batch in batches:
                 for variant in ("baseline", "current", "current_all_devices"):  # alternating: drift hits all alike
                     rows.append(_child(WORKER, variant, dtype, batch, steps, env=env))
-    # batch 32 (the CLI's default) with forward mode too, and batch 8 (the committed tuning run's). Every
-    # child compiles from scratch; the batch-32 reverse-mode child also fills a persistent compilation
-    # cache (runtime.configure_compilation_cache), and a last child runs that gradient again from it
+    # batch 32 (the CLI's default) with forward mode too, batch 8, and batch 8 over the tuning's 10⁴ steps
+    # (large enough for simulate_batch to split it over the devices). Every child compiles from scratch;
+    # the batch-32 reverse-mode child also fills a persistent compilation cache
+    # (runtime.configure_compilation_cache), and a last child runs that gradient again from it
     with tempfile.TemporaryDirectory(prefix="uasnn-bench-cache-") as cache:
         cold = {"XLA_FLAGS": "", "JAX_COMPILATION_CACHE_DIR": ""}
         cached = {**cold, "JAX_COMPILATION_CACHE_DIR": cache}
-        runs = [(mode, 32) for mode in ("forward_rollout", "reverse", "forward")] + \
-               [(mode, 8) for mode in ("forward_rollout", "reverse")]
-        gradient = [_child(GRADIENT, mode, batch, steps, env=cached if (mode, batch) == ("reverse", 32) else cold)
-                    for mode, batch in runs]
+        runs = [(mode, 32, steps) for mode in ("forward_rollout", "reverse", "forward")] + \
+               [(mode, 8, n) for n in (steps, 10 * steps) for mode in ("forward_rollout", "reverse")]
+        gradient = [_child(GRADIENT, mode, batch, n, env=cached if (mode, batch, n) == ("reverse", 32, steps) else cold)
+                    for mode, batch, n in runs]
         gradient.append(_child(GRADIENT, "reverse_warm_cache", 32, steps, env=cached))
     single = _child(SINGLE, env={"XLA_FLAGS": ""})
     import numpy_loop

@@ -100,6 +100,22 @@ def test_every_device_gives_the_same_bits(sampled):
     assert rollout_batch_jit._cache_size() == programs
 
 
+def test_simulate_batch_splits_the_batch_over_the_devices(sampled):
+    """``simulate_batch`` runs an evenly splitting batch on every local device (``shard_map``) and
+    gives the one-device numbers to round-off (each device's program is compiled on its own, so
+    XLA may fuse it differently: not bit for bit); a batch that does not split runs on one device."""
+    sc, _ = sampled
+    sub = mc.take(sc, 0, 8)
+    spread = u.simulate_batch(sub, GAINS, metrics_only=True, devices=jax.local_devices())  # a short batch: asked for
+    alone = u.simulate_batch(sub, GAINS, metrics_only=True, devices=jax.local_devices()[:1])
+    assert len(spread.metrics.max_ratio.sharding.device_set) == 2
+    assert len(alone.metrics.max_ratio.sharding.device_set) == 1
+    assert_trees_close(spread.metrics, alone.metrics, rtol=1e-12)
+    np.testing.assert_array_equal(spread.status.t_end, alone.status.t_end)
+    assert mc.batch_mesh(7, 10_000) is None and mc.batch_mesh(8, 10_000).devices.size == 2
+    assert mc.batch_mesh(8, sub.n_steps) is None  # below SPREAD_MIN_WORK by default: one device
+
+
 def test_wilson_interval():
     lo, hi = wilson_interval(50, 100)
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from jax.sharding import Mesh, PartitionSpec as P
 
 from .._pytree import pytree_dataclass, replace, static_field
 from ..control.controller import auxiliary_update, initial_aux_state
@@ -45,6 +46,10 @@ SUBSTEP_GROUP = 8
 # per gradient with rounds of 8, 9.5 s with rounds of 1)
 SUBSTEP_SLOTS_REVERSE = 8
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
+# by default simulate_batch splits a batch over the local devices from this many scenario-steps on: a
+# split program compiles ≈ 20 % longer (8.1 → 10.2 s, 16 × 2000 steps) and runs 1.2–1.8× faster (the
+# tuning gradient, 8 × 3000 steps: 1.8×), so below ≈ 0.1 s of work one device is quicker
+SPREAD_MIN_WORK = 50_000
 
 
 @pytree_dataclass
@@ -466,9 +471,35 @@ def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_e
     return _batch_first(rollout)
 
 
+def _rollout_batch_spread(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing, mesh):
+    """``_rollout_batch`` with the batch split evenly over the devices of ``mesh`` (``shard_map``):
+    each device runs the same scan on its share, so a share's numbers are those of ``_rollout_batch``
+    on that share alone (a test checks it bit for bit). Per-scenario gains are split with the
+    scenarios; shared gains and the options go to every device."""
+    batch = P(mesh.axis_names[0])
+    per_scenario = jnp.ndim(gains.lam) == 2
+    run = lambda sc, g, c: _rollout_batch(sc, g, c, save_every, metrics_only, checkpoint_every, sharing)
+    return jax.shard_map(run, mesh=mesh, in_specs=(batch, batch if per_scenario else P(), P()), out_specs=batch,
+                         check_vma=False)(scenarios, gains, cfg)
+
+
+def batch_mesh(batch_size, n_steps, devices=None):
+    """The mesh ``simulate_batch`` spreads a batch of ``batch_size`` scenarios over: ``devices``, or
+    by default every local device (one per core once ``configure_cpu`` has run) when the batch holds
+    at least ``SPREAD_MIN_WORK`` scenario-steps. None (one device) when there is one device or the
+    batch does not split evenly among them."""
+    if devices is None:
+        devices = jax.local_devices() if batch_size * n_steps >= SPREAD_MIN_WORK else ()
+    devices = tuple(devices)
+    if len(devices) < 2 or batch_size % len(devices):
+        return None
+    return Mesh(np.array(devices), ("batch",))
+
+
 _STATIC = ("save_every", "metrics_only", "checkpoint_every")
 _rollout_jit = jax.jit(_rollout_single, static_argnames=_STATIC)
 _rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC + ("sharing",))
+_rollout_batch_spread_jit = jax.jit(_rollout_batch_spread, static_argnames=_STATIC + ("sharing", "mesh"))
 
 
 def _rk4_gain(z):
@@ -635,7 +666,8 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, checkpoint_ev
 
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkpoint_every=None,
-                   mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
+                   mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY,
+                   devices=None) -> Rollout:
     """``simulate`` over a batched Scenario (leading axis, ``stack_scenarios``): with one gain set
     shared by the batch (every field (6,)) or one per scenario (every field (B, 6): a sweep over
     gains, e.g. ``stack_gains``).
@@ -643,8 +675,13 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     Equal to ``jax.vmap(simulate)`` (a test checks it) but faster: the scan runs on a
     structure-of-arrays batch (batch axis last, contiguous), which XLA:CPU vectorises,
     where ``vmap`` would put the batch first and leave 3- and 6-long minor axes.
-    Outputs have the batch axis first. The whole batch is validated once. It runs on one device;
-    ``runner.run_rollouts`` spreads the chunks of a large batch over every local device.
+    Outputs have the batch axis first. The whole batch is validated once.
+
+    devices: the batch is split evenly over these (``shard_map``); by default over every local
+    device once the batch holds ``SPREAD_MIN_WORK`` scenario-steps (``batch_mesh``). The numbers
+    equal a one-device run's to round-off (each device's share is compiled as its own program). A
+    batch that does not split evenly runs on one device, as does ``devices=jax.devices()[:1]``.
+    ``runner.run_rollouts`` cuts a large batch into chunks and sends them to every device.
     """
     check_batching(scenarios, gains, batched=True)
     check_scenario(scenarios)
@@ -652,8 +689,12 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, save_every, metrics_only)
     check_step_size(scenarios, gains)
-    return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
-                              sharing=Sharing.detect(scenarios))
+    sharing = Sharing.detect(scenarios)
+    mesh = batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices)
+    if mesh is None:
+        return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing=sharing)
+    return _rollout_batch_spread_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
+                                     sharing=sharing, mesh=mesh)
 
 
 def rollout_batch_unchecked(scenarios, gains, *, metrics_only=True, sharing=Sharing(), mu2=MU2,
