@@ -13,7 +13,7 @@ import pytest
 import uasnn_jax as u
 from helpers import GAINS, SHORT, short_scenario, tiny_tuning
 from tuning import from_gains, to_gains, train
-from tuning.objective import ObjectiveWeights
+from tuning.objective import OBJECTIVES, ObjectiveWeights
 from tuning.params import Margins, RawParams
 from tuning.train import gradient_fn
 from uasnn_jax.control.lyapunov import kappa1_static, kappa3
@@ -210,3 +210,18 @@ def test_tune_envelope_writes_the_envelope_and_resumes_into_the_evaluation(tmp_p
     (out / "comparison.md").unlink()
     assert main(args + ["--resume"]) == 0
     assert (out / "comparison.md").exists()
+
+
+@pytest.mark.slow  # ≈ 1 min: the gradient of a batch split over the two devices compiles its own program
+def test_training_compiles_the_split_gradient_once(tmp_path, monkeypatch):
+    """With the batch split over the devices (``SPREAD_MIN_WORK`` lowered so the tiny batch of 4 is
+    split), the gradient comes back replicated on both devices; the loop feeds the updated
+    parameters back from the host, so every iteration after the first reuses its program."""
+    from uasnn_jax.sim import rollout
+
+    monkeypatch.setattr(rollout, "SPREAD_MIN_WORK", 0)
+    cfg = dataclasses.replace(TINY, batch=4, iterations=3)
+    fn = gradient_fn(cfg, OBJECTIVES[cfg.objective], Margins())  # the program train() runs
+    before = fn._cache_size()
+    _, history = train(cfg, tmp_path, log=lambda *_: None)
+    assert len(history) == 3 and fn._cache_size() == before + 1

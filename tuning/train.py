@@ -204,7 +204,7 @@ def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False
     if cfg.tune_envelope:
         env = sample_scenarios(train_key, 1, cfg.spec())[0].envelope
         envelope = (env.k[0], env.tf[0])
-    raw = initial_raw(start_gains, margins, envelope)
+    raw = jax.tree_util.tree_map(np.asarray, initial_raw(start_gains, margins, envelope))  # host arrays, as below
     opt = make_optimizer(cfg)
     opt_state = opt.init(raw)
     history, first = [], 0
@@ -228,7 +228,9 @@ def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False
             "max_ratio": float(jnp.max(metrics.max_ratio)),
             "grad_norm": float(optax.tree.norm(g)), "seconds": time.perf_counter() - t0,
         }
-        raw = optax.apply_updates(raw, updates)
+        # back on the host: the gradient of a batch split over the devices comes back replicated on them,
+        # and a committed input would compile the gradient a second time (46 s) at the next iteration
+        raw = jax.tree_util.tree_map(np.asarray, optax.apply_updates(raw, updates))
         history.append(record)
         done = it + 1 - first
         eta = (time.perf_counter() - t0) / done * (cfg.iterations - it - 1)
