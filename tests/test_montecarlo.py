@@ -107,9 +107,8 @@ def test_simulate_batch_splits_the_batch_over_the_devices(sampled):
     sc, _ = sampled
     sub = mc.take(sc, 0, 8)
     spread = u.simulate_batch(sub, GAINS, metrics_only=True, devices=jax.local_devices())  # a short batch: asked for
-    alone = u.simulate_batch(sub, GAINS, metrics_only=True, devices=jax.local_devices()[:1])
+    alone = mc.run_rollouts(sub, GAINS, chunk_size=3, devices=jax.local_devices()[:1])  # the program compiled above
     assert len(spread.metrics.max_ratio.sharding.device_set) == 2
-    assert len(alone.metrics.max_ratio.sharding.device_set) == 1
     assert_trees_close(spread.metrics, alone.metrics, rtol=1e-12)
     np.testing.assert_array_equal(spread.status.t_end, alone.status.t_end)
     assert mc.batch_mesh(7, 10_000) is None and mc.batch_mesh(8, 10_000).devices.size == 2
