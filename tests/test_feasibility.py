@@ -1,7 +1,6 @@
 """The thrust budget LP, the tracking demand, the feasibility margin and the Monte Carlo outcome
 taxonomy, each against something independent of the code under test."""
 
-import dataclasses
 import types
 
 import jax
@@ -139,9 +138,9 @@ def test_difference_interval_large_sample_is_the_normal_interval():
 def test_feasible_draws_are_the_first_feasible_candidates_with_their_feasibility():
     """The screened draws are the candidates of the same key with margin ≥ 0, in order, and the
     feasibility record handed back is the one ``feasibility`` gives the kept draws."""
-    spec = dataclasses.replace(SPEC_PRESETS["fault_tolerance"], duration=5.0)
+    spec = SPEC_PRESETS["fault_tolerance"]  # 100 s: the kept draws' chunk (8 × 101 grid times) is compiled above
     key = jax.random.PRNGKey(4)
-    n = 10
+    n = 6
     scenarios, params, feas = u.analysis.feasible_draws(key, n, spec)
     candidates, cand_params = u.sample_scenarios(key, int(np.ceil(1.25 * n)) + 8, spec)
     order = np.flatnonzero(feasibility(candidates)["budget_margin"] >= 0)[:n]
@@ -152,5 +151,6 @@ def test_feasible_draws_are_the_first_feasible_candidates_with_their_feasibility
     for k in again:
         np.testing.assert_array_equal(feas[k], again[k])
     np.testing.assert_array_equal(params["budget_margin"], feas["budget_margin"])
-    sc2, p2 = u.analysis.sample_feasible(key, n, spec)
+    sc2, p2 = u.analysis.sample_feasible(key, n, spec)  # the same draws without the record
     np.testing.assert_array_equal(np.asarray(sc2.eta0), np.asarray(scenarios.eta0))
+    np.testing.assert_array_equal(p2["budget_margin"], params["budget_margin"])

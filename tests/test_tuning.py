@@ -4,6 +4,7 @@ gradient program (``helpers.tiny_tuning``) is in this file, so that a parallel r
 one file per worker) compiles it once."""
 
 import dataclasses
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -225,3 +226,14 @@ def test_training_compiles_the_split_gradient_once(tmp_path, monkeypatch):
     before = fn._cache_size()
     _, history = train(cfg, tmp_path, log=lambda *_: None)
     assert len(history) == 3 and fn._cache_size() == before + 1
+    # the split gradient equals the one-device gradient to round-off (a fresh program, traced unsplit)
+    scenarios, _ = sample_scenarios(jax.random.PRNGKey(5), cfg.batch, cfg.spec())
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1e4, "int_unsettled2": 1.0}
+    raw = from_gains(u.paper_gains())
+    split = fn(raw, scenarios, reference)
+    monkeypatch.setattr(rollout, "SPREAD_MIN_WORK", 10**15)
+    sys.modules["tuning.train"]._gradient_fn.cache_clear()
+    one = gradient_fn(cfg, OBJECTIVES[cfg.objective], Margins())(raw, scenarios, reference)
+    assert float(split[0][0]) == pytest.approx(float(one[0][0]), rel=1e-12)
+    for a, b in zip(jax.tree_util.tree_leaves(split[1]), jax.tree_util.tree_leaves(one[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-14)

@@ -48,7 +48,8 @@ SUBSTEP_SLOTS_REVERSE = 8
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 # by default simulate_batch splits a batch over the local devices from this many scenario-steps on: a
 # split program compiles ≈ 20 % longer (8.1 → 10.2 s, 16 × 2000 steps) and runs 1.2–1.8× faster (the
-# tuning gradient, 8 × 3000 steps: 1.8×), so below ≈ 0.1 s of work one device is quicker
+# tuning gradient, 8 × 3000 steps: 1.8×); below it (≈ 0.1 s of work per call) the extra compilation
+# outweighs what the split saves in the handful of calls a test or a short study makes
 SPREAD_MIN_WORK = 50_000
 
 
@@ -474,8 +475,9 @@ def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_e
 def _rollout_batch_spread(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing, mesh):
     """``_rollout_batch`` with the batch split evenly over the devices of ``mesh`` (``shard_map``):
     each device runs the same scan on its share, so a share's numbers are those of ``_rollout_batch``
-    on that share alone (a test checks it bit for bit). Per-scenario gains are split with the
-    scenarios; shared gains and the options go to every device."""
+    on that share alone up to round-off (the share is compiled as its own program, which XLA may fuse
+    differently; a test checks 10⁻¹²). Per-scenario gains are split with the scenarios; shared gains
+    and the options go to every device, and a gradient sums their cotangents across devices once."""
     batch = P(mesh.axis_names[0])
     per_scenario = jnp.ndim(gains.lam) == 2
     run = lambda sc, g, c: _rollout_batch(sc, g, c, save_every, metrics_only, checkpoint_every, sharing)
