@@ -101,7 +101,7 @@ def feasible_draws(key, n, spec, controller="tsppc", dtype=None, oversample=1.25
         f = feasibility(sc)
         idx = np.flatnonzero(f["budget_margin"] >= 0)
         kept.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], sc))
-        params.append({**{k: np.asarray(v)[idx] for k, v in p.items()}, "budget_margin": f["budget_margin"][idx]})
+        params.append({k: np.asarray(v)[idx] for k, v in p.items()})
         feas.append({k: v[idx] for k, v in f.items()})
         round_ += 1
         if round_ > 20:
@@ -109,8 +109,9 @@ def feasible_draws(key, n, spec, controller="tsppc", dtype=None, oversample=1.25
                              "ranges are mostly beyond the thrust budget")
     cat = lambda *xs: np.concatenate(xs)[:n]
     scenarios = jax.tree_util.tree_map(lambda *xs: jnp.asarray(cat(*xs)), *kept)
-    return (scenarios, {k: cat(*[p[k] for p in params]) for k in params[0]},
-            {k: cat(*[f[k] for f in feas]) for k in feas[0]})
+    record = {k: cat(*[f[k] for f in feas]) for k in feas[0]}
+    draws = {k: cat(*[p[k] for p in params]) for k in params[0]}
+    return scenarios, {**draws, "budget_margin": record["budget_margin"]}, record
 
 
 def sample_feasible(key, n, spec, controller="tsppc", dtype=None, oversample=1.25):

@@ -472,15 +472,18 @@ def _rollout_batch(scenarios, gains, cfg, save_every, metrics_only, checkpoint_e
     return _batch_first(rollout)
 
 
-def _rollout_batch_spread(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing, mesh):
-    """``_rollout_batch`` with the batch split evenly over the devices of ``mesh`` (``shard_map``):
-    each device runs the same scan on its share, so a share's numbers are those of ``_rollout_batch``
-    on that share alone up to round-off (the share is compiled as its own program, which XLA may fuse
-    differently; a test checks 10⁻¹²). Per-scenario gains are split with the scenarios; shared gains
-    and the options go to every device, and a gradient sums their cotangents across devices once."""
+def _rollout_batch_on(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing(), mesh=None):
+    """``_rollout_batch``, on one device (``mesh`` None) or with the batch split evenly over the
+    devices of ``mesh`` (``shard_map``): each device runs the same scan on its share, so a share's
+    numbers are those of ``_rollout_batch`` on that share alone up to round-off (the share is compiled
+    as its own program, which XLA may fuse differently; a test checks 10⁻¹²). Per-scenario gains are
+    split with the scenarios; shared gains and the options go to every device, and a gradient sums
+    their cotangents across devices once."""
+    run = lambda sc, g, c: _rollout_batch(sc, g, c, save_every, metrics_only, checkpoint_every, sharing)
+    if mesh is None:
+        return run(scenarios, gains, cfg)
     batch = P(mesh.axis_names[0])
     per_scenario = jnp.ndim(gains.lam) == 2
-    run = lambda sc, g, c: _rollout_batch(sc, g, c, save_every, metrics_only, checkpoint_every, sharing)
     return jax.shard_map(run, mesh=mesh, in_specs=(batch, batch if per_scenario else P(), P()), out_specs=batch,
                          check_vma=False)(scenarios, gains, cfg)
 
@@ -500,8 +503,7 @@ def batch_mesh(batch_size, n_steps, devices=None):
 
 _STATIC = ("save_every", "metrics_only", "checkpoint_every")
 _rollout_jit = jax.jit(_rollout_single, static_argnames=_STATIC)
-_rollout_batch_jit = jax.jit(_rollout_batch, static_argnames=_STATIC + ("sharing",))
-_rollout_batch_spread_jit = jax.jit(_rollout_batch_spread, static_argnames=_STATIC + ("sharing", "mesh"))
+_rollout_batch_jit = jax.jit(_rollout_batch_on, static_argnames=_STATIC + ("sharing", "mesh"))
 
 
 def _rk4_gain(z):
@@ -691,12 +693,9 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, checkp
     cfg = _options(scenarios, save_every, checkpoint_every, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, save_every, metrics_only)
     check_step_size(scenarios, gains)
-    sharing = Sharing.detect(scenarios)
-    mesh = batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices)
-    if mesh is None:
-        return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every, sharing=sharing)
-    return _rollout_batch_spread_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
-                                     sharing=sharing, mesh=mesh)
+    return _rollout_batch_jit(scenarios, gains, cfg, save_every, metrics_only, checkpoint_every,
+                              sharing=Sharing.detect(scenarios),
+                              mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
 
 
 def rollout_batch_unchecked(scenarios, gains, *, metrics_only=True, sharing=Sharing(), mu2=MU2,
@@ -705,4 +704,4 @@ def rollout_batch_unchecked(scenarios, gains, *, metrics_only=True, sharing=Shar
     once (the chunked runner): it only dispatches the compiled rollout, so chunks sent to
     several devices run at the same time."""
     cfg = MetricsConfig(*(jnp.asarray(v, jnp.asarray(scenarios.dt).dtype) for v in (mu2, settle_tol, observer_t0, settle_by)))
-    return _rollout_batch_jit(scenarios, gains, cfg, 1, metrics_only, None, sharing=sharing)
+    return _rollout_batch_jit(scenarios, gains, cfg, 1, metrics_only, None, sharing=sharing, mesh=None)
