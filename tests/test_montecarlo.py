@@ -11,7 +11,8 @@ import pytest
 import uasnn_jax as u
 from helpers import GAINS, SHORT, assert_trees_close
 from uasnn_jax import sim as mc
-from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit
+from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit, check_step_size
+from uasnn_jax.sim.validation import check_gains, check_scenario
 from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
 SAMPLER = mc.SamplerSpec(duration=SHORT)
@@ -51,7 +52,10 @@ def test_sampler_respects_ranges(sampled):
         assert d.min() >= -0.2 and d.max() <= 0.2 and d.std() > 0.05
     np.testing.assert_allclose(np.asarray(sc.truth.mass), 200.0 * (1 + np.asarray(p["model_error_mass"])))
     assert set(np.unique(np.asarray(p["trajectory"]))) == {0, 1}
-    u.simulate_batch(mc.take(sc, 0, 6), GAINS, metrics_only=True)  # validation passes (the batch-6 program of the chunked test)
+    # every draw passes simulate_batch's validation (the checks it runs before compiling)
+    check_scenario(sc)
+    check_gains(GAINS, batch=400)
+    check_step_size(sc, GAINS)
 
 
 def test_sampler_is_reproducible_and_common_across_controllers(sampled):
@@ -67,15 +71,15 @@ def test_sampler_is_reproducible_and_common_across_controllers(sampled):
     assert not np.allclose(np.asarray(other.eta0), np.asarray(sc.eta0))
 
 
-def test_chunked_equals_unchunked_and_simulate(sampled):
+def test_chunked_equals_simulate(sampled):
+    """Each scenario of a chunked run equals simulate of it alone, whichever chunk it fell in (so
+    any chunking gives the same numbers)."""
     sc, _ = sampled
     sub = mc.take(sc, 0, 6)
-    whole = mc.run_rollouts(sub, GAINS, chunk_size=6)
-    chunked = mc.run_rollouts(sub, GAINS, chunk_size=3)  # 3 + 3: batch 3 is the tuning tests' shape too
-    assert_trees_close(whole, chunked)
-    one = jax.tree_util.tree_map(lambda x: x[5], sub)
-    single = Summary.of(u.simulate(one, GAINS, metrics_only=True))  # simulate on scenario 5 alone
-    assert_trees_close(Summary.of(whole)[5].metrics, single.metrics, rtol=1e-10)
+    chunked = Summary.of(mc.run_rollouts(sub, GAINS, chunk_size=3))  # 3 + 3: batch 3 is the tuning tests' shape too
+    for j in range(6):
+        single = Summary.of(u.simulate(jax.tree_util.tree_map(lambda x: x[j], sub), GAINS, metrics_only=True))
+        assert_trees_close(chunked[j].metrics, single.metrics, rtol=1e-10)
     # one gain set per scenario: the runner cuts the gains into the same chunks as the scenarios
     sets = [u.make_gains(K1=0.5 + 0.1 * j, K2=0.8 + 0.2 * j) for j in range(6)]
     swept = Summary.of(mc.run_rollouts(sub, u.stack_gains(sets), chunk_size=4))  # 4 + 2 (padded)

@@ -205,28 +205,45 @@ def test_stiff_steps_are_substepped_and_converge():
     assert float(u.simulate(short_scenario(), GAINS, metrics_only=True).metrics.substepped_steps) == 0
 
 
-def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
+def _stiff_batch():
     """Scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
-    sub-stepping level, some at the second), in one batch: more stiff scenarios than a group of
-    ``SUBSTEP_GROUP`` rounds of ``SUBSTEP_SLOTS`` holds, so they are sub-stepped over several rounds
-    and groups (and, in the gradient's rollout, over rounds of ``SUBSTEP_SLOTS_REVERSE``). Each equals
-    simulate of that scenario alone under its gains (the compiled rollout of the test above)."""
-    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS, SUBSTEPPING
+    sub-stepping level, some at the second): more stiff scenarios than a group of ``SUBSTEP_GROUP``
+    rounds of ``SUBSTEP_SLOTS`` holds, and than a round of ``SUBSTEP_SLOTS_REVERSE``."""
+    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS, SUBSTEP_SLOTS_REVERSE
 
-    n = SUBSTEP_SLOTS * SUBSTEP_GROUP + 2
-    k2 = np.geomspace(1e2, 1e4, n)
-    sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in k2]
+    n = max(SUBSTEP_SLOTS * SUBSTEP_GROUP, SUBSTEP_SLOTS_REVERSE) + 2
+    sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in np.geomspace(1e2, 1e4, n)]
     faults = ("abrupt", "incipient", "intermittent")
     scenarios = [short_scenario("straight", faults[j % 3], duration=5.0, current_amplitude=0.1 * j) for j in range(n)]
+    return scenarios, sets
+
+
+def _equals_singles(rollout, scenarios, sets):
+    with pytest.warns(RuntimeWarning, match="stiffness indicator"):
+        singles = [u.simulate(sc, g, metrics_only=True) for sc, g in zip(scenarios, sets)]
+    for j, one in enumerate(singles):
+        assert_trees_close(jax.tree_util.tree_map(lambda x: x[j], (rollout.metrics, rollout.status)),
+                           (one.metrics, one.status), rtol=1e-10, atol=1e-12)
+
+
+def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
+    """The stiff batch (``_stiff_batch``) is sub-stepped over several rounds and groups; each
+    scenario equals simulate of it alone under its gains (the compiled rollout of the test above)."""
+    from uasnn_jax.sim.rollout import SUBSTEPPING
+
+    scenarios, sets = _stiff_batch()
     with pytest.warns(RuntimeWarning, match="stiffness indicator"):
         batch = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True)
-        singles = [u.simulate(sc, g, metrics_only=True) for sc, g in zip(scenarios, sets)]
     assert np.all(np.asarray(batch.metrics.substepped_steps) > 100)
     assert np.sum(np.asarray(batch.metrics.stiffness) > SUBSTEPPING[1][0]) >= 2  # the second level is exercised
-    # with checkpoint_every (the gradient's rollout) the rounds hold SUBSTEP_SLOTS_REVERSE scenarios
+    _equals_singles(batch, scenarios, sets)
+
+
+@pytest.mark.slow  # ≈ 15 s: a program of its own (the gradient's rollout); the tuning tests fly it on calm gains
+def test_substepping_in_the_gradients_rollout_with_more_stiff_scenarios_than_slots():
+    """With checkpoint_every (the rollout a reverse-mode gradient goes through) the stiff batch's
+    rounds hold ``SUBSTEP_SLOTS_REVERSE`` scenarios: each scenario equals simulate of it alone."""
+    scenarios, sets = _stiff_batch()
     with pytest.warns(RuntimeWarning, match="stiffness indicator"):
         wide = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True, checkpoint_every=10)
-    for j, one in enumerate(singles):
-        for rollout in (batch, wide):
-            assert_trees_close(jax.tree_util.tree_map(lambda x: x[j], (rollout.metrics, rollout.status)),
-                               (one.metrics, one.status), rtol=1e-10, atol=1e-12)
+    _equals_singles(wide, scenarios, sets)

@@ -96,6 +96,13 @@ def check_gains(gains, batch=None):
                "> 0" if strict else "≥ 0", value.ndim - 1, AXES)
 
 
+@jax.jit
+def _desired_pose_at_start(trajectory):
+    """η_d(0) of a flat batch of trajectories, compiled: run eagerly, the vmap dispatches its
+    operations one by one (≈ 3 ms a call, two thirds of ``check_scenario``)."""
+    return jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(trajectory)
+
+
 def check_scenario(sc):
     """Every bound of docs/model.md §2–§4 that a scenario must respect before a rollout."""
     if not is_concrete(sc):
@@ -153,7 +160,7 @@ def _check_scenario(sc):
     _check("eta0[θ]", theta0, np.abs(theta0) < math.pi / 2 - SINGULAR_MARGIN,
            f"|θ| < π/2 − {SINGULAR_MARGIN} (Euler singularity)", nb)
     traj_flat = jax.tree_util.tree_map(lambda x: np.reshape(x, (-1,) + np.shape(x)[nb:]), sc.trajectory)
-    eta_d0 = np.asarray(jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(traj_flat)).reshape(eta0.shape)
+    eta_d0 = np.asarray(_desired_pose_at_start(traj_flat)).reshape(eta0.shape)
     e0 = eta0 - eta_d0
     z0 = e0 / rho0
     lo, hi = (np.asarray(v) for v in band(sc.envelope, e0))
