@@ -7,15 +7,13 @@ Each repetition runs, each in a fresh process, ``throughput.py``'s batched measu
 and float32 through both current paths (``simulate_batch`` on one device, ``run_rollouts`` on every
 core) and its 100 s rollout; the repetitions alternate, so the machine's drift hits every variant
 alike. The best of the two paths is the rate a user gets at that batch. Writes the rows with the
-revision and machine to ``--out`` and a summary next to it (``.md``), each written atomically.
+run's record (``records.run_metadata``: revision, versions, machine) to ``--out`` and a summary next to it (``.md``), each written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -51,15 +49,14 @@ def main():
         best[key] = max(best.get(key, 0.0), r["scenario_steps_per_s"])
     ratios = [best[(k, "float32")] / best[(k, "float64")] for k in range(args.repeats)]
     from uasnn_jax.output import write_json
-    from uasnn_jax.output.records import git_revision, write_text_atomic
+    from uasnn_jax.output.records import run_metadata, write_text_atomic
 
-    result = {"revision": git_revision(throughput.ROOT), "batch": args.batch, "steps": args.steps,
-              "repeats": args.repeats, "batched": batched, "single_100s_rollout": single,
-              "float32_over_float64_best": ratios,
-              "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}}
+    command = f"python benchmarks/repeat.py --batch {args.batch} --steps {args.steps} --repeats {args.repeats}"
+    result = run_metadata(command, batch=args.batch, steps=args.steps, repeats=args.repeats, batched=batched,
+                          single_100s_rollout=single, float32_over_float64_best=ratios)
     write_json(out, result)
-    lines = [f"# Repeated measurements (revision `{result['revision']}`)", "",
-             f"Produced by `python benchmarks/repeat.py --batch {args.batch} --repeats {args.repeats}`: "
+    lines = [f"# Repeated measurements (revision `{result['git_revision']}`)", "",
+             f"Produced by `{command}`: "
              f"{args.repeats} alternating repetitions, each measurement a fresh process, on {os.cpu_count()} CPUs.", "",
              f"## Batch {args.batch}, {args.steps} steps: best of the two current paths, scenario-steps/s", "",
              "| repetition | float64 | float32 | float32 / float64 |", "|---|---|---|---|"]

@@ -12,7 +12,6 @@ import uasnn_jax as u
 from helpers import GAINS, SHORT, assert_trees_close
 from uasnn_jax import sim as mc
 from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit, check_step_size
-from uasnn_jax.sim.validation import check_gains, check_scenario
 from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
 SAMPLER = mc.SamplerSpec(duration=SHORT)
@@ -53,8 +52,8 @@ def test_sampler_respects_ranges(sampled):
     np.testing.assert_allclose(np.asarray(sc.truth.mass), 200.0 * (1 + np.asarray(p["model_error_mass"])))
     assert set(np.unique(np.asarray(p["trajectory"]))) == {0, 1}
     # every draw passes simulate_batch's validation (the checks it runs before compiling)
-    check_scenario(sc)
-    check_gains(GAINS, batch=400)
+    mc.check_scenario(sc)
+    mc.check_gains(GAINS, batch=400)
     check_step_size(sc, GAINS)
 
 
