@@ -154,6 +154,36 @@ def test_checkpointed_gradient_equals_plain(monkeypatch):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
 
 
+@pytest.mark.slow  # ≈ 1 min: JAX's reverse mode of the forward rollout is the large program the adjoint replaces
+def test_adjoint_gradient_equals_jax_reverse_mode_on_a_stiff_batch():
+    """The reverse-mode step's adjoint (``checkpoint_every``) against JAX's reverse mode of the
+    forward rollout (no checkpoint_every), on a batch whose scenarios take one step, 8 or 64 sub-steps
+    (each its own K₂), for the gains and for scenario fields: dt, the envelope (through the tabulated
+    signals), the current and the initial pose."""
+    from uasnn_jax.sim import rollout
+
+    scenarios = u.stack_scenarios([u.paper_scenario("spiral", f, current_amplitude=0.1 * j + 0.1, duration=1.5)
+                                   for j, f in enumerate(("abrupt", "incipient", "intermittent", "none"))])
+    gains = u.stack_gains([u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in (float(GAINS.K2[0]), 3e2, 1e3, 1e4)])
+    cfg = rollout._options(scenarios, 1, 10, 10.0, 0.01, 20.0, 20.0)
+
+    def loss(fields, g, k):
+        dt, rho0, amplitude, eta0 = fields
+        sc = u.replace(scenarios, dt=dt, eta0=eta0, envelope=u.replace(scenarios.envelope, rho0=rho0),
+                       current=u.replace(scenarios.current, amplitude=amplitude))
+        m = rollout._rollout_batch_on(sc, g, cfg, 1, True, k).metrics
+        return jnp.sum(m.int_epsilon2) + 1e-4 * jnp.sum(m.int_uc2) + jnp.sum(m.int_e2)
+
+    fields = (scenarios.dt, scenarios.envelope.rho0, scenarios.current.amplitude, scenarios.eta0)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+    plain, adjoint = grad(fields, gains, None), grad(fields, gains, 10)
+    counts = rollout._rollout_batch_on(scenarios, gains, cfg, 1, True, None).metrics.substepped_steps
+    assert float(counts[0]) == 0 and np.all(np.asarray(counts[1:]) > 100)
+    assert np.asarray(rollout._rollout_batch_on(scenarios, gains, cfg, 1, True, None).metrics.stiffness)[-1] > 16
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(adjoint)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12 * float(np.max(np.abs(a))))
+
+
 def test_float32_close_to_float64():
     sc64 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0)
     sc32 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0, dtype=jnp.float32)
@@ -220,10 +250,10 @@ def test_stiffest_gives_top_ks_indices():
 def _stiff_batch():
     """Scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
     sub-stepping level, some at the second): more stiff scenarios than a group of ``SUBSTEP_GROUP``
-    rounds of ``SUBSTEP_SLOTS`` holds, and than a round of ``SUBSTEP_SLOTS_REVERSE``."""
-    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS, SUBSTEP_SLOTS_REVERSE
+    rounds of ``SUBSTEP_SLOTS`` holds."""
+    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS
 
-    n = max(SUBSTEP_SLOTS * SUBSTEP_GROUP, SUBSTEP_SLOTS_REVERSE) + 2
+    n = SUBSTEP_SLOTS * SUBSTEP_GROUP + 2
     sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in np.geomspace(1e2, 1e4, n)]
     faults = ("abrupt", "incipient", "intermittent")
     scenarios = [short_scenario("straight", faults[j % 3], duration=5.0, current_amplitude=0.1 * j) for j in range(n)]
@@ -251,10 +281,10 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     _equals_singles(batch, scenarios, sets)
 
 
-@pytest.mark.slow  # ≈ 15 s: a program of its own (the gradient's rollout); the tuning tests fly it on calm gains
 def test_substepping_in_the_gradients_rollout_with_more_stiff_scenarios_than_slots():
-    """With checkpoint_every (the rollout a reverse-mode gradient goes through) the stiff batch's
-    rounds hold ``SUBSTEP_SLOTS_REVERSE`` scenarios: each scenario equals simulate of it alone."""
+    """With checkpoint_every the rollout takes the reverse-mode step (``sim.adjoint``), which
+    sub-steps the batch as far as its stiffest scenario needs: each scenario of the stiff batch
+    equals simulate of it alone (the forward rollout's sub-steps)."""
     scenarios, sets = _stiff_batch()
     with pytest.warns(RuntimeWarning, match="stiffness indicator"):
         wide = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True, checkpoint_every=10)

@@ -26,7 +26,8 @@ from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
 from ..control.trajectory import desired_pose
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step, rk4_step_looped
-from .signals import Sharing, TimeSignals, tabulate
+from .adjoint import rk4_step_adjoint
+from .signals import Sharing, TimeSignals, signals_at, tabulate
 from .validation import SINGULAR_MARGIN, check_gains, check_scenario, is_concrete
 
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
@@ -41,10 +42,6 @@ assert SUBSTEPPING[1][1] == SUBSTEPPING[0][1] ** 2, "the second level is count b
 # than one stiff scenario (Monte Carlo chunks of 128, 10⁴ steps: rounds of 1 cost 0.7× rounds of 8)
 SUBSTEP_SLOTS = 1
 SUBSTEP_GROUP = 8
-# in reverse mode (``checkpoint_every``) the rounds hold 8: a gradient's batch shares its gains, and the
-# gains make the loop stiff, so its scenarios turn stiff together (8 stiff draws × 3000 steps: 4.8 s
-# per gradient with rounds of 8, 9.5 s with rounds of 1)
-SUBSTEP_SLOTS_REVERSE = 8
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
 # by default simulate_batch splits a batch over the local devices from this many scenario-steps on: a
 # split program compiles ≈ 20 % longer (8.1 → 10.2 s, 16 × 2000 steps) and runs 1.2–1.8× faster (the
@@ -341,10 +338,9 @@ def _substeps(t, state, z_a, sc, gains, const, fine, count) -> LoopState:
 
 def _stiffest(score, k):
     """The indices of the k largest entries of ``score`` (last axis), largest first and the lower index
-    first among equals, as ``jax.lax.top_k`` gives them. One (the forward rollout's rounds) is an
+    first among equals, as ``jax.lax.top_k`` gives them. One (the rounds of ``SUBSTEP_SLOTS``) is an
     argmax: XLA:CPU lowers top_k to a sort, and a loop holding a sort is never compiled as one
-    small-loop kernel (``runtime.SMALL_WHILE_LOOP``). Several (reverse mode's rounds of 8) stay a
-    top_k, and its sort keeps the gradient's loops out of those kernels, where they ran 3–6× slower."""
+    small-loop kernel (``runtime.SMALL_WHILE_LOOP``), which makes single rollouts 3× faster."""
     if k == 1:
         return jnp.argmax(score, axis=-1)[None].astype(jnp.int32)
     return jax.lax.top_k(score, k)[1]
@@ -393,6 +389,25 @@ def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new, slots=SUBSTEP_S
     return jax.lax.cond(jnp.any(need1), rounds, lambda: x_new)  # one cond, not one per round, when none is stiff
 
 
+# the reverse-mode step (``sim.adjoint``) takes the loop's inputs as one pytree of parameters,
+# (z_a, scenario, gains, constants, alive), so that its backward pass can differentiate them
+def _rhs_of_params(t, x, sig, params):
+    z_a, sc, gains, const = params[:4]
+    return closed_loop_rhs(t, x, z_a, sc, gains, const, sig)
+
+
+def _signals_of_params(t, params):
+    return signals_at(params[1], t)
+
+
+def _substep_count(out, params):
+    """Per scenario, how many RK4 steps the step is taken as (``SUBSTEPPING``; 1 once the rollout ended)."""
+    _, sc, gains, _, alive = params
+    stiff = stiffness_indicator(sc.dt, out.r, gains)
+    (t1, n1), (t2, n2) = SUBSTEPPING
+    return jnp.where(alive & (stiff > t2), n2, jnp.where(alive & (stiff > t1), n1, 1)).astype(jnp.int32)
+
+
 def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
     """The scan. Every array is components first, batch last (see ``physics.linalg``):
     ``sc.dt`` is () for one scenario or (B,) for a structure-of-arrays batch.
@@ -414,15 +429,20 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
     n = sc.n_steps
     chunk = chunk_length(n, 1 if metrics_only else save_every, checkpoint_every if metrics_only else None)
     reverse = bool(metrics_only and checkpoint_every)  # the rollout a reverse-mode gradient goes through
-    slots = SUBSTEP_SLOTS_REVERSE if reverse else SUBSTEP_SLOTS
 
     def step(carry: Carry, xs):
         i, (sig0, sig_half, sig1) = xs
         t = i.astype(dt.dtype) * dt
-        rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
-        x_new, out = rk4_step(rhs, t, carry.state, dt, (sig0, sig_half, sig1))
-        stiff = stiffness_indicator(dt, out.r, gains)
-        x_new = _substepped(t, carry, sc, gains, const, stiff, x_new, slots)
+        table = (sig0, sig_half, sig1)
+        if reverse:  # one custom_vjp for the step and its sub-steps (sim.adjoint)
+            x_new, out = rk4_step_adjoint(_rhs_of_params, _signals_of_params, _substep_count, SUBSTEPPING[0][1],
+                                          t, carry.state, dt, table, (carry.z_a, sc, gains, const, carry.status.alive))
+            stiff = stiffness_indicator(dt, out.r, gains)
+        else:
+            rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
+            x_new, out = rk4_step(rhs, t, carry.state, dt, table)
+            stiff = stiffness_indicator(dt, out.r, gains)
+            x_new = _substepped(t, carry, sc, gains, const, stiff, x_new)
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
                                    sc.aux_enabled, sc.aux_variant)

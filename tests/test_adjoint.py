@@ -1,0 +1,94 @@
+"""The reverse-mode step's hand-written adjoint (``sim.adjoint``) against JAX's reverse mode of the
+same step written plainly: RK4 sub-steps in a Python loop, per scenario."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uasnn_jax.sim.adjoint import rk4_step_adjoint
+from uasnn_jax.sim.integrator import rk4_step
+
+BLOCK = 4
+COUNTS = np.array([1, 4, 16, 1, 4])  # per scenario: one step, one block of sub-steps, BLOCK blocks
+
+
+def field(t, x, sig, p):
+    """A small nonlinear, time-varying vector field with signals, parameters and an aux output."""
+    a, b = x
+    da = jnp.sin(p["w"] * a) * b + sig["s"] * t + p["c"] * sig["c"]
+    db = -p["w"] * a * b**2 + sig["s"] ** 2 - p["c"] * b
+    return (da, db), {"r": a * b + p["c"], "q": jnp.tanh(b) * sig["c"]}
+
+
+def signals(t, p):
+    return {"s": jnp.sin(p["c"] * t + 0.3), "c": jnp.cos(2.0 * t) * jnp.exp(-0.1 * t)}
+
+
+def count_of(aux, p):
+    return p["n"]
+
+
+def plain_step(t, x, dt, table, p):
+    """The same step with JAX's own reverse mode: scenario by scenario, n RK4 steps of dt/n, the
+    table's signals where n = 1 and ``signals`` at the stage times otherwise (the first stage of the
+    step, which sets n, at the table's first row)."""
+    outs, auxes = [], []
+    for s, n in enumerate(COUNTS):
+        col = lambda tree: jax.tree_util.tree_map(lambda v: v[..., s:s + 1] if jnp.ndim(v) and v.shape[-1] == len(COUNTS) else v, tree)
+        ps, xs, ts, dts, tab = col(p), col(x), col(t), col(dt), col(table)
+        _, aux0 = field(ts, xs, tab[0], ps)
+        if n == 1:  # (each scenario keeps a trailing batch axis of 1)
+            xs, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, ps), ts, xs, dts, tab)
+        else:
+            h = dts / n
+            for j in range(n):
+                t_j = ts + j * h
+                sigs = tuple(signals(t_j + c * h, ps) for c in (0.0, 0.5, 1.0))
+                if j == 0:
+                    sigs = (tab[0],) + sigs[1:]
+                xs, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, ps), t_j, xs, h, sigs)
+        outs.append(xs)
+        auxes.append(aux0)
+    stack = lambda trees: jax.tree_util.tree_map(lambda *v: jnp.concatenate(v, axis=-1), *trees)
+    return stack(outs), stack(auxes)
+
+
+def inputs():
+    B = len(COUNTS)
+    rng = np.random.default_rng(0)
+    x = (jnp.asarray(rng.normal(size=(2, B))), jnp.asarray(0.5 * rng.normal(size=(2, B))))
+    dt = jnp.asarray(rng.uniform(0.05, 0.2, B))
+    t = 3.0 * dt
+    p = {"w": jnp.asarray([[1.3], [0.7]]), "c": jnp.asarray(rng.uniform(0.2, 0.5, B)), "n": jnp.asarray(COUNTS, jnp.int32)}
+    table = tuple(signals(t + c * dt, p) for c in (0.0, 0.5, 1.0))
+    return t, x, dt, table, p
+
+
+def loss(step, t, x, dt, table, p):
+    x_new, aux = step(t, x, dt, table, p)
+    leaves = jax.tree_util.tree_leaves((x_new, aux))
+    return sum(jnp.sum(jnp.cos(v) * (k + 1)) for k, v in enumerate(leaves))
+
+
+def adjoint_step(t, x, dt, table, p):
+    return rk4_step_adjoint(field, signals, count_of, BLOCK, t, x, dt, table, p)
+
+
+def test_forward_pass_is_the_plain_step():
+    args = inputs()
+    for a, b in zip(jax.tree_util.tree_leaves(adjoint_step(*args)), jax.tree_util.tree_leaves(plain_step(*args))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-15)
+
+
+def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
+    """Every input at once (time, state, step, table, parameters), and each alone: the backward pass
+    differentiates only the inputs that carry a tangent, so each subset is its own program."""
+    args = inputs()
+    for argnums in ((0, 1, 2, 3, 4), (1,), (2,), (3,), (4,)):
+        want = jax.grad(lambda *a: loss(plain_step, *a), argnums=argnums, allow_int=True)(*args)
+        got = jax.grad(lambda *a: loss(adjoint_step, *a), argnums=argnums, allow_int=True)(*args)
+        for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+            if a.dtype == jax.dtypes.float0:
+                continue
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
+            assert np.any(np.asarray(a) != 0)

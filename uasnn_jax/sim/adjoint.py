@@ -1,0 +1,278 @@
+"""The step a reverse-mode gradient goes through: RK4, sub-stepped where stiff, with a hand-written
+discrete adjoint (docs/model.md §8).
+
+JAX's own reverse mode of the forward rollout's step puts many copies of the vector field in the
+compiled program: each of RK4's four stages linearised and transposed, and the sub-steps' loops
+run, rematerialised and transposed. ``rk4_step_adjoint`` is one ``custom_vjp`` over the whole step,
+sub-steps included. Its forward pass runs every sub-step in one loop, four stages each; its backward
+pass runs the discrete adjoint of RK4 stage by stage in another loop, with one vjp of the vector
+field. So the vector field appears a fixed number of times in a gradient's program whatever the
+sub-stepping, and the gradient is the exact derivative of the numbers the forward pass computes (to
+round-off: tests compare it with JAX's reverse mode of the forward rollout).
+
+Arrays are components first, batch last (``physics.linalg``); each scenario of a batch has its own
+sub-step count ``n`` (1: one RK4 step of dt; otherwise n steps of dt/n, n ≤ ``block``²). A batch runs
+as many sub-steps as its largest ``n``; the others hold their state, as the forward rollout's
+sub-steps do. The backward pass differentiates only the inputs that carry a tangent
+(``symbolic_zeros``): a gradient with respect to the gains never forms the scenario's cotangents.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
+
+from .integrator import RK4_NODES, RK4_WEIGHTS
+
+
+def _tree(fn, *trees, is_leaf=None):
+    return jax.tree_util.tree_map(fn, *trees, is_leaf=is_leaf)
+
+
+def _stack(trees):
+    return _tree(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _row(tree, i):
+    return _tree(lambda a: a[i], tree)
+
+
+def _rows(tree, start, size):
+    return _tree(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), tree)
+
+
+def _dot(a, b, like):
+    """Σ a·b per scenario: over every axis but ``like``'s (the batch axes, trailing)."""
+    lead = lambda z: tuple(range(z.ndim - jnp.ndim(like)))
+    return sum(jnp.sum(x * y, axis=lead(x)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def _outside_small_loop_kernels(index):
+    """``index``, passed through a sort of two elements. XLA:CPU compiles a while loop whose buffers
+    total under a threshold as one kernel (``runtime.SMALL_WHILE_LOOP``), but never a loop that holds
+    a sort. As such kernels the loops over sub-steps and blocks, which hold the vector field and its
+    vjp, ran 8× slower and compiled 2.4× longer (a tuning gradient at 8 × 10⁴ steps: 6.0 against
+    0.70 s, compile 24 against 10 s); the four-stage loops inside them stay eligible."""
+    return jnp.sort(jnp.stack([index, index]))[0]
+
+
+def _tableau(dt):
+    dtype = jnp.result_type(dt)
+    return jnp.asarray(RK4_NODES, dtype), jnp.asarray(RK4_WEIGHTS, dtype)
+
+
+def _stage_signals(signals_at, tab, plain, t_q, params):
+    """A stage's time signals at times ``t_q``: ``tab`` (the step's table row) where ``plain`` (the
+    step is one RK4 step, or this is its first stage), otherwise evaluated at t_q (only when some
+    scenario needs it)."""
+    like = jax.eval_shape(lambda: signals_at(t_q, params))
+    full = lambda: _tree(lambda a, s: jnp.broadcast_to(a, s.shape), tab, like)
+    sub = lambda: _tree(lambda a, s: jnp.where(plain, a, s), full(), signals_at(t_q, params))
+    return jax.lax.cond(jnp.all(plain), full, sub)
+
+
+def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop, keep, start=0):
+    """Sub-steps ``start`` … stop − 1 of the step, four stages each, from the state ``x`` at sub-step
+    ``start``. ``n``: the sub-step counts, or None to take them from the first stage's aux
+    (``count_of``). Returns the state after them, the first stage's aux, n and, with ``keep``, the
+    states that the backward pass starts from: the stage states of the last block of ``block``
+    sub-steps reached (row 4 jj + i: sub-step jj of the block, stage i) and the state at the start of
+    every block (row b)."""
+    nodes, weights = _tableau(dt)
+    dtype = nodes.dtype
+    given = n is not None
+    n0 = n if given else jnp.ones(jnp.shape(dt), jnp.int32)
+    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
+    zeros = lambda tree: _tree(lambda a: jnp.zeros(a.shape, a.dtype), tree)
+    rows = lambda count: _tree(lambda a: jnp.zeros((count,) + a.shape, a.dtype), x)
+
+    def substep(carry):
+        j, x_j, aux0, n, (buf, starts) = carry
+        j = _outside_small_loop_kernels(j)
+        if keep:
+            starts = _tree(lambda s, v: jnp.where(j % block == 0, s.at[j // block].set(v), s), starts, x_j)
+
+        def stage(i, c):
+            k, acc, aux0, n, states = c
+            h = dt / n.astype(dtype)
+            x_i = _tree(lambda a, b: a + (nodes[i] * h) * b, x_j, k)
+            t_q = (t + j.astype(dtype) * h) + nodes[i] * h
+            first = (j == 0) & (i == 0)
+            k, aux = f(t_q, x_i, _stage_signals(signals_at, _row(table4, i), (n == 1) | first, t_q, params), params)
+            aux0 = _tree(lambda new, old: jnp.where(first, new, old), aux, aux0)
+            if not given:
+                n = jnp.where(first, count_of(aux, params), n)
+            acc = _tree(lambda a, b: jnp.where(i == 0, 0.0, a) + weights[i] * b, acc, k)
+            if keep:
+                states = _tree(lambda s, v: s.at[i].set(v), states, x_i)
+            return k, acc, aux0, n, states
+
+        zero = zeros(x)
+        _, acc, aux0, n, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, aux0, n, rows(4) if keep else None))
+        h = dt / n.astype(dtype)
+        x_j = _tree(lambda a, b: jnp.where(j < n, a + (h / 6.0) * b, a), x_j, acc)
+        if keep:
+            buf = _tree(lambda s, v: jax.lax.dynamic_update_slice_in_dim(s, v, (j % block) * 4, 0), buf, states)
+        return j + 1, x_j, aux0, n, (buf, starts)
+
+    more = lambda carry: carry[0] < jnp.minimum(jnp.max(carry[3]), stop)
+    kept = (rows(4 * block), rows(block)) if keep else (None, None)
+    carry = (jnp.asarray(start, jnp.int32), x, zeros(aux_like), n0, kept)
+    _, x_new, aux0, n, kept = jax.lax.while_loop(more, substep, carry)
+    return x_new, aux0, n, kept
+
+
+def _table4(table):
+    return _stack((table[0], table[1], table[1], table[2]))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
+def rk4_step_adjoint(f, signals_at, count_of, block, t, x, dt, table, params):
+    """One RK4 step of ẋ = f(t, x, sig, params) from (t, x), taken as n sub-steps of dt/n per
+    scenario, with the discrete adjoint as its reverse mode.
+
+    f(t, x, sig, params) -> (ẋ, aux); ``signals_at(t, params)``: the time signals at per-scenario
+    times; ``table`` = (sig(t), sig(t + dt/2), sig(t + dt)), used where n = 1;
+    ``count_of(aux, params)``: the sub-step counts (int32, dt's shape) from the first stage's aux,
+    each 1 or at most ``block``². Returns (x(t + dt), aux at (t, x)). The same operations in the same
+    order as ``integrator.rk4_step`` where n = 1 and as the forward rollout's sub-steps otherwise.
+    Reverse mode only (a ``custom_vjp``: no jvp)."""
+    x_new, aux, _, _ = _substeps(f, signals_at, count_of, block, t, x, dt, _table4(table), params, None, block**2, False)
+    return x_new, aux
+
+
+def _values(tree):
+    return _tree(lambda p: p.value, tree, is_leaf=lambda p: isinstance(p, CustomVJPPrimal))
+
+
+def _perturbed(tree):
+    return _tree(lambda p: p.perturbed, tree, is_leaf=lambda p: isinstance(p, CustomVJPPrimal))
+
+
+def _fwd(f, signals_at, count_of, block, t, x, dt, table, params):
+    flags = _perturbed((t, x, dt, table, params))
+    t, x, dt, table, params = _values((t, x, dt, table, params))
+    table4 = _table4(table)
+    x_new, aux, n, buf = _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, None, block**2, True)
+    # the flags travel as the residuals' structure: a leaf where an input carries a tangent, None elsewhere
+    # (the table's three rows come from one tabulation: a signal is marked where any row carries one)
+    t_on, x_on, dt_on, table_on, params_on = flags
+    table_on = _tree(lambda a, b, c: a or b or c, *table_on)
+    marks = _tree(lambda on: jnp.zeros((), bool) if on else None, (t_on, dt_on, table_on, params_on))
+    return (x_new, aux), (t, x, dt, table4, params, n, buf, marks)
+
+
+def _split(tree, marks):
+    """The leaves of ``tree`` marked as carrying a tangent, and a function that rebuilds the tree
+    from new values of those leaves."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    on = [m is not None for m in jax.tree_util.tree_flatten(marks, is_leaf=lambda m: m is None)[0]]
+    chosen = [a for a, o in zip(leaves, on) if o]
+
+    def rebuild(values):
+        it = iter(values)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if o else a for a, o in zip(leaves, on)])
+
+    def cotangent(values):
+        it = iter(values)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if o else None for o in on])
+
+    return chosen, rebuild, cotangent
+
+
+def _instantiate(ct, like):
+    return _tree(lambda c, a: jnp.zeros_like(a) if isinstance(c, SymbolicZero) else c, ct, like,
+                 is_leaf=lambda c: isinstance(c, SymbolicZero))
+
+
+def _bwd(f, signals_at, count_of, block, res, cotangents):
+    t, x, dt, table4, params, n, (last_block, block_starts), marks = res
+    t_on, dt_on, table_marks, param_marks = marks
+    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
+    x_bar_new = _instantiate(cotangents[0], x)
+    aux_bar = _instantiate(cotangents[1], _tree(lambda s: jnp.zeros(s.shape, s.dtype), aux_like))
+    time_on = (t_on is not None) or (dt_on is not None)
+    p_on, rebuild_params, params_cotangent = _split(params, param_marks)
+    nodes, weights = _tableau(dt)
+    dtype = nodes.dtype
+    m = jnp.max(n)
+    n_blocks = (m + block - 1) // block
+    h = dt / n.astype(dtype)
+
+    def stage_fn(rebuild_row, plain):
+        def stage(t_q, x_i, row, p):
+            pp = rebuild_params(p)
+            return f(t_q, x_i, _stage_signals(signals_at, rebuild_row(row), plain, t_q, pp), pp)
+        return stage
+
+    def one_block(r, acc):
+        b = _outside_small_loop_kernels(n_blocks - 1 - r)
+        count = jnp.minimum(block, m - b * block)  # sub-steps in block b
+
+        def recompute():
+            x_b = _row(block_starts, b)
+            return _substeps(f, signals_at, count_of, block, t, x_b, dt, table4, params, n, b * block + count, True,
+                             start=b * block)[3][0]
+
+        states = jax.lax.cond(b == n_blocks - 1, lambda: last_block, recompute)
+
+        def one_substep(s, acc):
+            jj = _outside_small_loop_kernels(count - 1 - s)
+            j = b * block + jj
+            active = j < n
+            stage_states = _rows(states, 4 * jj, 4)
+
+            def one_stage(s_i, acc):
+                x_end, x_sum, k_extra, pending, t_bar, dt_bar, tab_bar, p_bar = acc
+                i = 3 - s_i
+                c, w = nodes[i], weights[i]
+                t_q = (t + j.astype(dtype) * h) + c * h
+                row_on, rebuild_row, _ = _split(_row(table4, i), table_marks)
+                k_bar = _tree(lambda xe, ke: jnp.where(active, (w * h / 6.0) * xe + ke, 0.0), x_end, k_extra)
+                first = (j == 0) & (i == 0)
+                a_bar = _tree(lambda a: a * first.astype(a.dtype), aux_bar)
+                stage = stage_fn(rebuild_row, (n == 1) | first)
+                if time_on:
+                    (k, _), vjp = jax.vjp(stage, t_q, _row(stage_states, i), row_on, p_on)
+                    tq_bar, xi_bar, row_bar, pf_bar = vjp((k_bar, a_bar))
+                else:
+                    (k, _), vjp = jax.vjp(lambda xi, row, p: stage(t_q, xi, row, p), _row(stage_states, i), row_on, p_on)
+                    xi_bar, row_bar, pf_bar = vjp((k_bar, a_bar))
+                if time_on:
+                    # h = dt/n enters t_q = t + (j + c) h, x_i = x_j + c h k_{i−1} (the next stage's k, below)
+                    # and x_{j+1} = x_j + (h/6) Σ w k
+                    h_bar = ((j.astype(dtype) + c) * tq_bar + _dot(pending, k, dt)
+                             + jnp.where(active, (w / 6.0) * _dot(x_end, k, dt), 0.0))
+                    dt_bar = dt_bar + h_bar / n.astype(dtype)
+                    t_bar = t_bar + tq_bar
+                    pending = _tree(lambda g: c * g, xi_bar)
+                tab_bar = [acc_.at[i].add(g) for acc_, g in zip(tab_bar, row_bar)]
+                p_bar = [a + g for a, g in zip(p_bar, pf_bar)]
+                x_sum = _tree(jnp.add, x_sum, xi_bar)
+                k_extra = _tree(lambda g: (c * h) * g, xi_bar)  # stage i − 1's k feeds x_i
+                return x_end, x_sum, k_extra, pending, t_bar, dt_bar, tab_bar, p_bar
+
+            x_end, x_sum, k_extra, pending, t_bar, dt_bar, tab_bar, p_bar = jax.lax.fori_loop(0, 4, one_stage, acc)
+            # the sub-step's start: x̄_j = x̄_{j+1} + Σ_i x̄_i (inactive scenarios: x̄_i = 0, the identity)
+            return _tree(jnp.add, x_end, x_sum), _tree(jnp.zeros_like, x_sum), k_extra, pending, t_bar, dt_bar, tab_bar, p_bar
+
+        return jax.lax.fori_loop(0, count, one_substep, acc)
+
+    zeros = lambda tree: _tree(jnp.zeros_like, tree)
+    tab_on0, _, table_cotangent = _split(table4, table_marks)
+    time_zero = jnp.zeros_like(dt * t)
+    acc0 = (x_bar_new, zeros(x), zeros(x), zeros(x), time_zero, time_zero, zeros(tab_on0), zeros(p_on))
+    x_bar, _, _, _, t_bar, dt_bar, tab_bar, p_bar = jax.lax.fori_loop(0, n_blocks, one_block, acc0)
+    tab4_bar = table_cotangent(tab_bar)
+    table_bar = tuple(_tree(lambda a: None if a is None else fn(a), tab4_bar, is_leaf=lambda a: a is None)
+                      for fn in (lambda a: a[0], lambda a: a[1] + a[2], lambda a: a[3]))
+    return (None if t_on is None else jnp.reshape(t_bar, jnp.shape(t)).astype(jnp.result_type(t)),
+            x_bar,
+            None if dt_on is None else jnp.reshape(dt_bar, jnp.shape(dt)),
+            table_bar, params_cotangent(p_bar))
+
+
+rk4_step_adjoint.defvjp(_fwd, _bwd, symbolic_zeros=True)
