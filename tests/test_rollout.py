@@ -154,7 +154,7 @@ def test_checkpointed_gradient_equals_plain(monkeypatch):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10)
 
 
-@pytest.mark.slow  # ≈ 1 min: JAX's reverse mode of the forward rollout is the large program the adjoint replaces
+@pytest.mark.slow  # ≈ 2.5 min on 2 cores: JAX's reverse mode of the forward rollout is the large program the adjoint replaces
 def test_adjoint_gradient_equals_jax_reverse_mode_on_a_stiff_batch():
     """The reverse-mode step's adjoint (``checkpoint_every``) against JAX's reverse mode of the
     forward rollout (no checkpoint_every), on a batch whose scenarios take one step, 8 or 64 sub-steps
