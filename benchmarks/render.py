@@ -38,8 +38,9 @@ for dtype in ("float64", "float32"):
         lines.append(f"| {dtype} | {n} | {by[('baseline', dtype, n)]['first_call_s']:.1f} | "
                      f"{by[('current', dtype, n)]['first_call_s']:.1f} |")
 if b.get("batched_rows_from"):
-    lines += ["", f"The batched rows above come from an earlier run's log (`--rows-from {b['batched_rows_from']}`); "
-              f"the rest of this page from revision `{b.get('revision')}`."]
+    lines += ["", f"The batched rows above come from an earlier run's log (`--rows-from {b['batched_rows_from']}`), "
+              "with the XLA flags of that run (named above); the rest of this page is from revision "
+              f"`{b.get('revision')}`, with `configure_cpu`'s flags of that revision."]
 for batch, steps in sorted({(r["batch"], r["steps"]) for r in b["gradient"]}, key=lambda k: (-k[0], k[1])):
     g = {r["mode"]: r for r in b["gradient"] if (r["batch"], r["steps"]) == (batch, steps)}
     fwd = g["forward_rollout"]["run_s"]
