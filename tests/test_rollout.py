@@ -281,7 +281,7 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     _equals_singles(batch, scenarios, sets)
 
 
-def test_substepping_in_the_gradients_rollout_with_more_stiff_scenarios_than_slots():
+def test_substepping_in_the_gradients_rollout_equals_single_rollouts():
     """With checkpoint_every the rollout takes the reverse-mode step (``sim.adjoint``), which
     sub-steps the batch as far as its stiffest scenario needs: each scenario of the stiff batch
     equals simulate of it alone (the forward rollout's sub-steps)."""

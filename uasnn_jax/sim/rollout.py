@@ -346,20 +346,26 @@ def _stiffest(score, k):
     return jax.lax.top_k(score, k)[1]
 
 
-def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new, slots=SUBSTEP_SLOTS) -> LoopState:
+def _needs_substeps(stiff, alive):
+    """Per scenario, whether the step is sub-stepped at the first level and at the second
+    (``SUBSTEPPING``): its stiffness indicator past each threshold, while the rollout runs."""
+    (t1, _), (t2, _) = SUBSTEPPING
+    return alive & (stiff > t1), alive & (stiff > t2)
+
+
+def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
     """``x_new`` with the stiff scenarios' steps sub-stepped (``SUBSTEPPING``), under a ``lax.cond``
     that runs only when some alive scenario needs it. In a batch (batch-last arrays) the stiff
-    scenarios are gathered, stiffest first, into rounds of ``slots`` scenarios (groups of
+    scenarios are gathered, stiffest first, into rounds of ``SUBSTEP_SLOTS`` scenarios (groups of
     ``SUBSTEP_GROUP`` rounds under one cond each), so a step costs in proportion to how many
     scenarios are stiff, not to the batch."""
-    (t1, n1), (t2, n2) = SUBSTEPPING
-    alive = carry.status.alive
-    need1, need2 = alive & (stiff > t1), alive & (stiff > t2)
+    n1 = SUBSTEPPING[0][1]
+    need1, need2 = _needs_substeps(stiff, carry.status.alive)
     args = (carry.state, carry.z_a, sc, gains, const)
     if jnp.ndim(stiff) == 0:
         return jax.lax.cond(need1, lambda: _substeps(t, *args, need2, n1), lambda: x_new)
     size = stiff.shape[-1]
-    slots = min(slots, size)
+    slots = min(SUBSTEP_SLOTS, size)
     take = lambda tree, index: jax.tree_util.tree_map(
         lambda x: jnp.take(x, index, axis=-1) if jnp.ndim(x) and x.shape[-1] == size else x, tree)
 
@@ -403,9 +409,9 @@ def _signals_of_params(t, params):
 def _substep_count(out, params):
     """Per scenario, how many RK4 steps the step is taken as (``SUBSTEPPING``; 1 once the rollout ended)."""
     _, sc, gains, _, alive = params
-    stiff = stiffness_indicator(sc.dt, out.r, gains)
-    (t1, n1), (t2, n2) = SUBSTEPPING
-    return jnp.where(alive & (stiff > t2), n2, jnp.where(alive & (stiff > t1), n1, 1)).astype(jnp.int32)
+    need1, need2 = _needs_substeps(stiffness_indicator(sc.dt, out.r, gains), alive)
+    (_, n1), (_, n2) = SUBSTEPPING
+    return jnp.where(need2, n2, jnp.where(need1, n1, 1)).astype(jnp.int32)
 
 
 def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, sharing=Sharing()):
