@@ -184,6 +184,31 @@ def test_adjoint_gradient_equals_jax_reverse_mode_on_a_stiff_batch():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12 * float(np.max(np.abs(a))))
 
 
+@pytest.mark.slow  # ≈ 1 min on 2 cores: JAX's reverse mode of the forward rollout, in float32
+def test_adjoint_gradient_in_float32():
+    """The reverse-mode step's adjoint in float32, a plain and a stiff scenario (K₂ = 300, every step
+    sub-stepped), against JAX's reverse mode of the forward rollout in float32: finite and equal to
+    float32 round-off."""
+    from uasnn_jax.sim import rollout
+
+    scenarios = u.stack_scenarios([u.paper_scenario("spiral", f, current_amplitude=0.2, duration=2.0, dtype=jnp.float32)
+                                   for f in ("abrupt", "none")])
+    g32 = u.paper_gains(jnp.float32)
+    gains = u.stack_gains([g32, u.replace(g32, K2=g32.K2 * 0 + 300.0)])
+    cfg = rollout._options(scenarios, 1, 10, 10.0, 0.01, 20.0, 20.0)
+
+    def loss(g, k):
+        m = rollout._rollout_batch_on(scenarios, g, cfg, 1, True, k).metrics
+        return jnp.sum(m.int_epsilon2) + 1e-4 * jnp.sum(m.int_uc2), m.substepped_steps
+
+    grad = jax.jit(jax.grad(loss, has_aux=True), static_argnums=1)
+    (plain, counts), (adjoint, _) = grad(gains, None), grad(gains, 10)
+    assert float(counts[0]) == 0 and float(counts[1]) == 200
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(adjoint)):
+        assert b.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(b)))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5 * float(np.max(np.abs(a))))
+
+
 def test_float32_close_to_float64():
     sc64 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0)
     sc32 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0, dtype=jnp.float32)
