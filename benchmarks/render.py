@@ -71,9 +71,10 @@ lines += ["", "## One 100 s rollout (10,000 steps, float64, metrics only)", "",
           f"- NumPy: {n['scenario_steps_per_s']:.0f} scenario-steps/s (one scenario, {n['steps']} steps); its "
           f"trajectory matches the JAX rollout to {n['max_abs_difference_to_jax_eta']:.1e}",
           f"- best JAX float64 rate / NumPy: **{best64 / n['scenario_steps_per_s']:.0f}×**", ""]
-if (R / "benchmarks_repeat.md").exists():  # benchmarks/repeat.py: the cases one run cannot separate from drift
+repeats = sorted(p.name for p in R.glob("benchmarks_repeat*.md"))  # benchmarks/repeat.py, one file per --out
+if repeats:
     lines += ["Repeated, alternating measurements of float32 against float64 at a small batch and of the 100 s "
               "rollout (where one run's difference is within this machine's drift): "
-              "[benchmarks_repeat.md](benchmarks_repeat.md) (`python benchmarks/repeat.py`).", ""]
+              + ", ".join(f"[{name}]({name})" for name in repeats) + " (`python benchmarks/repeat.py`).", ""]
 (R / "benchmarks.md").write_text("\n".join(lines) + "\n")
 print("wrote results/benchmarks.md")
