@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
-from .integrator import RK4_NODES, RK4_WEIGHTS
+from .integrator import axpy, rk4_tableau
 
 
 def _tree(fn, *trees, is_leaf=None):
@@ -44,6 +44,11 @@ def _rows(tree, start, size):
     return _tree(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), tree)
 
 
+def _zeros(tree):
+    """Zeros shaped like ``tree``'s leaves (arrays or shape-dtype structs)."""
+    return _tree(lambda a: jnp.zeros(a.shape, a.dtype), tree)
+
+
 def _dot(a, b, like):
     """Σ a·b per scenario: over every axis but ``like``'s (the batch axes, trailing)."""
     lead = lambda z: tuple(range(z.ndim - jnp.ndim(like)))
@@ -57,11 +62,6 @@ def _outside_small_loop_kernels(index):
     vjp, ran 8× slower and compiled 2.4× longer (a tuning gradient at 8 × 10⁴ steps: 6.0 against
     0.70 s, compile 24 against 10 s); the four-stage loops inside them stay eligible."""
     return jnp.sort(jnp.stack([index, index]))[0]
-
-
-def _tableau(dt):
-    dtype = jnp.result_type(dt)
-    return jnp.asarray(RK4_NODES, dtype), jnp.asarray(RK4_WEIGHTS, dtype)
 
 
 def _stage_signals(signals_at, tab, plain, t_q, params):
@@ -81,12 +81,11 @@ def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop,
     states that the backward pass starts from: the stage states of the last block of ``block``
     sub-steps reached (row 4 jj + i: sub-step jj of the block, stage i) and the state at the start of
     every block (row b)."""
-    nodes, weights = _tableau(dt)
+    nodes, weights = rk4_tableau(dt)
     dtype = nodes.dtype
     given = n is not None
     n0 = n if given else jnp.ones(jnp.shape(dt), jnp.int32)
     _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
-    zeros = lambda tree: _tree(lambda a: jnp.zeros(a.shape, a.dtype), tree)
     rows = lambda count: _tree(lambda a: jnp.zeros((count,) + a.shape, a.dtype), x)
 
     def substep(carry):
@@ -98,19 +97,19 @@ def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop,
         def stage(i, c):
             k, acc, aux0, n, states = c
             h = dt / n.astype(dtype)
-            x_i = _tree(lambda a, b: a + (nodes[i] * h) * b, x_j, k)
+            x_i = axpy(x_j, nodes[i] * h, k)
             t_q = (t + j.astype(dtype) * h) + nodes[i] * h
             first = (j == 0) & (i == 0)
             k, aux = f(t_q, x_i, _stage_signals(signals_at, _row(table4, i), (n == 1) | first, t_q, params), params)
             aux0 = _tree(lambda new, old: jnp.where(first, new, old), aux, aux0)
             if not given:
                 n = jnp.where(first, count_of(aux, params), n)
-            acc = _tree(lambda a, b: jnp.where(i == 0, 0.0, a) + weights[i] * b, acc, k)
+            acc = axpy(acc, weights[i], k)  # from zeros at every sub-step
             if keep:
                 states = _tree(lambda s, v: s.at[i].set(v), states, x_i)
             return k, acc, aux0, n, states
 
-        zero = zeros(x)
+        zero = _zeros(x)
         _, acc, aux0, n, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, aux0, n, rows(4) if keep else None))
         h = dt / n.astype(dtype)
         x_j = _tree(lambda a, b: jnp.where(j < n, a + (h / 6.0) * b, a), x_j, acc)
@@ -120,7 +119,7 @@ def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop,
 
     more = lambda carry: carry[0] < jnp.minimum(jnp.max(carry[3]), stop)
     kept = (rows(4 * block), rows(block)) if keep else (None, None)
-    carry = (jnp.asarray(start, jnp.int32), x, zeros(aux_like), n0, kept)
+    carry = (jnp.asarray(start, jnp.int32), x, _zeros(aux_like), n0, kept)
     _, x_new, aux0, n, kept = jax.lax.while_loop(more, substep, carry)
     return x_new, aux0, n, kept
 
@@ -193,10 +192,10 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
     t_on, dt_on, table_marks, param_marks = marks
     _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
     x_bar_new = _instantiate(cotangents[0], x)
-    aux_bar = _instantiate(cotangents[1], _tree(lambda s: jnp.zeros(s.shape, s.dtype), aux_like))
+    aux_bar = _instantiate(cotangents[1], _zeros(aux_like))
     time_on = (t_on is not None) or (dt_on is not None)
     p_on, rebuild_params, params_cotangent = _split(params, param_marks)
-    nodes, weights = _tableau(dt)
+    nodes, weights = rk4_tableau(dt)
     dtype = nodes.dtype
     m = jnp.max(n)
     n_blocks = (m + block - 1) // block
@@ -257,14 +256,13 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
 
             x_end, x_sum, k_extra, pending, t_bar, dt_bar, tab_bar, p_bar = jax.lax.fori_loop(0, 4, one_stage, acc)
             # the sub-step's start: x̄_j = x̄_{j+1} + Σ_i x̄_i (inactive scenarios: x̄_i = 0, the identity)
-            return _tree(jnp.add, x_end, x_sum), _tree(jnp.zeros_like, x_sum), k_extra, pending, t_bar, dt_bar, tab_bar, p_bar
+            return _tree(jnp.add, x_end, x_sum), _zeros(x_sum), k_extra, pending, t_bar, dt_bar, tab_bar, p_bar
 
         return jax.lax.fori_loop(0, count, one_substep, acc)
 
-    zeros = lambda tree: _tree(jnp.zeros_like, tree)
     tab_on0, _, table_cotangent = _split(table4, table_marks)
     time_zero = jnp.zeros_like(dt * t)
-    acc0 = (x_bar_new, zeros(x), zeros(x), zeros(x), time_zero, time_zero, zeros(tab_on0), zeros(p_on))
+    acc0 = (x_bar_new, _zeros(x), _zeros(x), _zeros(x), time_zero, time_zero, _zeros(tab_on0), _zeros(p_on))
     x_bar, _, _, _, t_bar, dt_bar, tab_bar, p_bar = jax.lax.fori_loop(0, n_blocks, one_block, acc0)
     tab4_bar = table_cotangent(tab_bar)
     table_bar = tuple(_tree(lambda a: None if a is None else fn(a), tab4_bar, is_leaf=lambda a: a is None)
