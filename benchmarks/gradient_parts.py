@@ -100,8 +100,12 @@ def main():
         rollout.rk4_step_adjoint = shipped
         jax.clear_caches()
 
-    for p in programs.values():
-        jax.block_until_ready(p(raw, scenarios))
+    outputs = {name: jax.block_until_ready(p(raw, scenarios)) for name, p in programs.items()}
+    # the same objective from every program (the free adjoint changes the backward pass only)
+    values = [float(outputs["forward rollout"]), float(outputs["gradient's forward pass"]),
+              float(outputs["gradient"][0][0]), float(outputs["gradient, free step adjoint"][0][0])]
+    if max(values) - min(values) > 1e-9 * abs(values[0]):
+        raise SystemExit(f"the programs disagree on the objective: {values}")
     runs = {name: [] for name in programs}
     start = time.perf_counter()
     for r in range(args.rounds):
