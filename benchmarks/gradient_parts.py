@@ -139,7 +139,7 @@ def main():
              f"Produced by `{command}`: batch {args.batch} × {args.steps} steps, split over {devices} device(s) by "
              f"`simulate_batch`, float64. The four programs are compiled ahead of time and called in turn, "
              f"{args.rounds} rounds in one process; best of the rounds.", "",
-             "| program | run (s) | / forward rollout | compile (s) |", "|---|---|---|---|"]
+             "| program | run (s) | / forward rollout | trace and compile (s) |", "|---|---|---|---|"]
     for name in programs:
         lines.append(f"| {name} | {best[name]:.3f} | {best[name] / fwd:.2f} | {compile_s[name]:.1f} |")
     lines += ["", "The gradient split by difference:", "", "| part | s | / forward rollout |", "|---|---|---|"]
