@@ -27,10 +27,14 @@ written atomically; an existing ``--out`` is replaced only with ``--force``.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
-import uasnn_jax as u
+sys.path.insert(0, str(Path(__file__).parent))
+from throughput import output_arguments, output_path  # noqa: E402
+
+import uasnn_jax as u  # noqa: E402
 
 u.configure_cpu()
 
@@ -71,12 +75,9 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--out", default="results/benchmarks_gradient_parts.json")
-    ap.add_argument("--force", action="store_true", help="replace an existing --out file")
+    output_arguments(ap, "results/benchmarks_gradient_parts.json")
     args = ap.parse_args()
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise SystemExit(f"--out: {out} exists; pass --force to replace it")
+    out = output_path(args)
 
     cfg = TuneConfig(mode="reverse", batch=args.batch, duration=args.steps * 0.01)
     scenarios, _ = u.sample_scenarios(jax.random.PRNGKey(0), args.batch, cfg.spec())

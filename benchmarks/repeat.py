@@ -27,12 +27,9 @@ def main():
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default="results/benchmarks_repeat.json")
-    ap.add_argument("--force", action="store_true", help="replace an existing --out file")
+    throughput.output_arguments(ap, "results/benchmarks_repeat.json")
     args = ap.parse_args()
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise SystemExit(f"--out: {out} exists; pass --force to replace it")
+    out = throughput.output_path(args)
     env = {"UASNN_BASELINE": str(baseline_path()), "XLA_FLAGS": ""}
     batched, single = [], []
     for rep in range(args.repeats):

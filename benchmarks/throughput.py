@@ -118,15 +118,27 @@ def _child(code, *args, env=None):
     return row
 
 
+def output_arguments(ap, default):
+    """``--out`` (default ``default``) and ``--force``, shared by the benchmark scripts."""
+    ap.add_argument("--out", default=default)
+    ap.add_argument("--force", action="store_true", help="replace an existing --out file")
+
+
+def output_path(args) -> Path:
+    """``--out`` as a Path, refused before any measurement when it exists and ``--force`` is not given."""
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise SystemExit(f"--out: {out} exists; pass --force to replace it")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer batch sizes")
-    ap.add_argument("--out", default="results/benchmarks.json")
     ap.add_argument("--rows-from", help="reuse the batched rows of an earlier run's log (JSON lines)")
-    ap.add_argument("--force", action="store_true", help="replace an existing --out file")
+    output_arguments(ap, "results/benchmarks.json")
     args = ap.parse_args()
-    if Path(args.out).exists() and not args.force:
-        raise SystemExit(f"--out: {args.out} exists; pass --force to replace it")
+    output_path(args)
     batches = (64, 1024) if args.quick else (1, 64, 256, 1024, 4096)
     steps = 1000
     env = {"UASNN_BASELINE": str(baseline_path()), "XLA_FLAGS": ""}

@@ -443,11 +443,11 @@ def _rollout(sc, gains, const, cfg, save_every, metrics_only, checkpoint_every, 
         if reverse:  # one custom_vjp for the step and its sub-steps (sim.adjoint)
             x_new, out = rk4_step_adjoint(_rhs_of_params, _signals_of_params, _substep_count, SUBSTEPPING[0][1],
                                           t, carry.state, dt, table, (carry.z_a, sc, gains, const, carry.status.alive))
-            stiff = stiffness_indicator(dt, out.r, gains)
         else:
             rhs = lambda tt, xx, sg: closed_loop_rhs(tt, xx, carry.z_a, sc, gains, const, sg)
             x_new, out = rk4_step(rhs, t, carry.state, dt, table)
-            stiff = stiffness_indicator(dt, out.r, gains)
+        stiff = stiffness_indicator(dt, out.r, gains)
+        if not reverse:  # (the reverse-mode step sub-steps inside its custom_vjp)
             x_new = _substepped(t, carry, sc, gains, const, stiff, x_new)
         H = aux_input_matrix(sc, const, carry.state)
         z_a_new = auxiliary_update(carry.z_a, H, out.u - out.u_c, gains.K3, sc.sigma, dt,
