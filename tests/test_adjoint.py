@@ -92,3 +92,34 @@ def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
                 continue
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
             assert np.any(np.asarray(a) != 0)
+
+
+def plain_one(n):
+    """``plain_step`` for one scenario without a batch axis, taking n sub-steps."""
+    def step(t, x, dt, table, p):
+        _, aux0 = field(t, x, table[0], p)
+        if n == 1:
+            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t, x, dt, table)
+            return x, aux0
+        h = dt / n
+        for j in range(n):
+            sigs = tuple(signals(t + j * h + c * h, p) for c in (0.0, 0.5, 1.0))
+            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t + j * h, x, h, (table[0],) + sigs[1:] if j == 0 else sigs)
+        return x, aux0
+    return step
+
+
+def test_one_scenario_without_a_batch_axis():
+    """One scenario (shapes without a batch axis: the sub-steps run under a cond, not in gathered
+    rounds) at n = 1, 4 and 16: the gradient with respect to every input equals JAX's reverse mode
+    of the plain step."""
+    args = inputs()
+    B = len(COUNTS)
+    for s in range(3):
+        one = jax.tree_util.tree_map(lambda v: v[..., s] if v.shape[-1] == B else v[..., 0], args)
+        want = jax.grad(lambda *a: loss(plain_one(int(COUNTS[s])), *a), argnums=(0, 1, 2, 3, 4), allow_int=True)(*one)
+        got = jax.grad(lambda *a: loss(adjoint_step, *a), argnums=(0, 1, 2, 3, 4), allow_int=True)(*one)
+        for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+            if a.dtype == jax.dtypes.float0:
+                continue
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))

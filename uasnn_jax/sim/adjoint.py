@@ -4,17 +4,21 @@ discrete adjoint (docs/model.md §8).
 JAX's own reverse mode of the forward rollout's step puts many copies of the vector field in the
 compiled program: each of RK4's four stages linearised and transposed, and the sub-steps' loops
 run, rematerialised and transposed. ``rk4_step_adjoint`` is one ``custom_vjp`` over the whole step,
-sub-steps included. Its forward pass runs every sub-step in one loop, four stages each; its backward
-pass runs the discrete adjoint of RK4 stage by stage in another loop, with one vjp of the vector
-field. So the vector field appears a fixed number of times in a gradient's program whatever the
-sub-stepping, and the gradient is the exact derivative of the numbers the forward pass computes (to
-round-off: tests compare it with JAX's reverse mode of the forward rollout).
+sub-steps included. Its forward pass takes one RK4 step for the whole batch, then the sub-stepped
+scenarios' sub-steps in a loop, four stages each; its backward pass runs the discrete adjoint of RK4
+stage by stage in loops of the same shape, with one vjp of the vector field. So the vector field
+appears a fixed number of times in a gradient's program whatever the sub-stepping, and the gradient
+is the exact derivative of the numbers the forward pass computes (to round-off: tests compare it
+with JAX's reverse mode of the forward rollout).
 
 Arrays are components first, batch last (``physics.linalg``); each scenario of a batch has its own
-sub-step count ``n`` (1: one RK4 step of dt; otherwise n steps of dt/n, n ≤ ``block``²). A batch runs
-as many sub-steps as its largest ``n``; the others hold their state, as the forward rollout's
-sub-steps do. The backward pass differentiates only the inputs that carry a tangent
-(``symbolic_zeros``): a gradient with respect to the gains never forms the scenario's cotangents.
+sub-step count ``n`` (1: one RK4 step of dt; otherwise n steps of dt/n, n ≤ ``block``²). The
+scenarios with n > 1 are taken one at a time, gathered out of the batch (``_stiff_rounds``), as the
+forward rollout's sub-steps are: a stiff scenario costs its own sub-steps, not the batch's. Run on
+the whole batch, as they were before, one scenario sub-stepped in a fifth of the steps of a 100 s
+horizon made the gradient of 32 draws 27× the forward rollout (15.2 s against 0.57 s; gathered: 3.5 s). The
+backward pass differentiates only the inputs that carry a tangent (``symbolic_zeros``): a gradient
+with respect to the gains never forms the scenario's cotangents.
 """
 
 from __future__ import annotations
@@ -58,9 +62,12 @@ def _dot(a, b, like):
 def _outside_small_loop_kernels(index):
     """``index``, passed through a sort of two elements. XLA:CPU compiles a while loop whose buffers
     total under a threshold as one kernel (``runtime.SMALL_WHILE_LOOP``), but never a loop that holds
-    a sort. As such kernels the loops over sub-steps and blocks, which hold the vector field and its
-    vjp, ran 8× slower and compiled 2.4× longer (a tuning gradient at 8 × 10⁴ steps: 6.0 against
-    0.70 s, compile 24 against 10 s); the four-stage loops inside them stay eligible."""
+    a sort, nor any loop around it. The whole batch's loops hold one (``protect``): without it they
+    and the scans around them, up to the rollout's scan over chunks, became kernels, and the tuning
+    gradient at 8 × 10⁴ steps ran 8× slower (6.0 against 0.70 s, compile 24 against 10 s). With the
+    chunk scan alone kept out, they ran 1.3× faster (0.48 against 0.63 s) but compiled twice as long
+    (19 against 10 s), past the gradient's first-call target (docs/model.md §8). The four-stage loops
+    inside them, and the loops of a gathered stiff scenario (one scenario wide), stay eligible."""
     return jnp.sort(jnp.stack([index, index]))[0]
 
 
@@ -74,13 +81,13 @@ def _stage_signals(signals_at, tab, plain, t_q, params):
     return jax.lax.cond(jnp.all(plain), full, sub)
 
 
-def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop, keep, start=0):
-    """Sub-steps ``start`` … stop − 1 of the step, four stages each, from the state ``x`` at sub-step
-    ``start``. ``n``: the sub-step counts, or None to take them from the first stage's aux
-    (``count_of``). Returns the state after them, the first stage's aux, n and, with ``keep``, the
-    states that the backward pass starts from: the stage states of the last block of ``block``
-    sub-steps reached (row 4 jj + i: sub-step jj of the block, stage i) and the state at the start of
-    every block (row b)."""
+def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop, keep, protect=True):
+    """Sub-steps 0 … stop − 1 of the step, four stages each, from its start ``x``. ``n``: the
+    sub-step counts, or None to take them from the first stage's aux (``count_of``). Returns the state
+    after them, the first stage's aux, n and, with ``keep``, the stage states of the last block of
+    ``block`` sub-steps reached (row 4 jj + i: sub-step jj of the block, stage i), which the backward
+    pass starts from. ``protect``: keep the loop out of XLA:CPU's small-loop kernels
+    (``_outside_small_loop_kernels``)."""
     nodes, weights = rk4_tableau(dt)
     dtype = nodes.dtype
     given = n is not None
@@ -89,10 +96,8 @@ def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop,
     rows = lambda count: _tree(lambda a: jnp.zeros((count,) + a.shape, a.dtype), x)
 
     def substep(carry):
-        j, x_j, aux0, n, (buf, starts) = carry
-        j = _outside_small_loop_kernels(j)
-        if keep:
-            starts = _tree(lambda s, v: jnp.where(j % block == 0, s.at[j // block].set(v), s), starts, x_j)
+        j, x_j, aux0, n, buf = carry
+        j = _outside_small_loop_kernels(j) if protect else j
 
         def stage(i, c):
             k, acc, aux0, n, states = c
@@ -115,11 +120,10 @@ def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop,
         x_j = _tree(lambda a, b: jnp.where(j < n, a + (h / 6.0) * b, a), x_j, acc)
         if keep:
             buf = _tree(lambda s, v: jax.lax.dynamic_update_slice_in_dim(s, v, (j % block) * 4, 0), buf, states)
-        return j + 1, x_j, aux0, n, (buf, starts)
+        return j + 1, x_j, aux0, n, buf
 
     more = lambda carry: carry[0] < jnp.minimum(jnp.max(carry[3]), stop)
-    kept = (rows(4 * block), rows(block)) if keep else (None, None)
-    carry = (jnp.asarray(start, jnp.int32), x, _zeros(aux_like), n0, kept)
+    carry = (jnp.asarray(0, jnp.int32), x, _zeros(aux_like), n0, rows(4 * block) if keep else None)
     _, x_new, aux0, n, kept = jax.lax.while_loop(more, substep, carry)
     return x_new, aux0, n, kept
 
@@ -151,17 +155,62 @@ def _perturbed(tree):
     return _tree(lambda p: p.perturbed, tree, is_leaf=lambda p: isinstance(p, CustomVJPPrimal))
 
 
+def _batched(a, size):
+    """Whether a leaf carries the batch (its last axis is the batch's; shared leaves have 1 there)."""
+    return jnp.ndim(a) > 0 and a.shape[-1] == size
+
+
+def _gather(tree, i, size):
+    """Scenario i (an index array of shape (1,)) of every batch leaf; shared leaves as they are."""
+    return _tree(lambda a: jnp.take(a, i, axis=-1) if _batched(a, size) else a, tree)
+
+
+def _scatter_add(acc, part, hit, size):
+    """``acc`` plus one scenario's ``part`` (leaf lists): in its column (``hit``) for batch leaves,
+    whole for shared ones."""
+    return [a + (jnp.where(hit, g, 0.0) if _batched(a, size) else g) for a, g in zip(acc, part)]
+
+
+def _stiff_rounds(size, todo, body, init):
+    """``body(i, acc)`` for every scenario marked in ``todo``, one at a time (i: its index, shape
+    (1,)); the scenario is gathered from the batch, so the sub-steps' loops run on one scenario
+    whatever the batch size."""
+    def round_(carry):
+        acc, todo = carry
+        i = jnp.argmax(todo)[None].astype(jnp.int32)
+        return body(i, acc), todo & (jnp.arange(size) != i[0])
+
+    return jax.lax.while_loop(lambda c: jnp.any(c[1]), round_, (init, todo))[0]
+
+
 def _fwd(f, signals_at, count_of, block, t, x, dt, table, params):
     flags = _perturbed((t, x, dt, table, params))
     t, x, dt, table, params = _values((t, x, dt, table, params))
     table4 = _table4(table)
-    x_new, aux, n, buf = _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, None, block**2, True)
+    one = jnp.ones(jnp.shape(dt), jnp.int32)
+    # one RK4 step for the whole batch, keeping its stage states; then the sub-stepped scenarios again
+    x_new, aux, _, plain_states = _substeps(f, signals_at, None, 1, t, x, dt, table4, params, one, 1, True)
+    n = count_of(aux, params)
+    substepped = lambda t, x, dt, table4, params, n: _substeps(f, signals_at, None, block, t, x, dt, table4, params, n,
+                                                               block**2, False, protect=False)[0]
+    if jnp.ndim(dt) == 0:
+        x_new = jax.lax.cond(n > 1, lambda: substepped(t, x, dt, table4, params, n), lambda: x_new)
+    else:
+        size = dt.shape[-1]
+
+        def one_scenario(i, x_acc):
+            g = lambda tree: _gather(tree, i, size)
+            x_i = substepped(g(t), g(x), g(dt), g(table4), g(params), g(n))
+            hit = jnp.arange(size) == i[0]
+            return _tree(lambda a, b: jnp.where(hit, b, a), x_acc, x_i)
+
+        x_new = _stiff_rounds(size, n > 1, one_scenario, x_new)
     # the flags travel as the residuals' structure: a leaf where an input carries a tangent, None elsewhere
     # (the table's three rows come from one tabulation: a signal is marked where any row carries one)
     t_on, x_on, dt_on, table_on, params_on = flags
     table_on = _tree(lambda a, b, c: a or b or c, *table_on)
     marks = _tree(lambda on: jnp.zeros((), bool) if on else None, (t_on, dt_on, table_on, params_on))
-    return (x_new, aux), (t, x, dt, table4, params, n, buf, marks)
+    return (x_new, aux), (t, x, dt, table4, params, n, plain_states, marks)
 
 
 def _split(tree, marks):
@@ -187,14 +236,13 @@ def _instantiate(ct, like):
                  is_leaf=lambda c: isinstance(c, SymbolicZero))
 
 
-def _bwd(f, signals_at, count_of, block, res, cotangents):
-    t, x, dt, table4, params, n, (last_block, block_starts), marks = res
+def _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, aux_bar, states_of, protect):
+    """The discrete adjoint of the step's sub-steps (n per scenario, in blocks of ``block``) in reverse:
+    (x̄, t̄, d̄t, the marked table rows' cotangents, the marked parameters' cotangents) from
+    (x̄(t + dt), aux̄). ``states_of(b, count)``: the stage states of block b (``count`` sub-steps)."""
     t_on, dt_on, table_marks, param_marks = marks
-    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
-    x_bar_new = _instantiate(cotangents[0], x)
-    aux_bar = _instantiate(cotangents[1], _zeros(aux_like))
     time_on = (t_on is not None) or (dt_on is not None)
-    p_on, rebuild_params, params_cotangent = _split(params, param_marks)
+    p_on, rebuild_params, _ = _split(params, param_marks)
     nodes, weights = rk4_tableau(dt)
     dtype = nodes.dtype
     m = jnp.max(n)
@@ -208,18 +256,14 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
         return stage
 
     def one_block(r, acc):
-        b = _outside_small_loop_kernels(n_blocks - 1 - r)
+        b = n_blocks - 1 - r
+        b = _outside_small_loop_kernels(b) if protect else b
         count = jnp.minimum(block, m - b * block)  # sub-steps in block b
-
-        def recompute():
-            x_b = _row(block_starts, b)
-            return _substeps(f, signals_at, count_of, block, t, x_b, dt, table4, params, n, b * block + count, True,
-                             start=b * block)[3][0]
-
-        states = jax.lax.cond(b == n_blocks - 1, lambda: last_block, recompute)
+        states = states_of(b, count)
 
         def one_substep(s, acc):
-            jj = _outside_small_loop_kernels(count - 1 - s)
+            jj = count - 1 - s
+            jj = _outside_small_loop_kernels(jj) if protect else jj
             j = b * block + jj
             active = j < n
             stage_states = _rows(states, 4 * jj, 4)
@@ -260,10 +304,58 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
 
         return jax.lax.fori_loop(0, count, one_substep, acc)
 
-    tab_on0, _, table_cotangent = _split(table4, table_marks)
+    tab_on0 = _split(table4, table_marks)[0]
     time_zero = jnp.zeros_like(dt * t)
     acc0 = (x_bar_new, _zeros(x), _zeros(x), _zeros(x), time_zero, time_zero, _zeros(tab_on0), _zeros(p_on))
     x_bar, _, _, _, t_bar, dt_bar, tab_bar, p_bar = jax.lax.fori_loop(0, n_blocks, one_block, acc0)
+    return x_bar, t_bar, dt_bar, tab_bar, p_bar
+
+
+def _bwd(f, signals_at, count_of, block, res, cotangents):
+    """The one-RK4-step adjoint for the whole batch, from the forward pass's stage states: exact where
+    n = 1, and for aux's cotangent everywhere (the first stage is the same at any n), x̄(t + dt) being
+    masked where n > 1. Then, one gathered scenario at a time, the sub-steps' adjoint of x̄(t + dt)
+    where n > 1, added: block b's stage states are recomputed from the step's start (b + 1 blocks of
+    sub-steps; at n = 64, 36 blocks for the 8 that the adjoint walks back, in loops one scenario
+    wide)."""
+    t, x, dt, table4, params, n, plain_states, marks = res
+    t_on, dt_on, table_marks, param_marks = marks
+    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
+    x_bar_new = _instantiate(cotangents[0], x)
+    aux_bar = _instantiate(cotangents[1], _zeros(aux_like))
+    stiff = n > 1
+    one = jnp.ones_like(n)
+    x_bar, t_bar, dt_bar, tab_bar, p_bar = _adjoint(
+        f, signals_at, 1, t, x, dt, table4, params, one, marks, _tree(lambda a: jnp.where(stiff, 0.0, a), x_bar_new),
+        aux_bar, lambda b, count: plain_states, True)
+
+    def substepped(t, x, dt, table4, params, n, x_bar_new):
+        states_of = lambda b, count: _substeps(f, signals_at, None, block, t, x, dt, table4, params, n, b * block + count,
+                                               True, protect=False)[3]
+        no_aux_bar = _zeros(jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))[1])
+        return _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, no_aux_bar, states_of, False)
+
+    if jnp.ndim(dt) == 0:
+        zero = jax.eval_shape(lambda: substepped(t, x, dt, table4, params, n, x_bar_new))
+        part = jax.lax.cond(stiff, lambda: substepped(t, x, dt, table4, params, n, x_bar_new), lambda: _zeros(zero))
+        x_bar, t_bar, dt_bar = _tree(jnp.add, x_bar, part[0]), t_bar + part[1], dt_bar + part[2]
+        tab_bar = [a + g for a, g in zip(tab_bar, part[3])]
+        p_bar = [a + g for a, g in zip(p_bar, part[4])]
+    else:
+        size = dt.shape[-1]
+
+        def one_scenario(i, acc):
+            x_bar, t_bar, dt_bar, tab_bar, p_bar = acc
+            g = lambda tree: _gather(tree, i, size)
+            xb, tb, dtb, tabb, pb = substepped(g(t), g(x), g(dt), g(table4), g(params), g(n), g(x_bar_new))
+            hit = jnp.arange(size) == i[0]
+            put = lambda a, b: a + jnp.where(hit, b, 0.0)
+            return (_tree(put, x_bar, xb), put(t_bar, tb), put(dt_bar, dtb), _scatter_add(tab_bar, tabb, hit, size),
+                    _scatter_add(p_bar, pb, hit, size))
+
+        x_bar, t_bar, dt_bar, tab_bar, p_bar = _stiff_rounds(size, stiff, one_scenario, (x_bar, t_bar, dt_bar, tab_bar, p_bar))
+    _, _, params_cotangent = _split(params, param_marks)
+    _, _, table_cotangent = _split(table4, table_marks)
     tab4_bar = table_cotangent(tab_bar)
     table_bar = tuple(_tree(lambda a: None if a is None else fn(a), tab4_bar, is_leaf=lambda a: a is None)
                       for fn in (lambda a: a[0], lambda a: a[1] + a[2], lambda a: a[3]))
