@@ -81,51 +81,45 @@ def _stage_signals(signals_at, tab, plain, t_q, params):
     return jax.lax.cond(jnp.all(plain), full, sub)
 
 
-def _substeps(f, signals_at, count_of, block, t, x, dt, table4, params, n, stop, keep, protect=True):
-    """Sub-steps 0 … stop − 1 of the step, four stages each, from its start ``x``. ``n``: the
-    sub-step counts, or None to take them from the first stage's aux (``count_of``). Returns the state
-    after them, the first stage's aux, n and, with ``keep``, the stage states of the last block of
-    ``block`` sub-steps reached (row 4 jj + i: sub-step jj of the block, stage i), which the backward
-    pass starts from. ``protect``: keep the loop out of XLA:CPU's small-loop kernels
-    (``_outside_small_loop_kernels``)."""
+def _substeps(f, signals_at, block, t, x, dt, table4, params, n, stop, keep, protect=True):
+    """Sub-steps 0 … min(max n, stop) − 1 of the step (n per scenario, h = dt/n; a scenario past its
+    n holds its state), four stages each, from its start ``x``. Returns the state after them, the
+    first stage's aux and, with ``keep``, the stage states of the last block of ``block`` sub-steps
+    reached (row 4 jj + i: sub-step jj of the block, stage i), which the backward pass starts from.
+    ``protect``: keep the loop out of XLA:CPU's small-loop kernels (``_outside_small_loop_kernels``)."""
     nodes, weights = rk4_tableau(dt)
     dtype = nodes.dtype
-    given = n is not None
-    n0 = n if given else jnp.ones(jnp.shape(dt), jnp.int32)
+    h = dt / n.astype(dtype)
     _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
     rows = lambda count: _tree(lambda a: jnp.zeros((count,) + a.shape, a.dtype), x)
 
     def substep(carry):
-        j, x_j, aux0, n, buf = carry
+        j, x_j, aux0, buf = carry
         j = _outside_small_loop_kernels(j) if protect else j
 
         def stage(i, c):
-            k, acc, aux0, n, states = c
-            h = dt / n.astype(dtype)
+            k, acc, aux0, states = c
             x_i = axpy(x_j, nodes[i] * h, k)
             t_q = (t + j.astype(dtype) * h) + nodes[i] * h
             first = (j == 0) & (i == 0)
             k, aux = f(t_q, x_i, _stage_signals(signals_at, _row(table4, i), (n == 1) | first, t_q, params), params)
             aux0 = _tree(lambda new, old: jnp.where(first, new, old), aux, aux0)
-            if not given:
-                n = jnp.where(first, count_of(aux, params), n)
             acc = axpy(acc, weights[i], k)  # from zeros at every sub-step
             if keep:
                 states = _tree(lambda s, v: s.at[i].set(v), states, x_i)
-            return k, acc, aux0, n, states
+            return k, acc, aux0, states
 
         zero = _zeros(x)
-        _, acc, aux0, n, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, aux0, n, rows(4) if keep else None))
-        h = dt / n.astype(dtype)
+        _, acc, aux0, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, aux0, rows(4) if keep else None))
         x_j = _tree(lambda a, b: jnp.where(j < n, a + (h / 6.0) * b, a), x_j, acc)
         if keep:
             buf = _tree(lambda s, v: jax.lax.dynamic_update_slice_in_dim(s, v, (j % block) * 4, 0), buf, states)
-        return j + 1, x_j, aux0, n, buf
+        return j + 1, x_j, aux0, buf
 
-    more = lambda carry: carry[0] < jnp.minimum(jnp.max(carry[3]), stop)
-    carry = (jnp.asarray(0, jnp.int32), x, _zeros(aux_like), n0, rows(4 * block) if keep else None)
-    _, x_new, aux0, n, kept = jax.lax.while_loop(more, substep, carry)
-    return x_new, aux0, n, kept
+    m = jnp.minimum(jnp.max(n), stop)
+    carry = (jnp.asarray(0, jnp.int32), x, _zeros(aux_like), rows(4 * block) if keep else None)
+    _, x_new, aux0, kept = jax.lax.while_loop(lambda carry: carry[0] < m, substep, carry)
+    return x_new, aux0, kept
 
 
 def _table4(table):
@@ -143,7 +137,7 @@ def rk4_step_adjoint(f, signals_at, count_of, block, t, x, dt, table, params):
     each 1 or at most ``block``². Returns (x(t + dt), aux at (t, x)). The same operations in the same
     order as ``integrator.rk4_step`` where n = 1 and as the forward rollout's sub-steps otherwise.
     Reverse mode only (a ``custom_vjp``: no jvp)."""
-    x_new, aux, _, _ = _substeps(f, signals_at, count_of, block, t, x, dt, _table4(table), params, None, block**2, False)
+    x_new, aux, _, _ = _forward(f, signals_at, count_of, block, t, x, dt, _table4(table), params)
     return x_new, aux
 
 
@@ -183,15 +177,14 @@ def _stiff_rounds(size, todo, body, init):
     return jax.lax.while_loop(lambda c: jnp.any(c[1]), round_, (init, todo))[0]
 
 
-def _fwd(f, signals_at, count_of, block, t, x, dt, table, params):
-    flags = _perturbed((t, x, dt, table, params))
-    t, x, dt, table, params = _values((t, x, dt, table, params))
-    table4 = _table4(table)
+def _forward(f, signals_at, count_of, block, t, x, dt, table4, params):
+    """The step: one RK4 step for the whole batch, keeping its four stage states, then each scenario
+    with n > 1 again from the step's start, gathered (``_stiff_rounds``). Returns x(t + dt), the first
+    stage's aux, n and the stage states of the one RK4 step."""
     one = jnp.ones(jnp.shape(dt), jnp.int32)
-    # one RK4 step for the whole batch, keeping its stage states; then the sub-stepped scenarios again
-    x_new, aux, _, plain_states = _substeps(f, signals_at, None, 1, t, x, dt, table4, params, one, 1, True)
+    x_new, aux, plain_states = _substeps(f, signals_at, 1, t, x, dt, table4, params, one, 1, True)
     n = count_of(aux, params)
-    substepped = lambda t, x, dt, table4, params, n: _substeps(f, signals_at, None, block, t, x, dt, table4, params, n,
+    substepped = lambda t, x, dt, table4, params, n: _substeps(f, signals_at, block, t, x, dt, table4, params, n,
                                                                block**2, False, protect=False)[0]
     if jnp.ndim(dt) == 0:
         x_new = jax.lax.cond(n > 1, lambda: substepped(t, x, dt, table4, params, n), lambda: x_new)
@@ -205,6 +198,14 @@ def _fwd(f, signals_at, count_of, block, t, x, dt, table, params):
             return _tree(lambda a, b: jnp.where(hit, b, a), x_acc, x_i)
 
         x_new = _stiff_rounds(size, n > 1, one_scenario, x_new)
+    return x_new, aux, n, plain_states
+
+
+def _fwd(f, signals_at, count_of, block, t, x, dt, table, params):
+    flags = _perturbed((t, x, dt, table, params))
+    t, x, dt, table, params = _values((t, x, dt, table, params))
+    table4 = _table4(table)
+    x_new, aux, n, plain_states = _forward(f, signals_at, count_of, block, t, x, dt, table4, params)
     # the flags travel as the residuals' structure: a leaf where an input carries a tangent, None elsewhere
     # (the table's three rows come from one tabulation: a signal is marked where any row carries one)
     t_on, x_on, dt_on, table_on, params_on = flags
@@ -330,8 +331,8 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
         aux_bar, lambda b, count: plain_states, True)
 
     def substepped(t, x, dt, table4, params, n, x_bar_new):
-        states_of = lambda b, count: _substeps(f, signals_at, None, block, t, x, dt, table4, params, n, b * block + count,
-                                               True, protect=False)[3]
+        states_of = lambda b, count: _substeps(f, signals_at, block, t, x, dt, table4, params, n, b * block + count,
+                                               True, protect=False)[2]
         no_aux_bar = _zeros(jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))[1])
         return _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, no_aux_bar, states_of, False)
 
