@@ -15,8 +15,9 @@ It appends to ``XLA_FLAGS``:
   slower (23.5 against 2.1 s per gradient at 32 × 10⁴ steps; the default tuning run 6 instead of
   2.3 s per iteration). Loops holding a sort are never taken, and ``lax.top_k`` is a sort on CPU:
   forward rollouts pick their one sub-stepped scenario per round with argmax
-  (``sim.rollout._stiffest``), and the reverse-mode step's loops over sub-steps hold a two-element
-  sort that keeps them out (``sim.adjoint``);
+  (``sim.rollout._stiffest``), and the reverse-mode step's loops over the whole batch hold a
+  two-element sort that keeps them, and every loop around them, out (``sim.adjoint``; a gathered
+  stiff scenario's loops, one scenario wide, are taken);
 - ``--xla_cpu_experimental_ynn_fusion_type=-reduce`` (jaxlib ≥ 0.10.2, where it was measured; older
   versions do not get it, an unknown flag would stop XLA): keeps the step's small component sums
   (``physics.linalg``) in XLA's own fused loops instead of handing each to a YNNPACK kernel, which
