@@ -16,7 +16,7 @@ sub-step count ``n`` (1: one RK4 step of dt; otherwise n steps of dt/n, n ≤ ``
 scenarios with n > 1 are taken one at a time, gathered out of the batch (``_stiff_rounds``), as the
 forward rollout's sub-steps are: a stiff scenario costs its own sub-steps, not the batch's. Run on
 the whole batch, as they were before, one scenario sub-stepped in a fifth of the steps of a 100 s
-horizon made the gradient of 32 draws 27× the forward rollout (15.2 s against 0.57 s; gathered: 3.5 s). The
+horizon made the gradient of 32 draws 25–27× the forward rollout (15.2–16.0 s; gathered: 3.5 s). The
 backward pass differentiates only the inputs that carry a tangent (``symbolic_zeros``): a gradient
 with respect to the gains never forms the scenario's cotangents.
 """
