@@ -28,25 +28,29 @@ def count_of(aux, p):
     return p["n"]
 
 
+def plain_one(n):
+    """One scenario's step with JAX's own reverse mode: n RK4 steps of dt/n, the table's signals where
+    n = 1 and ``signals`` at the stage times otherwise (the first stage of the step, which sets n, at
+    the table's first row)."""
+    def step(t, x, dt, table, p):
+        _, aux0 = field(t, x, table[0], p)
+        if n == 1:
+            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t, x, dt, table)
+            return x, aux0
+        h = dt / n
+        for j in range(n):
+            sigs = tuple(signals(t + j * h + c * h, p) for c in (0.0, 0.5, 1.0))
+            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t + j * h, x, h, (table[0],) + sigs[1:] if j == 0 else sigs)
+        return x, aux0
+    return step
+
+
 def plain_step(t, x, dt, table, p):
-    """The same step with JAX's own reverse mode: scenario by scenario, n RK4 steps of dt/n, the
-    table's signals where n = 1 and ``signals`` at the stage times otherwise (the first stage of the
-    step, which sets n, at the table's first row)."""
+    """The same step with JAX's own reverse mode, scenario by scenario (``plain_one``)."""
     outs, auxes = [], []
-    for s, n in enumerate(COUNTS):
+    for s, n in enumerate(COUNTS):  # (each scenario keeps a trailing batch axis of 1)
         col = lambda tree: jax.tree_util.tree_map(lambda v: v[..., s:s + 1] if jnp.ndim(v) and v.shape[-1] == len(COUNTS) else v, tree)
-        ps, xs, ts, dts, tab = col(p), col(x), col(t), col(dt), col(table)
-        _, aux0 = field(ts, xs, tab[0], ps)
-        if n == 1:  # (each scenario keeps a trailing batch axis of 1)
-            xs, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, ps), ts, xs, dts, tab)
-        else:
-            h = dts / n
-            for j in range(n):
-                t_j = ts + j * h
-                sigs = tuple(signals(t_j + c * h, ps) for c in (0.0, 0.5, 1.0))
-                if j == 0:
-                    sigs = (tab[0],) + sigs[1:]
-                xs, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, ps), t_j, xs, h, sigs)
+        xs, aux0 = plain_one(int(n))(col(t), col(x), col(dt), col(table), col(p))
         outs.append(xs)
         auxes.append(aux0)
     stack = lambda trees: jax.tree_util.tree_map(lambda *v: jnp.concatenate(v, axis=-1), *trees)
@@ -92,21 +96,6 @@ def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
                 continue
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
             assert np.any(np.asarray(a) != 0)
-
-
-def plain_one(n):
-    """``plain_step`` for one scenario without a batch axis, taking n sub-steps."""
-    def step(t, x, dt, table, p):
-        _, aux0 = field(t, x, table[0], p)
-        if n == 1:
-            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t, x, dt, table)
-            return x, aux0
-        h = dt / n
-        for j in range(n):
-            sigs = tuple(signals(t + j * h + c * h, p) for c in (0.0, 0.5, 1.0))
-            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t + j * h, x, h, (table[0],) + sigs[1:] if j == 0 else sigs)
-        return x, aux0
-    return step
 
 
 def test_one_scenario_without_a_batch_axis():

@@ -9,6 +9,7 @@ batch (what XLA:CPU vectorises well). Same numbers as ``@``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -30,3 +31,15 @@ def transpose(A):
 def cross(a, b):
     """a × b for 3-vectors a, b (3, *batch)."""
     return jnp.cross(a, b, axis=0)
+
+
+def carries_batch(a, size):
+    """Whether an array carries the batch of ``size`` scenarios on its last axis (an array shared by
+    the batch has 1 there, or no batch axis)."""
+    return jnp.ndim(a) > 0 and a.shape[-1] == size
+
+
+def take_scenarios(tree, index, size):
+    """Scenarios ``index`` (an index array) of every leaf of ``tree`` that carries the batch of
+    ``size``; shared leaves as they are."""
+    return jax.tree_util.tree_map(lambda a: jnp.take(a, index, axis=-1) if carries_batch(a, size) else a, tree)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
+from ..physics.linalg import carries_batch, take_scenarios
 from .integrator import axpy, rk4_tableau
 
 
@@ -149,20 +150,10 @@ def _perturbed(tree):
     return _tree(lambda p: p.perturbed, tree, is_leaf=lambda p: isinstance(p, CustomVJPPrimal))
 
 
-def _batched(a, size):
-    """Whether a leaf carries the batch (its last axis is the batch's; shared leaves have 1 there)."""
-    return jnp.ndim(a) > 0 and a.shape[-1] == size
-
-
-def _gather(tree, i, size):
-    """Scenario i (an index array of shape (1,)) of every batch leaf; shared leaves as they are."""
-    return _tree(lambda a: jnp.take(a, i, axis=-1) if _batched(a, size) else a, tree)
-
-
-def _scatter_add(acc, part, hit, size):
-    """``acc`` plus one scenario's ``part`` (leaf lists): in its column (``hit``) for batch leaves,
-    whole for shared ones."""
-    return [a + (jnp.where(hit, g, 0.0) if _batched(a, size) else g) for a, g in zip(acc, part)]
+def _add_scenario(acc, part, hit, size):
+    """``acc`` plus one gathered scenario's ``part``, leaf by leaf: in its column (``hit``) where the
+    leaf carries the batch, whole where it is shared (its cotangent is the sum over the scenarios)."""
+    return _tree(lambda a, g: a + jnp.where(hit, g, 0.0) if carries_batch(a, size) else a + g, acc, part)
 
 
 def _stiff_rounds(size, todo, body, init):
@@ -192,7 +183,7 @@ def _forward(f, signals_at, count_of, block, t, x, dt, table4, params):
         size = dt.shape[-1]
 
         def one_scenario(i, x_acc):
-            g = lambda tree: _gather(tree, i, size)
+            g = lambda tree: take_scenarios(tree, i, size)
             x_i = substepped(g(t), g(x), g(dt), g(table4), g(params), g(n))
             hit = jnp.arange(size) == i[0]
             return _tree(lambda a, b: jnp.where(hit, b, a), x_acc, x_i)
@@ -240,7 +231,8 @@ def _instantiate(ct, like):
 def _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, aux_bar, states_of, protect):
     """The discrete adjoint of the step's sub-steps (n per scenario, in blocks of ``block``) in reverse:
     (x̄, t̄, d̄t, the marked table rows' cotangents, the marked parameters' cotangents) from
-    (x̄(t + dt), aux̄). ``states_of(b, count)``: the stage states of block b (``count`` sub-steps)."""
+    (x̄(t + dt), aux̄; None: no cotangent on aux). ``states_of(b, count)``: the stage states of block b
+    (``count`` sub-steps)."""
     t_on, dt_on, table_marks, param_marks = marks
     time_on = (t_on is not None) or (dt_on is not None)
     p_on, rebuild_params, _ = _split(params, param_marks)
@@ -277,14 +269,14 @@ def _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new
                 row_on, rebuild_row, _ = _split(_row(table4, i), table_marks)
                 k_bar = _tree(lambda xe, ke: jnp.where(active, (w * h / 6.0) * xe + ke, 0.0), x_end, k_extra)
                 first = (j == 0) & (i == 0)
-                a_bar = _tree(lambda a: a * first.astype(a.dtype), aux_bar)
                 stage = stage_fn(rebuild_row, (n == 1) | first)
                 if time_on:
-                    (k, _), vjp = jax.vjp(stage, t_q, _row(stage_states, i), row_on, p_on)
-                    tq_bar, xi_bar, row_bar, pf_bar = vjp((k_bar, a_bar))
+                    (k, aux), vjp = jax.vjp(stage, t_q, _row(stage_states, i), row_on, p_on)
                 else:
-                    (k, _), vjp = jax.vjp(lambda xi, row, p: stage(t_q, xi, row, p), _row(stage_states, i), row_on, p_on)
-                    xi_bar, row_bar, pf_bar = vjp((k_bar, a_bar))
+                    (k, aux), vjp = jax.vjp(lambda xi, row, p: stage(t_q, xi, row, p), _row(stage_states, i), row_on, p_on)
+                a_bar = _zeros(aux) if aux_bar is None else _tree(lambda a: a * first.astype(a.dtype), aux_bar)
+                bars = vjp((k_bar, a_bar))
+                tq_bar, (xi_bar, row_bar, pf_bar) = (bars[0], bars[1:]) if time_on else (None, bars)
                 if time_on:
                     # h = dt/n enters t_q = t + (j + c) h, x_i = x_j + c h k_{i−1} (the next stage's k, below)
                     # and x_{j+1} = x_j + (h/6) Σ w k
@@ -333,28 +325,22 @@ def _bwd(f, signals_at, count_of, block, res, cotangents):
     def substepped(t, x, dt, table4, params, n, x_bar_new):
         states_of = lambda b, count: _substeps(f, signals_at, block, t, x, dt, table4, params, n, b * block + count,
                                                True, protect=False)[2]
-        no_aux_bar = _zeros(jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))[1])
-        return _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, no_aux_bar, states_of, False)
+        return _adjoint(f, signals_at, block, t, x, dt, table4, params, n, marks, x_bar_new, None, states_of, False)
 
+    acc = (x_bar, t_bar, dt_bar, tab_bar, p_bar)
     if jnp.ndim(dt) == 0:
-        zero = jax.eval_shape(lambda: substepped(t, x, dt, table4, params, n, x_bar_new))
-        part = jax.lax.cond(stiff, lambda: substepped(t, x, dt, table4, params, n, x_bar_new), lambda: _zeros(zero))
-        x_bar, t_bar, dt_bar = _tree(jnp.add, x_bar, part[0]), t_bar + part[1], dt_bar + part[2]
-        tab_bar = [a + g for a, g in zip(tab_bar, part[3])]
-        p_bar = [a + g for a, g in zip(p_bar, part[4])]
+        part = jax.lax.cond(stiff, lambda: substepped(t, x, dt, table4, params, n, x_bar_new), lambda: _zeros(acc))
+        acc = _tree(jnp.add, acc, part)
     else:
         size = dt.shape[-1]
 
         def one_scenario(i, acc):
-            x_bar, t_bar, dt_bar, tab_bar, p_bar = acc
-            g = lambda tree: _gather(tree, i, size)
-            xb, tb, dtb, tabb, pb = substepped(g(t), g(x), g(dt), g(table4), g(params), g(n), g(x_bar_new))
-            hit = jnp.arange(size) == i[0]
-            put = lambda a, b: a + jnp.where(hit, b, 0.0)
-            return (_tree(put, x_bar, xb), put(t_bar, tb), put(dt_bar, dtb), _scatter_add(tab_bar, tabb, hit, size),
-                    _scatter_add(p_bar, pb, hit, size))
+            g = lambda tree: take_scenarios(tree, i, size)
+            part = substepped(g(t), g(x), g(dt), g(table4), g(params), g(n), g(x_bar_new))
+            return _add_scenario(acc, part, jnp.arange(size) == i[0], size)
 
-        x_bar, t_bar, dt_bar, tab_bar, p_bar = _stiff_rounds(size, stiff, one_scenario, (x_bar, t_bar, dt_bar, tab_bar, p_bar))
+        acc = _stiff_rounds(size, stiff, one_scenario, acc)
+    x_bar, t_bar, dt_bar, tab_bar, p_bar = acc
     _, _, params_cotangent = _split(params, param_marks)
     _, _, table_cotangent = _split(table4, table_marks)
     tab4_bar = table_cotangent(tab_bar)

@@ -24,6 +24,7 @@ from ..control.controller import auxiliary_update, initial_aux_state
 from ..control.envelope import band, envelope_value
 from ..control.lyapunov import MU2, kappa1, kappa2, kappa3
 from ..control.trajectory import desired_pose
+from ..physics.linalg import take_scenarios
 from .closed_loop import LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state, loop_constants
 from .integrator import rk4_step, rk4_step_looped
 from .adjoint import rk4_step_adjoint
@@ -366,8 +367,7 @@ def _substepped(t, carry: Carry, sc, gains, const, stiff, x_new) -> LoopState:
         return jax.lax.cond(need1, lambda: _substeps(t, *args, need2, n1), lambda: x_new)
     size = stiff.shape[-1]
     slots = min(SUBSTEP_SLOTS, size)
-    take = lambda tree, index: jax.tree_util.tree_map(
-        lambda x: jnp.take(x, index, axis=-1) if jnp.ndim(x) and x.shape[-1] == size else x, tree)
+    take = lambda tree, index: take_scenarios(tree, index, size)
 
     def one_round(_, acc):
         x_acc, todo = acc
