@@ -8,7 +8,7 @@ speed drifts between processes, not within a few seconds), best of ``--rounds``:
 
 - **forward rollout**: the objective's value through the forward rollout (what the ratio divides by);
 - **gradient's forward pass**: the objective's value through the rollout a gradient goes through
-  (``checkpoint_every``: every step taken by ``sim.adjoint.rk4_step_adjoint``), without its gradient;
+  (``adjoint="discrete"``: every step taken by ``sim.adjoint.rk4_step_adjoint``), without its gradient;
 - **gradient**: ``tuning.train.gradient_fn`` as shipped (reverse mode);
 - **gradient, free step adjoint**: the same program with the step's backward pass
   (``sim.adjoint``'s discrete RK4 adjoint) replaced by the identity on the state's cotangent and
@@ -20,8 +20,8 @@ rest of the backward pass = free-adjoint gradient − gradient's forward pass. T
 costs: in the shipped gradient the step's rerun and the adjoint's linearisations of the vector field at
 the same stage states are one program, which XLA may share (``jax.checkpoint(prevent_cse=False)``), so
 the adjoint's part is what it adds to the rerun, not what it would cost alone. Writes the timings and
-the run's record (``records.run_metadata``) to ``--out`` and a summary next to it (``.md``), each
-written atomically; an existing ``--out`` is replaced only with ``--force``.
+the run's record (``records.run_metadata``) to ``--out``, atomically (``benchmarks/render.py`` renders
+it into docs/performance.md); an existing ``--out`` is replaced only with ``--force``.
 """
 
 from __future__ import annotations
@@ -34,15 +34,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from throughput import output_arguments, output_path  # noqa: E402
 
-import uasnn_jax as u  # noqa: E402
-
-u.configure_cpu()
+import uasnn_jax as u  # noqa: E402  (sets XLA's flags before JAX starts)
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from uasnn_jax.sim import adjoint, rollout  # noqa: E402
+from uasnn_jax.sim import adjoint, scan  # noqa: E402
 from tuning import TuneConfig, from_gains  # noqa: E402
 from tuning.train import _gradient_fn  # noqa: E402
 from tuning.objective import ObjectiveWeights, objective  # noqa: E402
@@ -54,11 +52,10 @@ REFERENCE = {"int_epsilon2": 20.0, "int_uc2": 4e4, "int_unsettled2": 1.0}  # fix
 def _free_step_adjoint():
     """``rk4_step_adjoint`` with the same forward pass and a backward pass that costs nothing:
     x̄ passed through, every other cotangent zero."""
-    step = jax.custom_vjp(adjoint.rk4_step_adjoint.fun, nondiff_argnums=(0, 1, 2, 3))
+    step = jax.custom_vjp(adjoint.rk4_step_adjoint.fun, nondiff_argnums=(0, 1, 2))
 
-    def bwd(f, signals_at, count_of, block, res, cotangents):
-        x = res[1]
-        return None, adjoint._instantiate(cotangents[0], x), None, None, None
+    def bwd(f, signals_at, count_of, res, cotangents):
+        return None, adjoint._instantiate(cotangents[0], res.x), None, None, None
 
     step.defvjp(adjoint._fwd, bwd, symbolic_zeros=True)
     return step
@@ -91,14 +88,14 @@ def main():
         lambda r, s: objective(r, s, REFERENCE, to_gains, weights, checkpoint_every=k)[0], raw, scenarios)
     programs["gradient"], compile_s["gradient"] = _compiled(
         lambda r, s: gradient("reverse", k, weights, Margins())(r, s, REFERENCE), raw, scenarios)
-    shipped = rollout.rk4_step_adjoint
-    rollout.rk4_step_adjoint = _free_step_adjoint()
+    shipped = scan.rk4_step_adjoint
+    scan.rk4_step_adjoint = _free_step_adjoint()
     try:
         jax.clear_caches()  # the rollout's jit would otherwise reuse the shipped step's trace
         programs["gradient, free step adjoint"], compile_s["gradient, free step adjoint"] = _compiled(
             lambda r, s: gradient("reverse", k, weights, Margins())(r, s, REFERENCE), raw, scenarios)
     finally:
-        rollout.rk4_step_adjoint = shipped
+        scan.rk4_step_adjoint = shipped
         jax.clear_caches()
 
     outputs = {name: jax.block_until_ready(p(raw, scenarios)) for name, p in programs.items()}
@@ -126,9 +123,9 @@ def main():
     }
 
     from uasnn_jax.output import write_json
-    from uasnn_jax.output.records import run_metadata, write_text_atomic
+    from uasnn_jax.output.records import run_metadata
 
-    mesh = rollout.batch_mesh(args.batch, args.steps)
+    mesh = u.sim.batch_mesh(args.batch, args.steps)
     devices = 1 if mesh is None else mesh.devices.size
     command = f"python benchmarks/gradient_parts.py --batch {args.batch} --steps {args.steps} --rounds {args.rounds}"
     result = run_metadata(command, batch=args.batch, steps=args.steps, rounds=args.rounds, devices=devices,
@@ -136,18 +133,7 @@ def main():
                           gradient_over_forward=best["gradient"] / fwd,
                           free_adjoint_gradient_over_forward=best["gradient, free step adjoint"] / fwd)
     write_json(out, result)
-    lines = [f"# Where the tuning gradient's time goes (revision `{result['git_revision']}`)", "",
-             f"Produced by `{command}`: batch {args.batch} × {args.steps} steps, split over {devices} device(s) by "
-             f"`simulate_batch`, float64. The four programs are compiled ahead of time and called in turn, "
-             f"{args.rounds} rounds in one process; best of the rounds.", "",
-             "| program | run (s) | / forward rollout | trace and compile (s) |", "|---|---|---|---|"]
-    for name in programs:
-        lines.append(f"| {name} | {best[name]:.3f} | {best[name] / fwd:.2f} | {compile_s[name]:.1f} |")
-    lines += ["", "The gradient split by difference:", "", "| part | s | / forward rollout |", "|---|---|---|"]
-    for name, v in parts.items():
-        lines.append(f"| {name} | {v:.3f} | {v / fwd:.2f} |")
-    write_text_atomic(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    print(f"wrote {out} and {out.with_suffix('.md')}")
+    print(f"wrote {out} (python benchmarks/render.py → docs/performance.md)")
 
 
 if __name__ == "__main__":

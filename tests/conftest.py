@@ -9,9 +9,7 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="uasn
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
-import uasnn_jax  # noqa: E402
-
-uasnn_jax.configure_cpu()  # as the CLI does: one host device per core, multi-output fusion
+import uasnn_jax  # noqa: E402,F401  (sets XLA's flags, as for every user: one host device per core)
 
 import jax  # noqa: E402
 

@@ -1,5 +1,6 @@
-"""The reverse-mode step's hand-written adjoint (``sim.adjoint``) against JAX's reverse mode of the
-same step written plainly: RK4 sub-steps in a Python loop, per scenario."""
+"""The step (``sim.stepping.rk4_substepped``) and its hand-written adjoint (``sim.adjoint``) against
+the same step written plainly, RK4 sub-steps in a Python loop per scenario, and JAX's reverse mode of
+it."""
 
 import jax
 import jax.numpy as jnp
@@ -7,9 +8,10 @@ import numpy as np
 
 from uasnn_jax.sim.adjoint import rk4_step_adjoint
 from uasnn_jax.sim.integrator import rk4_step
+from uasnn_jax.sim.stepping import BLOCK, rk4_substepped
 
-BLOCK = 4
-COUNTS = np.array([1, 4, 16, 1, 4])  # per scenario: one step, one block of sub-steps, BLOCK blocks
+# per scenario: one step, part of a block of sub-steps, two blocks, a block and a half
+COUNTS = np.array([1, 4, 2 * BLOCK, 1, BLOCK + 4])
 
 
 def field(t, x, sig, p):
@@ -30,8 +32,8 @@ def count_of(aux, p):
 
 def plain_one(n):
     """One scenario's step with JAX's own reverse mode: n RK4 steps of dt/n, the table's signals where
-    n = 1 and ``signals`` at the stage times otherwise (the first stage of the step, which sets n, at
-    the table's first row)."""
+    n = 1 and ``signals`` at the stage times otherwise; aux from the first stage on the table's first
+    row (the stage that sets n)."""
     def step(t, x, dt, table, p):
         _, aux0 = field(t, x, table[0], p)
         if n == 1:
@@ -40,7 +42,7 @@ def plain_one(n):
         h = dt / n
         for j in range(n):
             sigs = tuple(signals(t + j * h + c * h, p) for c in (0.0, 0.5, 1.0))
-            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t + j * h, x, h, (table[0],) + sigs[1:] if j == 0 else sigs)
+            x, _ = rk4_step(lambda tt, xx, sg: field(tt, xx, sg, p), t + j * h, x, h, sigs)
         return x, aux0
     return step
 
@@ -75,13 +77,33 @@ def loss(step, t, x, dt, table, p):
 
 
 def adjoint_step(t, x, dt, table, p):
-    return rk4_step_adjoint(field, signals, count_of, BLOCK, t, x, dt, table, p)
+    return rk4_step_adjoint(field, signals, count_of, t, x, dt, table, p)
+
+
+def forward_step(t, x, dt, table, p):
+    return rk4_substepped(field, signals, count_of, t, x, dt, table, p)
 
 
 def test_forward_pass_is_the_plain_step():
+    """The forward step and the adjoint's forward pass (one implementation of the sub-steps, compiled in
+    two programs) both equal the plain step to round-off."""
     args = inputs()
-    for a, b in zip(jax.tree_util.tree_leaves(adjoint_step(*args)), jax.tree_util.tree_leaves(plain_step(*args))):
+    want = jax.tree_util.tree_leaves(plain_step(*args))
+    forward = jax.tree_util.tree_leaves(forward_step(*args))
+    for a, b, c in zip(jax.tree_util.tree_leaves(adjoint_step(*args)), want, forward):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(c), np.asarray(b), rtol=1e-14, atol=1e-15)
+
+
+def test_forward_step_gradient_equals_jax_reverse_mode_of_the_plain_step():
+    """JAX differentiates the forward step (``adjoint="autodiff"``) through its fixed-trip loops."""
+    args = inputs()
+    want = jax.grad(lambda *a: loss(plain_step, *a), argnums=(1, 4), allow_int=True)(*args)
+    got = jax.grad(lambda *a: loss(forward_step, *a), argnums=(1, 4), allow_int=True)(*args)
+    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+        if a.dtype == jax.dtypes.float0:
+            continue
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
 
 
 def test_gradient_equals_jax_reverse_mode_of_the_plain_step():

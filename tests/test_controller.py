@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uasnn_jax import kinematics, paper_gains, paper_scenario, simulate
+from uasnn_jax import paper_gains, paper_scenario, simulate
+from uasnn_jax.physics import kinematics
 from uasnn_jax.sim.closed_loop import LoopState, closed_loop_rhs, loop_constants
 from uasnn_jax.control.controller import apply_input_matrix, auxiliary_update, input_matrix
 from uasnn_jax.physics.kinematics import attitude

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uasnn_jax import exponential_envelope, finite_time_envelope, paper_envelope
+from uasnn_jax.control import exponential_envelope, finite_time_envelope, paper_envelope
 from uasnn_jax.control.envelope import envelope, finite_time_coefficients
 from uasnn_jax.control.transform import error_state, transform, transform_inv
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uasnn_jax import abrupt_fault, fault_effectiveness, incipient_fault, intermittent_fault, no_fault
+from uasnn_jax.physics import abrupt_fault, fault_effectiveness, incipient_fault, intermittent_fault, no_fault
 from uasnn_jax.physics.thrusters import FaultProfile
 
 

@@ -11,7 +11,8 @@ import pytest
 import uasnn_jax as u
 from helpers import GAINS, SHORT, assert_trees_close
 from uasnn_jax import sim as mc
-from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit, check_step_size
+from uasnn_jax.sim.checks import check_step_size
+from uasnn_jax.sim.rollout import _rollout_batch_jit as rollout_batch_jit
 from uasnn_jax.analysis import Summary, mcnemar_exact, paired, wilson_interval
 
 SAMPLER = mc.SamplerSpec(duration=SHORT)
@@ -37,7 +38,7 @@ def test_sampler_respects_ranges(sampled):
     has_second = second >= 0
     assert 0.15 < has_second.mean() < 0.35 and np.all(second[has_second] != thr[has_second])
     # an absent second fault acts on no thruster at all (no stray ripple): k = 0 beside the first fault
-    k = np.asarray(jax.vmap(u.fault_effectiveness, in_axes=(0, None))(sc.fault, 90.0))
+    k = np.asarray(jax.vmap(u.physics.fault_effectiveness, in_axes=(0, None))(sc.fault, 90.0))
     others = np.ones_like(k, dtype=bool)
     others[np.arange(len(thr)), thr] = False
     assert np.all(k[~has_second][others[~has_second]] == 0.0)

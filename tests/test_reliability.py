@@ -221,7 +221,7 @@ def test_gains_file_round_trip_and_cli(tmp_path, capsys):
     save_gains(path, gains)
     assert main(["simulate", "--gains", str(path), "--duration", str(SHORT), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    direct = u.summarize(u.simulate(short_scenario("straight", "incipient"), gains, metrics_only=True))
+    direct = u.Summary.of(u.simulate(short_scenario("straight", "incipient"), gains, metrics_only=True)).row()
     assert s["int_e2"] == pytest.approx(direct["int_e2"], rel=1e-12)
 
 

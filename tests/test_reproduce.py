@@ -78,7 +78,8 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
     """A Summary of hand-set numbers (no simulation): three cases, t_last = 99.99 s."""
     import numpy as np
 
-    from uasnn_jax import Metrics, Status, Summary
+    from uasnn_jax import Summary
+    from uasnn_jax.sim import Metrics, Status
 
     n = len(max_ratio)
     vec = lambda v: np.broadcast_to(np.asarray(v, float), (n, 6)).copy()

@@ -9,6 +9,16 @@ import uasnn_jax as u
 from helpers import GAINS, SHORT, assert_trees_close, short_scenario
 from uasnn_jax import SamplerSpec, sample_scenarios
 from uasnn_jax.sim import rollout as rollout_module
+from uasnn_jax.sim.batch import rollout_batch_on
+from uasnn_jax.sim.rollout import metrics_config
+from uasnn_jax.sim.scan import RolloutOptions
+
+
+def _options(checkpoint_every):
+    """Metrics only, through JAX's own reverse mode (None) or the discrete adjoint in chunks of k."""
+    if checkpoint_every is None:
+        return RolloutOptions(metrics_only=True)
+    return RolloutOptions(metrics_only=True, adjoint="discrete", checkpoint_every=checkpoint_every)
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +30,7 @@ def straight_incipient():
 def test_reference_numbers_of_spec_section_9(straight_incipient):
     """docs/model.md §9: numbers from an independent implementation of the same model."""
     _, ro = straight_incipient
-    s = u.summarize(ro)
+    s = u.Summary.of(ro).row()
     assert not (s["violated"] or s["singular"] or s["diverged"])
     assert s["max_ratio"] == pytest.approx(0.89, abs=0.01)
     assert all(53.0 < t < 55.0 for t in s["settling_time"])
@@ -51,7 +61,7 @@ def test_literal_current_fails_cleanly():
     sc = short_scenario("straight", "incipient", current_amplitude=2.0)
     rollout = u.simulate(sc, GAINS)
     ro = rollout.trace
-    s = u.summarize(rollout)
+    s = u.Summary.of(rollout).row()
     assert s["violated"] and not s["diverged"]
     assert s["t_end"] == pytest.approx(17.85, abs=0.1)
     assert s["max_ratio"] < 1.0  # metrics come from the valid part only
@@ -116,7 +126,7 @@ def test_vmap_equals_python_loop():
                                        np.asarray(getattr(single.trace, name)), rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(np.asarray(getattr(jitted.trace, name)[i]),
                                        np.asarray(getattr(single.trace, name)), rtol=1e-9, atol=1e-12)
-        assert u.summarize(batched)[i]["max_ratio"] == pytest.approx(u.summarize(single)["max_ratio"])
+        assert u.Summary.of(batched).row(i)["max_ratio"] == pytest.approx(u.Summary.of(single).row()["max_ratio"])
 
 
 def test_structure_of_arrays_batch_equals_one_by_one(n=6):
@@ -141,13 +151,17 @@ def test_structure_of_arrays_batch_equals_one_by_one(n=6):
 def test_checkpointed_gradient_equals_plain(monkeypatch):
     """No remat, every step rematerialised (the default under STEP_REMAT_BYTES), and steps and
     chunks rematerialised (forced by a zero budget): the same gradient."""
-    from uasnn_jax.sim import rollout
+    from uasnn_jax.sim import scan
 
     sc = u.paper_scenario("spiral", "none", current_amplitude=0.25, duration=2.0)
-    loss = lambda gains, k: u.simulate(sc, gains, metrics_only=True, checkpoint_every=k).metrics.int_epsilon2
+
+    def loss(gains, k):
+        adjoint = "autodiff" if k is None else "discrete"
+        return u.simulate(sc, gains, metrics_only=True, adjoint=adjoint, checkpoint_every=k).metrics.int_epsilon2
+
     plain = jax.grad(loss)(GAINS, None)
     steps = jax.grad(loss)(GAINS, 20)
-    monkeypatch.setattr(rollout, "STEP_REMAT_BYTES", 0)
+    monkeypatch.setattr(scan, "STEP_REMAT_BYTES", 0)
     chunks = jax.grad(loss)(GAINS, 10)  # another chunk length: a new trace, under the zero budget
     for remat in (steps, chunks):
         for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
@@ -160,26 +174,24 @@ def test_adjoint_gradient_equals_jax_reverse_mode_on_a_stiff_batch():
     forward rollout (no checkpoint_every), on a batch whose scenarios take one step, 8 or 64 sub-steps
     (each its own K₂), for the gains and for scenario fields: dt, the envelope (through the tabulated
     signals), the current and the initial pose."""
-    from uasnn_jax.sim import rollout
-
     scenarios = u.stack_scenarios([u.paper_scenario("spiral", f, current_amplitude=0.1 * j + 0.1, duration=1.5)
                                    for j, f in enumerate(("abrupt", "incipient", "intermittent", "none"))])
     gains = u.stack_gains([u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in (float(GAINS.K2[0]), 3e2, 1e3, 1e4)])
-    cfg = rollout._options(scenarios, 1, 10, 10.0, 0.01, 20.0, 20.0)
+    cfg = metrics_config(scenarios, mu2=10.0)
 
     def loss(fields, g, k):
         dt, rho0, amplitude, eta0 = fields
         sc = u.replace(scenarios, dt=dt, eta0=eta0, envelope=u.replace(scenarios.envelope, rho0=rho0),
                        current=u.replace(scenarios.current, amplitude=amplitude))
-        m = rollout._rollout_batch_on(sc, g, cfg, 1, True, k).metrics
+        m = rollout_batch_on(sc, g, cfg, _options(k)).metrics
         return jnp.sum(m.int_epsilon2) + 1e-4 * jnp.sum(m.int_uc2) + jnp.sum(m.int_e2)
 
     fields = (scenarios.dt, scenarios.envelope.rho0, scenarios.current.amplitude, scenarios.eta0)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
     plain, adjoint = grad(fields, gains, None), grad(fields, gains, 10)
-    counts = rollout._rollout_batch_on(scenarios, gains, cfg, 1, True, None).metrics.substepped_steps
+    counts = rollout_batch_on(scenarios, gains, cfg, _options(None)).metrics.substepped_steps
     assert float(counts[0]) == 0 and np.all(np.asarray(counts[1:]) > 100)
-    assert np.asarray(rollout._rollout_batch_on(scenarios, gains, cfg, 1, True, None).metrics.stiffness)[-1] > 16
+    assert np.asarray(rollout_batch_on(scenarios, gains, cfg, _options(None)).metrics.stiffness)[-1] > 16
     for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(adjoint)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12 * float(np.max(np.abs(a))))
 
@@ -189,16 +201,14 @@ def test_adjoint_gradient_in_float32():
     """The reverse-mode step's adjoint in float32, a plain and a stiff scenario (K₂ = 300, every step
     sub-stepped), against JAX's reverse mode of the forward rollout in float32: finite and equal to
     float32 round-off."""
-    from uasnn_jax.sim import rollout
-
     scenarios = u.stack_scenarios([u.paper_scenario("spiral", f, current_amplitude=0.2, duration=2.0, dtype=jnp.float32)
                                    for f in ("abrupt", "none")])
     g32 = u.paper_gains(jnp.float32)
     gains = u.stack_gains([g32, u.replace(g32, K2=g32.K2 * 0 + 300.0)])
-    cfg = rollout._options(scenarios, 1, 10, 10.0, 0.01, 20.0, 20.0)
+    cfg = metrics_config(scenarios, mu2=10.0)
 
     def loss(g, k):
-        m = rollout._rollout_batch_on(scenarios, g, cfg, 1, True, k).metrics
+        m = rollout_batch_on(scenarios, g, cfg, _options(k)).metrics
         return jnp.sum(m.int_epsilon2) + 1e-4 * jnp.sum(m.int_uc2), m.substepped_steps
 
     grad = jax.jit(jax.grad(loss, has_aux=True), static_argnums=1)
@@ -215,7 +225,7 @@ def test_float32_close_to_float64():
     r64 = u.simulate(sc64, GAINS, save_every=100)
     r32 = u.simulate(sc32, u.paper_gains(jnp.float32), save_every=100)
     assert r32.trace.eta.dtype == jnp.float32 and r32.metrics.max_ratio.dtype == jnp.float32
-    s32, s64 = u.summarize(r32), u.summarize(r64)
+    s32, s64 = u.Summary.of(r32).row(), u.Summary.of(r64).row()
     assert not s32["violated"] and not s32["diverged"]
     assert s32["max_ratio"] == pytest.approx(s64["max_ratio"], rel=1e-3)
     np.testing.assert_allclose(np.asarray(r32.trace.e), np.asarray(r64.trace.e), atol=2e-4)
@@ -239,7 +249,7 @@ def test_sign_branch_with_positive_delta():
     """With δ > 0 the band of a negative e(0) is (−1, δ): its hi > 0 must not flip the branch."""
     sc = short_scenario("straight", "none")
     sc = u.replace(sc, envelope=u.replace(sc.envelope, delta=jnp.full((6,), 0.5)))
-    s = u.summarize(u.simulate(sc, GAINS, metrics_only=True))
+    s = u.Summary.of(u.simulate(sc, GAINS, metrics_only=True)).row()
     assert not s["violated"]
     assert all(s["no_sign_change"])  # e(0) = (−1.5, −1.5, −1.5, 1.5, 1.5, 1.5): e keeps its sign
 
@@ -260,25 +270,13 @@ def test_stiff_steps_are_substepped_and_converge():
     assert float(u.simulate(short_scenario(), GAINS, metrics_only=True).metrics.substepped_steps) == 0
 
 
-def test_stiffest_gives_top_ks_indices():
-    """The forward sub-stepping's pick of the stiffest scenario (an argmax, ``_stiffest``) is
-    ``jax.lax.top_k``'s: the lower index first among equals (many ties: the −1 that marks a scenario
-    needing no sub-step, and repeated values)."""
-    rng = np.random.default_rng(0)
-    for size, k in ((1, 1), (5, 1), (16, 1), (9, 1), (64, 1)):
-        for _ in range(20):
-            score = rng.choice([-1.0, 2.5, 3.0, 17.0, 40.0], size=size) + (rng.random(size) < 0.5) * rng.random(size)
-            want = jax.lax.top_k(jnp.asarray(score), k)[1]
-            np.testing.assert_array_equal(np.asarray(rollout_module._stiffest(jnp.asarray(score), k)), np.asarray(want))
-
-
 def _stiff_batch():
     """Scenarios, each under its own stiff gains (K₂ from 10² to 10⁴: some steps at the first
-    sub-stepping level, some at the second): more stiff scenarios than a group of ``SUBSTEP_GROUP``
-    rounds of ``SUBSTEP_SLOTS`` holds."""
-    from uasnn_jax.sim.rollout import SUBSTEP_GROUP, SUBSTEP_SLOTS
+    sub-stepping level, some at the second): more stiff scenarios than a group of ``stepping.GROUP``
+    rounds holds."""
+    from uasnn_jax.sim.stepping import GROUP
 
-    n = SUBSTEP_SLOTS * SUBSTEP_GROUP + 2
+    n = GROUP + 2
     sets = [u.replace(GAINS, K2=GAINS.K2 * 0 + k) for k in np.geomspace(1e2, 1e4, n)]
     faults = ("abrupt", "incipient", "intermittent")
     scenarios = [short_scenario("straight", faults[j % 3], duration=5.0, current_amplitude=0.1 * j) for j in range(n)]
@@ -296,7 +294,7 @@ def _equals_singles(rollout, scenarios, sets):
 def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     """The stiff batch (``_stiff_batch``) is sub-stepped over several rounds and groups; each
     scenario equals simulate of it alone under its gains (the compiled rollout of the test above)."""
-    from uasnn_jax.sim.rollout import SUBSTEPPING
+    from uasnn_jax.sim.stepping import SUBSTEPPING
 
     scenarios, sets = _stiff_batch()
     with pytest.warns(RuntimeWarning, match="stiffness indicator"):
@@ -307,10 +305,11 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
 
 
 def test_substepping_in_the_gradients_rollout_equals_single_rollouts():
-    """With checkpoint_every the rollout takes the reverse-mode step (``sim.adjoint``), which
-    sub-steps the batch as far as its stiffest scenario needs: each scenario of the stiff batch
-    equals simulate of it alone (the forward rollout's sub-steps)."""
+    """With adjoint="discrete" the rollout takes the reverse-mode step (``sim.adjoint``), which
+    sub-steps its stiff scenarios gathered, as the forward step does: each scenario of the stiff
+    batch equals simulate of it alone (the forward rollout's sub-steps)."""
     scenarios, sets = _stiff_batch()
     with pytest.warns(RuntimeWarning, match="stiffness indicator"):
-        wide = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True, checkpoint_every=10)
+        wide = u.simulate_batch(u.stack_scenarios(scenarios), u.stack_gains(sets), metrics_only=True, adjoint="discrete",
+                              checkpoint_every=10)
     _equals_singles(wide, scenarios, sets)

@@ -12,7 +12,11 @@ import pytest
 ROOT = Path(__file__).parent.parent
 PACKAGE = ROOT / "uasnn_jax"
 LAYERS = ("physics", "control", "sim", "analysis", "studies", "output")  # each may import only earlier ones
-RANK = {name: i for i, name in enumerate(LAYERS)} | {"_pytree": -1, "cli": len(LAYERS), "__main__": len(LAYERS) + 1}
+# the foundation (containers, XLA's flags, process settings) sits below every layer
+RANK = ({name: i for i, name in enumerate(LAYERS)} | {"_pytree": -1, "backend": -1, "runtime": -1}
+        | {"cli": len(LAYERS), "__main__": len(LAYERS) + 1})
+MAX_FUNCTION_LINES = 60  # a function longer than this is split into named helpers
+PUBLIC_API_SIZE = 22  # the user's nouns and verbs; everything else from its layer
 
 
 def _layer_of_module(path: Path):
@@ -152,3 +156,23 @@ def test_every_layer_package_declares_its_public_names(layer):
     assert public, layer
     for name in public:
         assert hasattr(module, name), f"uasnn_jax.{layer}.{name}"
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")) + sorted((ROOT / "tuning").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {lines} lines")
+    assert not long, "\n".join(long)
+
+
+def test_the_top_level_api_is_small_and_complete():
+    import uasnn_jax
+
+    assert len(uasnn_jax.__all__) <= PUBLIC_API_SIZE, uasnn_jax.__all__
+    for name in uasnn_jax.__all__:
+        assert hasattr(uasnn_jax, name), name
+    assert not hasattr(uasnn_jax, "summarize")  # one summary API: Summary.of(rollout)

@@ -82,7 +82,7 @@ def test_barrier_is_measured_from_the_starting_ratio():
     """r₀ of the paper start is |e(0)|/ρ₀ = 1.5/1.8 on every axis (δ = 0: the bound on e's side is ρ);
     the barrier is 0 for a rollout that never exceeds r₀ and grows without bound towards 1."""
     from tuning.objective import envelope_excess, scenario_losses
-    from uasnn_jax import initial_envelope_ratio
+    from uasnn_jax.sim import initial_envelope_ratio
 
     sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=SHORT)
     r0 = float(initial_envelope_ratio(sc))
@@ -218,9 +218,9 @@ def test_training_compiles_the_split_gradient_once(tmp_path, monkeypatch):
     """With the batch split over the devices (``SPREAD_MIN_WORK`` lowered so the tiny batch of 4 is
     split), the gradient comes back replicated on both devices; the loop feeds the updated
     parameters back from the host, so every iteration after the first reuses its program."""
-    from uasnn_jax.sim import rollout
+    from uasnn_jax.sim import batch
 
-    monkeypatch.setattr(rollout, "SPREAD_MIN_WORK", 0)
+    monkeypatch.setattr(batch, "SPREAD_MIN_WORK", 0)
     cfg = dataclasses.replace(TINY, batch=4, iterations=3)
     fn = gradient_fn(cfg, OBJECTIVES[cfg.objective], Margins())  # the program train() runs
     before = fn._cache_size()
@@ -231,7 +231,7 @@ def test_training_compiles_the_split_gradient_once(tmp_path, monkeypatch):
     reference = {"int_epsilon2": 1.0, "int_uc2": 1e4, "int_unsettled2": 1.0}
     raw = from_gains(u.paper_gains())
     split = fn(raw, scenarios, reference)
-    monkeypatch.setattr(rollout, "SPREAD_MIN_WORK", 10**15)
+    monkeypatch.setattr(batch, "SPREAD_MIN_WORK", 10**15)
     sys.modules["tuning.train"]._gradient_fn.cache_clear()
     one = gradient_fn(cfg, OBJECTIVES[cfg.objective], Margins())(raw, scenarios, reference)
     assert float(split[0][0]) == pytest.approx(float(one[0][0]), rel=1e-12)

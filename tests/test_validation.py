@@ -132,7 +132,8 @@ def test_step_size_unstable_at_the_start_is_refused():
     """dt = 1 s: the loop linearised at its start has a mode λ ≈ −3.27 1/s, and |R(dt λ)| > 1 for
     RK4's stability function R(z) = 1 + z + z²/2 + z³/6 + z⁴/24 (stable only for z ≥ −2.785 on the
     real axis): refused, naming a stable step."""
-    from uasnn_jax.sim.rollout import RK4_STABILITY_LIMIT, _rk4_gain
+    from uasnn_jax.sim.checks import _rk4_gain
+    from uasnn_jax.sim.stepping import RK4_STABILITY_LIMIT
 
     assert _rk4_gain(-RK4_STABILITY_LIMIT) == pytest.approx(1.0, abs=1e-12)
     with pytest.raises(ValueError, match=r"dt: 1 s makes RK4 unstable at the start.*λ = -3\.2\d+.*use dt ≤ 0\.85"):
@@ -148,7 +149,7 @@ def test_stiff_start_warns_and_the_first_passage_is_recorded():
     with pytest.warns(RuntimeWarning, match=r"stiffness indicator dt·r·max gain is 2\d\d at t = 0, past RK4's"):
         m = u.simulate(sc, stiff, metrics_only=True).metrics
     assert float(m.stiff_since) == 0.0
-    assert float(m.ratio_when_stiff) == pytest.approx(float(u.initial_envelope_ratio(sc)), rel=1e-12)
+    assert float(m.ratio_when_stiff) == pytest.approx(float(u.sim.initial_envelope_ratio(sc)), rel=1e-12)
     calm = u.simulate(sc, GAINS, metrics_only=True).metrics  # the paper's gains never pass it
     assert np.isinf(float(calm.stiff_since)) and float(calm.ratio_when_stiff) == 0.0
 
@@ -177,14 +178,14 @@ def test_numpy_and_jnp_scalars_are_numbers():
 def test_trace_memory_is_estimated_and_guarded(monkeypatch):
     """The estimate is the recorded trace's real size; above half the machine's memory it is
     refused with the ways out (save_every, metrics_only, the chunked runner)."""
-    from uasnn_jax.sim import rollout
+    from uasnn_jax.sim import checks
 
     sc = short(duration=0.5)
     trace = u.simulate(sc, GAINS, save_every=5).trace
     real = sum(np.asarray(leaf).size for leaf in jax.tree_util.tree_leaves(trace)) * 8
-    assert rollout.trace_bytes(sc, save_every=5) == real
-    monkeypatch.setattr(rollout, "machine_memory", lambda: 2 * real - 8)
+    assert checks.trace_bytes(sc, save_every=5) == real
+    monkeypatch.setattr(checks, "machine_memory", lambda: 2 * real - 8)
     with pytest.raises(ValueError, match=r"trace: recording 10 samples.*save_every.*metrics_only=True.*run_rollouts"):
         u.simulate(sc, GAINS, save_every=5)
-    rollout.check_trace_memory(sc, save_every=10, metrics_only=False)  # half the samples fit
-    rollout.check_trace_memory(sc, save_every=5, metrics_only=True)  # no trace: nothing to guard
+    checks.check_trace_memory(sc, save_every=10, metrics_only=False)  # half the samples fit
+    checks.check_trace_memory(sc, save_every=5, metrics_only=True)  # no trace: nothing to guard

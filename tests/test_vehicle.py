@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uasnn_jax import coriolis, kinematics, kinematics_inv, nominal_vehicle, perturb, thruster_matrix
+from uasnn_jax.physics import coriolis, kinematics, kinematics_inv, nominal_vehicle, perturb, thruster_matrix
 from uasnn_jax.physics.current import body_current, paper_current
 from uasnn_jax.sim.integrator import rk4_step
 from uasnn_jax.physics.kinematics import attitude, attitude_transform, attitude_transform_inv, kinematics_apply, kinematics_inv_apply

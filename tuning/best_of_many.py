@@ -24,8 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from uasnn_jax import AXES, Summary, make_gains, run_rollouts, stack_gains
-from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, write_json, write_npz_atomic, write_text_atomic
+from uasnn_jax import Summary, make_gains, run_rollouts, stack_gains
+from uasnn_jax.physics import AXES
+from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, with_provenance, write_json, write_npz_atomic, write_text_atomic
 from uasnn_jax.sim import scenario_of_draw
 from uasnn_jax.studies import RESOLVE_FACTOR, TAXONOMY, Flight, first_onset
 
@@ -148,43 +149,53 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
                       t_end=np.asarray(s.status.t_end).reshape(shape), confirmed_at_fine_dt=confirmed,
                       gains=np.stack([np.stack([np.asarray(getattr(g, k)) for k in ("lam", "P", "K1", "K2", "K3", "K4")])
                                       for g in sets]))
-        margin = np.asarray(data["budget_margin"])
-        onset = first_onset(params)
-        t_end = arrays["t_end"]
-        for d, i in enumerate(indices):
-            reached = after[d] > 0  # the set's rollout was still alive at the first fault's onset
-            survived = t_end[d][reached] - onset[i]  # how long it kept the envelope after the onset
-            best = int(np.argmax(np.where(kept[d], np.inf, np.where(reached, t_end[d], -np.inf))))
-            draws.append({
-                "index": int(i), "lost_by": [label for label, m in lost.items() if m[i]],
-                "budget_margin": float(margin[i]),
-                "fault": {k: float(params[f"fault_{k}"][i]) for k in ("type", "thruster", "onset", "severity")},
-                "second_fault_type": int(params["second_fault_type"][i]),
-                "sets_keeping_it": int(kept[d].sum()),
-                "sets_losing_it_before_onset": int((~reached).sum()),
-                "sets_keeping_it_with_kappa_positive": int((kept[d] & (kappa[d] > 0)).sum()),
-                "rescues_rerun_at_fine_dt": int(min(kept[d].sum(), confirm_cap)),
-                "rescues_confirmed_at_fine_dt": int(confirmed[d].sum()),
-                "how_lost": {k: int((~kept[d] & getattr(s.status, k).reshape(shape)[d]).sum())
-                             for k in ("violated", "singular", "diverged")},
-                "axis_out": {a: int(n) for a, n in zip(AXES, np.asarray(s.status.axis_out).reshape(shape + (6,))[d].sum(0))},
-                "t_end_range": [float(np.min(t_end[d])), float(np.max(t_end[d]))],
-                "kept_after_onset_s": {"median": float(np.median(survived)) if survived.size else None,
-                                       "longest": float(np.max(survived)) if survived.size else None},
-                "best_set": labels[best],  # a set that kept it, else the one that kept the envelope longest
-                "saturation_fraction": {"flights": {label: float(saturation[d, labels.index(label)]) for label in centres},
-                                        "median_over_sets": float(np.median(saturation[d]))},
-            })
+        draws = _draw_records(indices, lost, params, np.asarray(data["budget_margin"]), s, arrays, labels, centres,
+                              confirm_cap)
     result = {"source": str(source), "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
               "per_centre": per_centre, "draws": draws, "seconds": time.perf_counter() - t0,
               "saved_by_some_set": int(sum(d["rescues_confirmed_at_fine_dt"] > 0 for d in draws))}
     with result_folder(out, force=True) as tmp:
         write_json(tmp / "best_of_many.json", result)
         write_npz_atomic(tmp / "best_of_many.npz", **arrays)
-        write_text_atomic(tmp / "report.md", _markdown(result))
+        write_text_atomic(tmp / "report.md", with_provenance(_markdown(result), started))
         write_json(tmp / "config.json", {**started, "spec": spec.to_dict(), "seconds": result["seconds"]})
     print(f"wrote {out}/: best_of_many.json/npz, report.md, config.json in {result['seconds']:.0f} s")
     return result
+
+
+def _draw_records(indices, lost, params, margin, s, arrays, labels, centres, confirm_cap):
+    """One record per lost draw: which flights lost it, its margin and fault, how many gain sets kept it
+    (and kept it with κ > 0, confirmed at dt / 5), how it was lost, and the set that did best."""
+    shape = (len(indices), len(labels))
+    kept, after, kappa = arrays["kept"], arrays["max_ratio_after_onset"], arrays["kappa_min"]
+    saturation, t_end, confirmed = arrays["saturation_fraction"], arrays["t_end"], arrays["confirmed_at_fine_dt"]
+    draws = []
+    onset = first_onset(params)
+    for d, i in enumerate(indices):
+        reached = after[d] > 0  # the set's rollout was still alive at the first fault's onset
+        survived = t_end[d][reached] - onset[i]  # how long it kept the envelope after the onset
+        best = int(np.argmax(np.where(kept[d], np.inf, np.where(reached, t_end[d], -np.inf))))
+        draws.append({
+            "index": int(i), "lost_by": [label for label, m in lost.items() if m[i]],
+            "budget_margin": float(margin[i]),
+            "fault": {k: float(params[f"fault_{k}"][i]) for k in ("type", "thruster", "onset", "severity")},
+            "second_fault_type": int(params["second_fault_type"][i]),
+            "sets_keeping_it": int(kept[d].sum()),
+            "sets_losing_it_before_onset": int((~reached).sum()),
+            "sets_keeping_it_with_kappa_positive": int((kept[d] & (kappa[d] > 0)).sum()),
+            "rescues_rerun_at_fine_dt": int(min(kept[d].sum(), confirm_cap)),
+            "rescues_confirmed_at_fine_dt": int(confirmed[d].sum()),
+            "how_lost": {k: int((~kept[d] & getattr(s.status, k).reshape(shape)[d]).sum())
+                         for k in ("violated", "singular", "diverged")},
+            "axis_out": {a: int(n) for a, n in zip(AXES, np.asarray(s.status.axis_out).reshape(shape + (6,))[d].sum(0))},
+            "t_end_range": [float(np.min(t_end[d])), float(np.max(t_end[d]))],
+            "kept_after_onset_s": {"median": float(np.median(survived)) if survived.size else None,
+                                   "longest": float(np.max(survived)) if survived.size else None},
+            "best_set": labels[best],  # a set that kept it, else the one that kept the envelope longest
+            "saturation_fraction": {"flights": {label: float(saturation[d, labels.index(label)]) for label in centres},
+                                    "median_over_sets": float(np.median(saturation[d]))},
+        })
+    return draws
 
 
 def _seconds(kept):

@@ -24,7 +24,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import initial_envelope_ratio, replace, simulate_batch
+from uasnn_jax import replace, simulate_batch
+from uasnn_jax.sim import initial_envelope_ratio
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +67,11 @@ def with_envelope(scenarios, raw):
 
 
 def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):
-    return simulate_batch(scenarios, gains, metrics_only=True, checkpoint_every=checkpoint_every, mu2=mu2).metrics
+    """Metrics of the batch; with ``checkpoint_every`` through the discrete adjoint (reverse mode with
+    memory bounded in the horizon, chunks of that many steps), otherwise JAX's own differentiation."""
+    adjoint = "autodiff" if checkpoint_every is None else "discrete"
+    return simulate_batch(scenarios, gains, metrics_only=True, adjoint=adjoint, checkpoint_every=checkpoint_every,
+                          mu2=mu2).metrics
 
 
 def nominal_stiffness(gains, scenarios):

@@ -11,9 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uasnn_jax import Summary, band, initial_envelope_ratio, paper_gains, paper_scenario, simulate
+from uasnn_jax import Summary, paper_gains, paper_scenario, simulate
+from uasnn_jax.control import band
+from uasnn_jax.sim import initial_envelope_ratio
 from uasnn_jax.analysis import percentiles
-from uasnn_jax.output import (fault_penalty_rows, flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, write_json,
+from uasnn_jax.output import (fault_penalty_rows, flight_arrays, prepare_output, pytree_to_dict, result_folder, run_metadata, save_gains, with_provenance, write_json,
                               write_npz_atomic, write_text_atomic)
 from uasnn_jax.physics import FAULT_TYPES
 from uasnn_jax.sim import SETTLE_BY, scenario_of_draw
@@ -99,32 +101,8 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
     reference = {k: float(np.mean(v)) for k, v in reference_values(mc.summaries["paper"].metrics).items()}
     stats = {f.label: _stats(f.gains, mc.summaries[f.label], f.scenarios(held), reference, weights) for f in flights}
     after = {f.label: mc_stats["flights"][f.label]["within_budget"]["lost_after_fault_onset"] for f in flights}
-    p, t = stats["paper"], stats["tuned"]
-    checks = {
-        "within-budget losses after a fault's onset at least halved": (after["tuned"], after["paper"]),
-        "mean ∫‖ε‖² cut ≥ 30 %": 1 - t["mean_int_epsilon2"] / p["mean_int_epsilon2"],
-        "effort ∫‖u_c‖² rise ≤ 20 %": t["mean_int_uc2"] / p["mean_int_uc2"] - 1,
-        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": min(t["kappa1_min"], t["kappa2_min"], t["kappa3"]),
-        "no held-out rollout diverged or singular": t["diverged"] + t["singular"],
-    }
-    verdicts = {
-        # None: not testable (the paper gains lose nothing after an onset: there is nothing to halve)
-        "within-budget losses after a fault's onset at least halved": None if after["paper"] == 0 and after["tuned"] == 0
-        else after["tuned"] <= ACCEPTANCE["after_fault_cut"] * after["paper"],
-        "mean ∫‖ε‖² cut ≥ 30 %": checks["mean ∫‖ε‖² cut ≥ 30 %"] >= ACCEPTANCE["tracking_cut"],
-        "effort ∫‖u_c‖² rise ≤ 20 %": checks["effort ∫‖u_c‖² rise ≤ 20 %"] <= ACCEPTANCE["effort_rise"],
-        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": checks["κ₁, κ₂, κ₃ > 0 on every held-out rollout"] > 0,
-        "no held-out rollout diverged or singular": checks["no held-out rollout diverged or singular"] == 0,
-    }
-    # the evidence where gains could not help: every draw some flight lost after a fault's onset, tried
-    # with BEST_OF gain sets around the paper's and the tuned gains
-    codes = {label: np.asarray(outcome(s, mc.feasibility["budget_margin"], first_onset(mc.params),
-                                       mc.resolutions[label].unresolved(s.success)))
-             for label, s in mc.summaries.items()}
-    lost_after = np.flatnonzero(np.any([c == 3 for c in codes.values()], axis=0))
-    sets = random_gain_sets(from_gains(paper, margins), margins, BEST_OF // 2, seed=1) + random_gain_sets(
-        dataclasses.replace(raw, log_k=None, log_tf=None), margins, BEST_OF // 2, seed=2)
-    best = best_of_many(mc.params, lost_after, cfg.spec(), sets)
+    checks, verdicts = _acceptance(stats, after)
+    sets, best = _best_of_many_evidence(mc, paper, raw, margins, cfg)
     result = {"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
               "weights": {k: getattr(weights, k) for k in weights.__dataclass_fields__},
               "es": dataclasses.asdict(es) if baseline else None,
@@ -142,30 +120,71 @@ def tune_study(cfg: TuneConfig, out="results/tuning", resume=False, weights=None
                                 "rollouts": es_history[-1]["rollouts"] if es_history else 0}},
               "gains": {f.label: pytree_to_dict(f.gains) for f in flights},
               "envelope": envelope_record}
-    # every output into a temporary folder (with the checkpoint), swapped in at the end
+    _write_folder(out, result, started, cfg, history, es_history, mc, flights, margins, es_raw)
+    gains_files = "tuned_gains.json, es_gains.json" if baseline else "tuned_gains.json"
+    print(f"wrote {out}/: {gains_files}, history.csv, comparison.md/json, heldout_metrics.npz, "
+          f"figures in {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+def _acceptance(stats, after):
+    """The acceptance checks of the tuned gains against the paper's: (values, verdicts). A verdict is
+    None where it cannot be tested (the paper gains lose nothing after an onset: nothing to halve)."""
+    p, t = stats["paper"], stats["tuned"]
+    halved = "within-budget losses after a fault's onset at least halved"
+    checks = {
+        halved: (after["tuned"], after["paper"]),
+        "mean ∫‖ε‖² cut ≥ 30 %": 1 - t["mean_int_epsilon2"] / p["mean_int_epsilon2"],
+        "effort ∫‖u_c‖² rise ≤ 20 %": t["mean_int_uc2"] / p["mean_int_uc2"] - 1,
+        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": min(t["kappa1_min"], t["kappa2_min"], t["kappa3"]),
+        "no held-out rollout diverged or singular": t["diverged"] + t["singular"],
+    }
+    verdicts = {
+        halved: None if after["paper"] == 0 and after["tuned"] == 0
+        else after["tuned"] <= ACCEPTANCE["after_fault_cut"] * after["paper"],
+        "mean ∫‖ε‖² cut ≥ 30 %": checks["mean ∫‖ε‖² cut ≥ 30 %"] >= ACCEPTANCE["tracking_cut"],
+        "effort ∫‖u_c‖² rise ≤ 20 %": checks["effort ∫‖u_c‖² rise ≤ 20 %"] <= ACCEPTANCE["effort_rise"],
+        "κ₁, κ₂, κ₃ > 0 on every held-out rollout": checks["κ₁, κ₂, κ₃ > 0 on every held-out rollout"] > 0,
+        "no held-out rollout diverged or singular": checks["no held-out rollout diverged or singular"] == 0,
+    }
+    return checks, verdicts
+
+
+def _best_of_many_evidence(mc, paper, raw, margins, cfg):
+    """The evidence where gains could not help: every draw some flight lost after a fault's onset,
+    tried with BEST_OF gain sets around the paper's and the tuned gains. Returns (sets, kept counts)."""
+    codes = {label: np.asarray(outcome(s, mc.feasibility["budget_margin"], first_onset(mc.params),
+                                       mc.resolutions[label].unresolved(s.success)))
+             for label, s in mc.summaries.items()}
+    lost_after = np.flatnonzero(np.any([c == 3 for c in codes.values()], axis=0))
+    sets = random_gain_sets(from_gains(paper, margins), margins, BEST_OF // 2, seed=1) + random_gain_sets(
+        dataclasses.replace(raw, log_k=None, log_tf=None), margins, BEST_OF // 2, seed=2)
+    return sets, best_of_many(mc.params, lost_after, cfg.spec(), sets)
+
+
+def _write_folder(out, result, started, cfg, history, es_history, mc, flights, margins, es_raw):
+    """Every output into a temporary folder (with the training checkpoint), swapped in at the end."""
+    gains = {f.label: f.gains for f in flights}
     with result_folder(out, force=True) as tmp:
         for name in ("checkpoint.json", "checkpoint.npz"):
             shutil.copy2(out / name, tmp / name)
         provenance = dict(command="uasnn tune", seed=cfg.seed, git_revision=started["git_revision"],
                           config=result["config"], spec=cfg.spec().to_dict(), weights=result["weights"],
                           objective=cfg.objective, heldout_seed=heldout_seed(cfg))
-        save_gains(tmp / "tuned_gains.json", tuned, envelope_record, **provenance,
-                   final_training_objective=history[-1]["loss"], heldout_objective=t["objective"])
-        if baseline:
-            save_gains(tmp / "es_gains.json", to_gains(es_raw, margins), None, **provenance, method="antithetic ES",
-                       heldout_objective=stats["es_baseline"]["objective"])
+        flown = result["heldout"]["flights"]
+        save_gains(tmp / "tuned_gains.json", gains["tuned"], result["envelope"], **provenance,
+                   final_training_objective=history[-1]["loss"], heldout_objective=flown["tuned"]["objective"])
+        if es_raw is not None:
+            save_gains(tmp / "es_gains.json", gains["es_baseline"], None, **provenance, method="antithetic ES",
+                       heldout_objective=flown["es_baseline"]["objective"])
             write_history(tmp / "es_history.csv", es_history)
         write_history(tmp / "history.csv", history)
         write_npz_atomic(tmp / "heldout_metrics.npz", **flight_arrays(mc))
         write_json(tmp / "comparison.json", result)
-        write_text_atomic(tmp / "comparison.md", _markdown(result))
+        write_text_atomic(tmp / "comparison.md", with_provenance(_markdown(result), started))
         write_json(tmp / "config.json", {**started, "config": result["config"], "weights": result["weights"]})
-        _figures(tmp, history, paper, tuned, cfg)
+        _figures(tmp, history, gains["paper"], gains["tuned"], cfg)
         _budget_figure(tmp, history, es_history, cfg)
-    gains_files = "tuned_gains.json, es_gains.json" if baseline else "tuned_gains.json"
-    print(f"wrote {out}/: {gains_files}, history.csv, comparison.md/json, heldout_metrics.npz, "
-          f"figures in {time.perf_counter() - t0:.0f} s")
-    return result
 
 
 def _markdown(r):
@@ -196,18 +215,7 @@ def _markdown(r):
         q = d["within_budget"]
         lines.append(f"| {pair} | {q['both']} | {q['only_first']} | {q['only_second']} | {q['neither']} | "
                      f"{q['mcnemar_p']:.3g} |")
-    rows = [("objective (CVaR-aggregated)", "objective"), ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
-            ("mean ∫‖u_c‖² dt", "mean_int_uc2"), ("κ₁ min", "kappa1_min"), ("κ₂ min", "kappa2_min"),
-            ("κ₃", "kappa3"), ("stiffness, steady state", "stiffness_nominal"),
-            ("stiffness, max along the rollouts", "stiffness_max"), ("settled within 20 s", "settled_within_20s"),
-            ("diverged", "diverged"), ("singular", "singular")]
-    lines += ["", "## Continuous metrics", "", "| quantity | " + " | ".join(flights) + " |",
-              "|---|" + "---|" * len(flights)]
-    for label, key in rows:
-        lines.append(f"| {label} | " + " | ".join(f(r["heldout"]["flights"][x][key]) for x in flights) + " |")
-    for key, label in (("max_ratio", "max \\|e\\|/ρ"), ("settling_time_max", "settling time, worst axis (s)")):
-        for q in ("p50", "p90", "p99"):
-            lines.append(f"| {label} {q} | " + " | ".join(f(r["heldout"]["flights"][x][key][q]) for x in flights) + " |")
+    lines += _continuous_rows(r, flights, f)
     lines += ["", "## Acceptance (tuned vs paper)", "", "| criterion | value | verdict |", "|---|---|---|"]
     for k, v in r["acceptance"].items():
         value = v["value"]
@@ -230,6 +238,24 @@ def _markdown(r):
         lines += ["", f"Tuned envelope: k = {', '.join(f'{x:.3g}' for x in r['envelope']['k'])}; "
                   f"t_f = {', '.join(f'{x:.3g}' for x in r['envelope']['tf'])} s."]
     return "\n".join(lines) + "\n"
+
+
+def _continuous_rows(r, flights, f):
+    """The held-out continuous metrics table of comparison.md, one row per quantity."""
+    lines = []
+    rows = [("objective (CVaR-aggregated)", "objective"), ("mean ∫‖ε‖² dt", "mean_int_epsilon2"),
+            ("mean ∫‖u_c‖² dt", "mean_int_uc2"), ("κ₁ min", "kappa1_min"), ("κ₂ min", "kappa2_min"),
+            ("κ₃", "kappa3"), ("stiffness, steady state", "stiffness_nominal"),
+            ("stiffness, max along the rollouts", "stiffness_max"), ("settled within 20 s", "settled_within_20s"),
+            ("diverged", "diverged"), ("singular", "singular")]
+    lines += ["", "## Continuous metrics", "", "| quantity | " + " | ".join(flights) + " |",
+              "|---|" + "---|" * len(flights)]
+    for label, key in rows:
+        lines.append(f"| {label} | " + " | ".join(f(r["heldout"]["flights"][x][key]) for x in flights) + " |")
+    for key, label in (("max_ratio", "max \\|e\\|/ρ"), ("settling_time_max", "settling time, worst axis (s)")):
+        for q in ("p50", "p90", "p99"):
+            lines.append(f"| {label} {q} | " + " | ".join(f(r["heldout"]["flights"][x][key][q]) for x in flights) + " |")
+    return lines
 
 
 def _budget_figure(out, history, es_history, cfg):

@@ -1,36 +1,33 @@
-"""uasnn_jax: a differentiable JAX simulator of an underwater acoustic sensor network node
-under the fault-tolerant prescribed-performance controller (TSPPC) of Qin et al.
+"""uasnn_jax: a differentiable JAX simulator of an underwater acoustic sensor network node under the
+fault-tolerant prescribed-performance controller (TSPPC) of Qin et al.
 
-Layers (each imports only from the ones before it): ``physics`` → ``control`` → ``sim`` →
-``analysis`` → ``studies`` → ``output`` → ``cli``. The names below are the public API.
+The names below are the user's nouns and verbs; everything else is importable from its layer:
+``physics`` → ``control`` → ``sim`` → ``analysis`` → ``studies`` → ``output`` → ``cli`` (each imports
+only from the ones before it).
+
+Importing the package sets XLA:CPU's flags for this simulator before JAX starts its backend
+(``backend.configure_cpu``: every core, loop fusion); ``UASNN_NO_XLA_FLAGS=1`` leaves ``XLA_FLAGS``
+alone. Imported after JAX has started, it warns once and changes nothing.
 """
 
-from ._pytree import pytree_dataclass, replace, static_field
-from .runtime import configure_compilation_cache, configure_cpu
-from .analysis import Summary, summarize
-from .control import (CONTROLLERS, SIGMA, Envelope, Gains, Trajectory, band, exponential_envelope,
-                      finite_time_envelope, kappa1, kappa2, kappa3, make_gains, paper_envelope, paper_gains,
-                      spiral, stack_gains, straight_line)
-from .physics import (AXES, FAULT_TYPES, FaultProfile, OceanCurrent, VehicleParams, abrupt_fault, coriolis,
-                      fault_effectiveness, fault_profile, fault_slot, incipient_fault, intermittent_fault,
-                      kinematics, kinematics_inv, no_fault, nominal_vehicle, paper_current, paper_fault, perturb,
-                      thruster_matrix)
-from .sim import (Metrics, Observation, Rollout, SamplerSpec, Scenario, Status, build_scenario,
-                  initial_envelope_ratio, paper_scenario, run_rollouts, sample_scenarios, simulate, simulate_batch,
-                  stack_scenarios, take)
+from . import backend
 
-__version__ = "0.2.0"
+backend.configure_at_import()
+
+from . import analysis, control, physics, sim  # noqa: E402,F401  (the layers, as attributes)
+from ._pytree import pytree_dataclass, replace  # noqa: E402
+from .analysis import Summary  # noqa: E402
+from .backend import configure_cpu  # noqa: E402
+from .control import CONTROLLERS, Gains, make_gains, paper_gains, stack_gains  # noqa: E402
+from .runtime import configure_compilation_cache  # noqa: E402
+from .sim import (Rollout, SamplerSpec, Scenario, build_scenario, paper_scenario, run_rollouts,  # noqa: E402
+                  sample_scenarios, simulate, simulate_batch, stack_scenarios)
+
+__version__ = "0.3.0"
 
 __all__ = [
-    "pytree_dataclass", "replace", "static_field", "configure_cpu", "configure_compilation_cache",
-    "Summary", "summarize",
-    "CONTROLLERS", "SIGMA", "Envelope", "Gains", "Trajectory", "band", "exponential_envelope",
-    "finite_time_envelope", "kappa1", "kappa2", "kappa3", "make_gains", "paper_envelope", "paper_gains", "spiral",
-    "stack_gains", "straight_line",
-    "AXES", "FAULT_TYPES", "FaultProfile", "OceanCurrent", "VehicleParams", "abrupt_fault", "coriolis",
-    "fault_effectiveness", "fault_profile", "fault_slot", "incipient_fault", "intermittent_fault", "kinematics",
-    "kinematics_inv", "no_fault", "nominal_vehicle", "paper_current", "paper_fault", "perturb", "thruster_matrix",
-    "Metrics", "Observation", "Rollout", "SamplerSpec", "Scenario", "Status", "build_scenario",
-    "initial_envelope_ratio", "paper_scenario", "run_rollouts", "sample_scenarios", "simulate", "simulate_batch",
-    "stack_scenarios", "take",
+    "Scenario", "paper_scenario", "build_scenario", "stack_scenarios", "SamplerSpec", "sample_scenarios",
+    "Gains", "paper_gains", "make_gains", "stack_gains", "CONTROLLERS",
+    "simulate", "simulate_batch", "run_rollouts", "Rollout", "Summary",
+    "replace", "pytree_dataclass", "configure_cpu", "configure_compilation_cache",
 ]

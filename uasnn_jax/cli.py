@@ -64,7 +64,7 @@ def _format_summary(s: dict) -> str:
 def cmd_simulate(args) -> int:
     import jax
 
-    from .analysis.summary import summarize
+    from .analysis.summary import Summary
     from .output.records import dumps
     from .sim.rollout import simulate
     from .sim.scenario import paper_scenario
@@ -75,7 +75,7 @@ def cmd_simulate(args) -> int:
     t0 = time.perf_counter()
     ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))
     wall = time.perf_counter() - t0
-    summary = summarize(ro)
+    summary = Summary.of(ro).row(0)
     if args.json:
         print(dumps(summary), end="")
     else:
@@ -216,14 +216,19 @@ def _add_common(p, out=None):
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from tuning.objective import OBJECTIVES  # the CLI sits on top of the library and of tuning/
+GAINS_HELP = "a gains file (the tuned_gains.json that `uasnn tune` writes)"
 
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__.split("\n\n")[0],
                                 epilog="exit codes: 0 ok, 2 bad value or input file, 3 OS error, 130 interrupted")
     sub = p.add_subparsers(dest="command", required=True)
-    gains_help = "a gains file (the tuned_gains.json that `uasnn tune` writes)"
+    for add in (_simulate_parser, _reproduce_parser, _montecarlo_parser, _tune_parser, _best_of_many_parser):
+        add(sub)
+    return p
 
+
+def _simulate_parser(sub):
     s = sub.add_parser("simulate", help="run one paper case and print its summary")
     s.add_argument("--case", default="straight", choices=list(PAPER_TRAJECTORIES), help="desired trajectory (38)/(39)")
     s.add_argument("--fault", default="incipient", choices=list(PAPER_FAULT_PARAMETERS),
@@ -237,19 +242,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--u-max", type=float, default=U_MAX, help=f"thrust limit per thruster in N (default {U_MAX:g})")
     s.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
     s.add_argument("--duration", type=float, default=DURATION, help=f"horizon in s (default {DURATION:g})")
-    s.add_argument("--gains", help=gains_help + " (default: Table 4)")
+    s.add_argument("--gains", help=GAINS_HELP + " (default: Table 4)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_common(s)
     s.set_defaults(func=cmd_simulate)
 
+
+def _reproduce_parser(sub):
     r = sub.add_parser("reproduce", help="rerun the paper's Section V: figures, summary.md/json")
     r.add_argument("--duration", type=float, default=DURATION, help=f"horizon per rollout in s (default {DURATION:g})")
     r.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
     r.add_argument("--save-every", type=_positive_int, default=10, help="record every k-th step for the figures")
-    r.add_argument("--gains", help=gains_help + "; its claims are added as a column beside Table 4's")
+    r.add_argument("--gains", help=GAINS_HELP + "; its claims are added as a column beside Table 4's")
     _add_common(r, "results/paper")
     r.set_defaults(func=cmd_reproduce)
 
+
+def _montecarlo_parser(sub):
     m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
     m.add_argument("--n", type=_positive_int, default=8192, help="scenarios per flight (default 8192)")
     m.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
@@ -260,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "e.g. a result folder's spec.json (default fault_tolerance)")
     m.add_argument("--resolve", type=_non_negative_int, default=1024,
                    help="boundary draws per flight rerun at dt/5 to check the verdicts (default 1024; all if fewer)")
-    m.add_argument("--gains", help=gains_help + "; flown by TSPPC as an extra flight on the same draws")
+    m.add_argument("--gains", help=GAINS_HELP + "; flown by TSPPC as an extra flight on the same draws")
     m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
                    help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")
     m.add_argument("--duration", type=float, help="override the spec's horizon in s")
@@ -274,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="this process's id in [0, num-processes) with --coordinator (env UASNN_PROCESS_ID)")
     _add_common(m, "results/mc")
     m.set_defaults(func=cmd_montecarlo)
+
+
+def _tune_parser(sub):
+    from tuning.objective import OBJECTIVES  # the CLI sits on top of the library and of tuning/
 
     t = sub.add_parser("tune", help="gradient gain tuning under the Lyapunov conditions (26)")
     t.add_argument("--iterations", type=_positive_int, default=200, help="optimiser iterations (default 200)")
@@ -300,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(t, "results/tuning")
     t.set_defaults(func=cmd_tune)
 
+
+def _best_of_many_parser(sub):
     b = sub.add_parser("best-of-many", help="fly the draws a Monte Carlo study lost after a fault's onset with "
                                             "many gain sets: the gains' fault or the draw's?")
     b.add_argument("--from", dest="source", required=True,
@@ -309,14 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0, help="PRNG seed of the gain sets (default 0)")
     _add_common(b, "results/best_of_many")
     b.set_defaults(func=cmd_best_of_many)
-    return p
 
 
 def main(argv=None) -> int:
-    from .runtime import configure_compilation_cache, configure_cpu, interrupt_requested, record_interrupts
+    from .runtime import configure_compilation_cache, interrupt_requested, record_interrupts
 
-    record_interrupts()
-    configure_cpu(warn=False)  # every core and XLA's multi-output fusion, before JAX starts (a no-op once it has)
+    record_interrupts()  # (``import uasnn_jax`` has set XLA's flags: every core, loop fusion)
     configure_compilation_cache()  # compiled programs persist across runs (UASNN_COMPILATION_CACHE=off: not)
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,52 +1,13 @@
-"""XLA settings for this simulator on CPU, owned by the processes the project starts.
+"""Process-level settings the project owns: JAX's persistent compilation cache, several processes
+under ``jax.distributed``, and interrupts in the CLI. (XLA's flags live in ``backend``.)
 
-``configure_cpu()`` must run before JAX starts its backend (before the first array is made).
-It appends to ``XLA_FLAGS``:
-
-- ``--xla_force_host_platform_device_count=N``: N host devices (default: one per core), so a
-  batch sharded over ``jax.devices()`` uses every core (one CPU device runs this loop on one core);
-- ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true,xla_cpu_small_while_loop_byte_threshold=1000000``:
-  lets XLA:CPU fuse the loop body's many small elementwise kernels (measured in
-  ``benchmarks/throughput.py``), and compile each loop whose buffers total under 10⁶ bytes as one
-  kernel instead of one call per fused op. One scenario's step is ≈ 90 small kernels, whose calls
-  cost more than their arithmetic: one 100 s rollout took 0.026–0.030 s instead of 0.087–0.092 s
-  (measured in alternating processes); batches of 64–1024 as fast or faster (1.0–1.3×). The
-  gradient's loops must stay out: taken (at 10⁷ bytes, or at 10⁶ with a small batch), they ran 3–6×
-  slower (23.5 against 2.1 s per gradient at 32 × 10⁴ steps; the default tuning run 6 instead of
-  2.3 s per iteration). Loops holding a sort are never taken, and ``lax.top_k`` is a sort on CPU:
-  forward rollouts pick their one sub-stepped scenario per round with argmax
-  (``sim.rollout._stiffest``), and the reverse-mode step's loops over the whole batch hold a
-  two-element sort that keeps them, and every loop around them, out (``sim.adjoint``; a gathered
-  stiff scenario's loops, one scenario wide, are taken);
-- ``--xla_cpu_experimental_ynn_fusion_type=-reduce`` (jaxlib ≥ 0.10.2, where it was measured; older
-  versions do not get it, an unknown flag would stop XLA): keeps the step's small component sums
-  (``physics.linalg``) in XLA's own fused loops instead of handing each to a YNNPACK kernel, which
-  costs more than the sum itself. Measured at 1000 steps: float32 2.4× (batch 128) and 4.5× (batch
-  1024) faster, float64 1.1× and 1.4×; without it float32 is slower than float64.
-- ``--xla_cpu_collective_call_warn_stuck_timeout_seconds=3600`` and
-  ``--xla_cpu_collective_call_terminate_timeout_seconds=604800`` (jaxlib ≥ 0.10.2, as above): a
-  gradient split over the host devices sums the shared gains' cotangent across them at the end
-  (``sim.rollout``), and XLA:CPU's defaults log "may be stuck" after 20 s of waiting there and
-  abort the process (a fatal error, no Python exception) after 40 s more. One device's share
-  can legitimately take minutes longer than the other's (its scenarios sub-stepped, docs/model.md
-  §8): measured, a 22 s wait in a 32-draw tuning gradient, and a process killed by a 60 s wait.
-  Warned after an hour, stopped after a week instead.
-
-The CLI and the benchmarks call it; a library user gets the same with
-``import uasnn_jax; uasnn_jax.configure_cpu()`` first thing, or with the environment line
-``XLA_FLAGS="--xla_force_host_platform_device_count=$(nproc) --xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true,xla_cpu_small_while_loop_byte_threshold=1000000 --xla_cpu_experimental_ynn_fusion_type=-reduce --xla_cpu_collective_call_warn_stuck_timeout_seconds=3600 --xla_cpu_collective_call_terminate_timeout_seconds=604800"``.
-Flags already present in ``XLA_FLAGS`` are kept as they are. On a GPU the device-count flag is
-ignored by the GPU backend and the fusion option is CPU-only, so the call is harmless there.
-
-``configure_compilation_cache()`` turns on JAX's persistent compilation cache, so a program
-compiled once (a rollout, the tuning gradient) is loaded from disk by every later process instead
-of being compiled again: the tuning gradient's first call took 46 s in a fresh process with an
-empty cache and 12 s with a warm one (results/benchmarks.md). The folder is ``UASNN_COMPILATION_CACHE``, or
-``$XDG_CACHE_HOME/uasnn_jax/xla`` (``~/.cache/uasnn_jax/xla``); ``UASNN_COMPILATION_CACHE=off`` turns it
-off, and a cache folder the user gave JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every
-entry on the program, the XLA flags, the devices and the jax/jaxlib versions, so a stale entry is
-never loaded; the folder can be deleted at any time. The CLI calls it; a library user calls
-``uasnn_jax.configure_compilation_cache()`` (any time before the first compilation to be cached).
+``configure_compilation_cache()`` turns on JAX's persistent compilation cache, so a program compiled
+once (a rollout, the tuning gradient) is loaded from disk by every later process instead of being
+compiled again. The folder is ``UASNN_COMPILATION_CACHE``, or ``$XDG_CACHE_HOME/uasnn_jax/xla``
+(``~/.cache/uasnn_jax/xla``); ``UASNN_COMPILATION_CACHE=off`` turns it off, and a folder the user gave
+JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every entry on the program, the XLA flags, the
+devices and the jax/jaxlib versions, so a stale entry is never loaded; the folder can be deleted at
+any time.
 """
 
 from __future__ import annotations
@@ -55,63 +16,6 @@ import os
 import signal
 import threading
 import warnings
-
-# XLA:CPU's backend options: multi-output fusion, and loops whose buffers total under 10⁶ bytes compiled
-# as one kernel each (XLA's default 1024 bytes takes none of the rollout's loops)
-SMALL_WHILE_LOOP = "xla_cpu_small_while_loop_byte_threshold=1000000"
-MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true," + SMALL_WHILE_LOOP
-DEVICE_COUNT = "--xla_force_host_platform_device_count"
-NO_YNN_REDUCE = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
-NO_YNN_REDUCE_SINCE = (0, 10, 2)  # the jaxlib version where the flag was measured (it is new in XLA)
-# how long a device waits for the others at a collective before XLA:CPU warns, and before it aborts
-COLLECTIVE_WAIT = ("--xla_cpu_collective_call_warn_stuck_timeout_seconds=3600",
-                   "--xla_cpu_collective_call_terminate_timeout_seconds=604800")
-COLLECTIVE_WAIT_SINCE = (0, 10, 2)  # the jaxlib version where they were checked (XLA added them in 2025)
-
-
-def _jaxlib_version() -> tuple:
-    """jaxlib's version as a tuple (the version ``run_metadata`` records); importing jaxlib does not
-    start the backend, so the flags can still be set."""
-    import jaxlib
-
-    return tuple(int(p) for p in jaxlib.__version__.split(".")[:3] if p.isdigit())
-
-
-def recommended_flags(devices=None, multi_output_fusion=True) -> list:
-    n = devices if devices is not None else (os.cpu_count() or 1)
-    flags = [f"{DEVICE_COUNT}={int(n)}"]
-    if multi_output_fusion:
-        flags.append(MULTI_OUTPUT_FUSION)
-    if _jaxlib_version() >= NO_YNN_REDUCE_SINCE:
-        flags.append(NO_YNN_REDUCE)
-    if _jaxlib_version() >= COLLECTIVE_WAIT_SINCE:
-        flags.extend(COLLECTIVE_WAIT)
-    return flags
-
-
-def configure_cpu(devices=None, multi_output_fusion=True, warn=True) -> str:
-    """Add the recommended XLA CPU flags to ``XLA_FLAGS`` (keeping any the user set); returns the
-    resulting ``XLA_FLAGS``. Changes nothing (and warns, unless ``warn`` is false) once JAX's
-    backend has started."""
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized():
-        if warn:
-            warnings.warn("uasnn_jax.configure_cpu: JAX's backend has already started; XLA flags are left as they "
-                          "are (call configure_cpu before creating any array)", stacklevel=2)
-        return os.environ.get("XLA_FLAGS", "")
-    current = os.environ.get("XLA_FLAGS", "").split()
-    for flag in recommended_flags(devices, multi_output_fusion):
-        name = flag.split("=")[0]
-        if flag == MULTI_OUTPUT_FUSION:
-            present = any("xla_cpu_use_multi_output_fusion" in f for f in current)
-        else:
-            present = any(f.split("=")[0] == name for f in current)
-        if not present:
-            current.append(flag)
-    os.environ["XLA_FLAGS"] = " ".join(current)
-    return os.environ["XLA_FLAGS"]
-
 
 CACHE_ENV = "UASNN_COMPILATION_CACHE"
 

@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 
-from ..sim.rollout import SETTLE_BY, SETTLE_TOL
+from ..sim.metrics import SETTLE_BY, SETTLE_TOL
 from .summary import Summary
 
 THRESHOLDS = {

@@ -14,7 +14,8 @@ import jax
 import numpy as np
 
 from ..physics.kinematics import AXES
-from ..sim.rollout import Metrics, Status
+from ..sim.events import Status
+from ..sim.metrics import Metrics
 
 # derived per-rollout quantities written beside the metrics and status (``row``, ``columns``)
 DERIVED = ("success", "settling_time", "settling_time_max", "no_sign_change", "saturation_fraction",
@@ -135,8 +136,3 @@ def _ratio(num, den):
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
-
-def summarize(rollout):
-    """A rollout's summary as a dict (one scenario) or a list of dicts (a batch)."""
-    s = Summary.of(rollout)
-    return s.row(0) if np.ndim(rollout.metrics.max_ratio) == 0 else s.rows()

@@ -2,7 +2,7 @@
 
 from .montecarlo import fault_penalty_rows, flight_arrays
 from .records import (jsonable, load_gains, load_spec, prepare_output, pytree_to_dict, result_folder, run_metadata,
-                      save_gains, write_json, write_npz_atomic, write_text_atomic)
+                      save_gains, with_provenance, write_json, write_npz_atomic, write_text_atomic)
 
 __all__ = ["fault_penalty_rows", "flight_arrays", "jsonable", "load_gains", "load_spec", "prepare_output", "pytree_to_dict", "result_folder",
-           "run_metadata", "save_gains", "write_json", "write_npz_atomic", "write_text_atomic"]
+           "run_metadata", "save_gains", "with_provenance", "write_json", "write_npz_atomic", "write_text_atomic"]

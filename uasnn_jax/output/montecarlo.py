@@ -9,7 +9,7 @@ from ..physics.thrusters import FAULT_TYPES
 from ..sim.scenario import paper_scenario
 from ..studies.montecarlo import TAXONOMY, MonteCarloResult, first_onset, outcome, study_statistics
 from . import plots
-from .records import result_folder, write_json, write_npz_atomic, write_text_atomic as write_text
+from .records import result_folder, with_provenance, write_json, write_npz_atomic, write_text_atomic as write_text
 
 HISTOGRAMS = {"max_ratio": "max |e|/ρ", "saturation_fraction": "share of steps saturated",
               "observer_relative": "observer RMS / disturbance RMS (t ≥ 20 s)", "stiffness": "stiffness dt·r·max gain"}
@@ -55,7 +55,7 @@ def write_montecarlo(result: MonteCarloResult, out, config: dict, force=False):
                                           "outcome_codes": dict(enumerate(TAXONOMY))})
         write_json(tmp / "spec.json", result.spec.to_dict())
         write_json(tmp / "config.json", config)
-        write_text(tmp / "report.md", render_report(stats, result))
+        write_text(tmp / "report.md", with_provenance(render_report(stats, result), config))
         ok = {label: s.success for label, s in result.summaries.items()}
         plots.mc_histograms(tmp / "histograms.png",
                             {label: {k: s.columns()[k] for k in HISTOGRAMS} for label, s in result.summaries.items()},

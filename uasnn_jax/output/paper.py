@@ -13,7 +13,7 @@ from ..physics.thrusters import U_MAX, paper_fault, fault_effectiveness
 from ..sim.scenario import PPC_U_MAX
 from ..studies import paper as study
 from . import plots
-from .records import jsonable, result_folder, write_json, write_text_atomic
+from .records import jsonable, result_folder, with_provenance, write_json, write_text_atomic
 
 
 def _case_arrays(result, case):
@@ -137,6 +137,12 @@ def _cell(text):
 
 
 def render_markdown(result: study.PaperResult) -> str:
+    """summary.md: the claims table, the thrust budget and the literal current, every case."""
+    lines = _claims_section(result) + _budget_section(result) + _cases_section(result)
+    return "\n".join(lines) + "\n"
+
+
+def _claims_section(result) -> list:
     labels = list(result.other_claims)
     other = {label: {(c.key, c.setting): c for c in claims} for label, claims in result.other_claims.items()}
     head = "| claim | setting | verdict | deciding number |" + "".join(f" {l}: verdict | {l}: number |" for l in labels)
@@ -161,6 +167,11 @@ def render_markdown(result: study.PaperResult) -> str:
               "`figures/umax_sweep.png` (TSPPC with (23), without it, the variant, PPC) show it.", "",
               "A rollout that leaves its envelope fails every per-case claim: what it would have done",
               "after that is not simulated (the loop cannot be continued finitely, docs/model.md §4).", ""]
+    return lines
+
+
+def _budget_section(result) -> list:
+    lines = []
     b = result.thrust_budget
     lines += ["## Thrust budget", "",
               f"Holding station in the literal current's peak (2A = {b['peak_current_speed']:g} m/s) needs "
@@ -187,6 +198,11 @@ def render_markdown(result: study.PaperResult) -> str:
     for l in result.literal_current:
         lines.append(f"| {l['case']} | {_fmt(l['t_end'])} | {', '.join(l['axes_out']) or '—'} | "
                      f"{_fmt(l['current_speed_at_end'])} | {_fmt(l['saturation_fraction_before'])} |")
+    return lines
+
+
+def _cases_section(result) -> list:
+    lines = []
     lines += ["", "## Cases", "",
               "| case | max \\|e\\|/ρ | ended | max settling (s) | max final \\|e\\| | saturated | observer RMS / D RMS "
               "| κ₁ min | κ₂ min | stiffness |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -201,7 +217,7 @@ def render_markdown(result: study.PaperResult) -> str:
                          f"{_fmt(max(m['final_abs_error']))} | {_fmt(m['saturation_fraction'])} | "
                          f"{_fmt(m['observer_relative'])} | {_fmt(m['kappa1_min'])} | {_fmt(m['kappa2_min'])} | "
                          f"{_fmt(m['stiffness'])} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def write_paper(result: study.PaperResult, out, config: dict, force=False):
@@ -209,5 +225,5 @@ def write_paper(result: study.PaperResult, out, config: dict, force=False):
     with result_folder(out, force) as tmp:
         write_figures(result, tmp / "figures")
         write_json(tmp / "summary.json", result_record(result))
-        write_text_atomic(tmp / "summary.md", render_markdown(result))
+        write_text_atomic(tmp / "summary.md", with_provenance(render_markdown(result), config))
         write_json(tmp / "config.json", config)

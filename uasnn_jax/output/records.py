@@ -147,16 +147,38 @@ def result_folder(target, force=False):
 
 
 # --- provenance -------------------------------------------------------------------------------
+# what a run writes: results/ being written must not mark the source tree dirty
+PROVENANCE_PATHS = (":(top)", ":(top,exclude)results")
+
+
 def git_revision(cwd=None):
+    """The checked-out commit, with ``+dirty`` when the source tree differs from it: a change to a
+    tracked file or an untracked file that git does not ignore, anywhere but results/ (what runs
+    write). "unknown" outside a git checkout."""
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=cwd, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=cwd, timeout=10)
-        if rev.returncode == 0:
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=normal", "--",
+                                *PROVENANCE_PATHS], capture_output=True, text=True, cwd=cwd, timeout=10)
+        if rev.returncode == 0 and dirty.returncode == 0:
             return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
     return "unknown"
+
+
+def with_provenance(markdown: str, metadata: dict) -> str:
+    """``markdown`` with a line after its title saying which source revision produced it, and whether
+    that tree had uncommitted changes (``git_revision``'s ``+dirty``)."""
+    rev = str(metadata.get("git_revision", "unknown"))
+    if rev == "unknown":
+        line = "Source: not a git checkout (revision unknown)."
+    elif rev.endswith("+dirty"):
+        line = (f"Source: revision `{rev.removesuffix('+dirty')[:12]}` **with uncommitted changes** (the revision "
+                "alone does not reproduce it).")
+    else:
+        line = f"Source: revision `{rev[:12]}`."
+    title, _, rest = markdown.partition("\n")
+    return f"{title}\n\n{line}\n{rest}"
 
 
 def run_metadata(command, **extra):

@@ -99,7 +99,7 @@ def check_gains(gains, batch=None):
 @jax.jit
 def _desired_pose_at_start(trajectory):
     """η_d(0) of a flat batch of trajectories, compiled: run eagerly, the vmap dispatches its
-    operations one by one (≈ 3 ms a call, two thirds of ``check_scenario``)."""
+    operations one by one, the larger part of ``check_scenario``."""
     return jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(trajectory)
 
 
@@ -114,6 +114,14 @@ def check_scenario(sc):
 def _check_scenario(sc):
     batch = np.shape(sc.eta0)[:-1]
     nb = len(batch)
+    _check_shapes(sc, batch)
+    _check_scalars(sc, nb)
+    _check_envelope(sc.envelope, nb)
+    _check_fault(sc.fault, nb)
+    _check_start(sc, nb)
+
+
+def _check_shapes(sc, batch):
     _finite("scenario", sc, allow_inf=("permanent_after",))
     for name, trailing in (("eta0", (6,)), ("nu0", (6,)), ("B0", (6, 8)), ("u_max", (8,)),
                            ("dt", ()), ("sigma", ()), ("aux_enabled", ()), ("aux_variant", ())):
@@ -122,6 +130,9 @@ def _check_scenario(sc):
         _shape(f"envelope.{name}", getattr(sc.envelope, name), (6,), batch)
     if sc.n_steps < 1:
         raise ValueError(f"n_steps: must be ≥ 1 (duration ≥ dt), got {sc.n_steps}")
+
+
+def _check_scalars(sc, nb):
     _check("dt", sc.dt, np.asarray(sc.dt) > 0, "dt > 0", nb)
     _check("u_max", sc.u_max, np.asarray(sc.u_max) > 0, "u_max > 0", nb)
     _check("sigma", sc.sigma, np.asarray(sc.sigma) > 0, "σ > 0", nb)
@@ -134,7 +145,8 @@ def _check_scenario(sc):
     _check("current.amplitude", cur.amplitude, np.asarray(cur.amplitude) >= 0, "A ≥ 0", nb)
     _check("current.omega", cur.omega, np.asarray(cur.omega) >= 0, "ω ≥ 0", nb)
 
-    env = sc.envelope
+
+def _check_envelope(env, nb):
     rho0, rho_inf = np.asarray(env.rho0), np.asarray(env.rho_inf)
     _check("envelope.rho0", rho0, rho0 > 0, "ρ₀ > 0", nb, AXES)
     _check("envelope.rho_inf", rho_inf, rho_inf > 0, "ρ_∞ > 0", nb, AXES)
@@ -146,7 +158,8 @@ def _check_scenario(sc):
     a4 = np.asarray(finite_time_coefficients(rho0, rho_inf, np.asarray(env.k), np.asarray(env.tf))[3])
     _check("envelope (a₄ of (6))", a4, np.isfinite(a4) & (a4 > 0), "a₄ > 0 (k t_f too small)", nb, AXES)
 
-    fault = sc.fault
+
+def _check_fault(fault, nb):
     thr = np.asarray(fault.thruster)
     _check("fault.thruster", thr, (thr >= 0) & (thr < 8), "0 ≤ index ≤ 7 (thrusters 1–8)", nb)
     sev = np.asarray(fault.severity)
@@ -155,6 +168,9 @@ def _check_scenario(sc):
     _check("fault.on_time", fault.on_time, np.asarray(fault.on_time) > 0, "on_time > 0", nb)
     _check("fault.off_time", fault.off_time, np.asarray(fault.off_time) >= 0, "off_time ≥ 0", nb)
 
+
+def _check_start(sc, nb):
+    """The start clear of the Euler singularity, and e(0) inside the open band of (4) on every axis."""
     eta0 = np.asarray(sc.eta0, dtype=float)
     theta0 = eta0[..., 4]
     _check("eta0[θ]", theta0, np.abs(theta0) < math.pi / 2 - SINGULAR_MARGIN,
@@ -162,22 +178,23 @@ def _check_scenario(sc):
     traj_flat = jax.tree_util.tree_map(lambda x: np.reshape(x, (-1,) + np.shape(x)[nb:]), sc.trajectory)
     eta_d0 = np.asarray(_desired_pose_at_start(traj_flat)).reshape(eta0.shape)
     e0 = eta0 - eta_d0
+    rho0, delta = np.asarray(sc.envelope.rho0), np.asarray(sc.envelope.delta)
     z0 = e0 / rho0
     lo, hi = (np.asarray(v) for v in band(sc.envelope, e0))
     singular = (e0 == 0) & (delta == 0)
     outside = ~((z0 > lo) & (z0 < hi)) & ~singular
-    bad = singular | outside
-    if bad.any():  # report every bad axis of the first bad scenario
-        idx = tuple(np.argwhere(bad)[0][:nb])
-        problems = []
-        for i in range(6):
-            if singular[idx + (i,)]:
-                problems.append(f"axis {AXES[i]}: e(0) = 0 with δ = 0 makes ε(0) infinite "
-                                "(the paper's Remark 2); choose δ > 0 or a non-zero initial error")
-            elif outside[idx + (i,)]:
-                problems.append(
-                    f"axis {AXES[i]}: e(0)/ρ₀ = {z0[idx + (i,)]:.4g} is outside the open band "
-                    f"({lo[idx + (i,)]:g}, {hi[idx + (i,)]:g}) of (4) (|e(0)| must be below ρ₀ = "
-                    f"{rho0[idx + (i,)]:g})")
-        where = f" (scenario {','.join(map(str, idx))})" if nb else ""
-        raise ValueError(f"initial error{where}: " + "; ".join(problems))
+    if not (singular | outside).any():
+        return
+    idx = tuple(np.argwhere(singular | outside)[0][:nb])  # every bad axis of the first bad scenario
+    problems = []
+    for i in range(6):
+        if singular[idx + (i,)]:
+            problems.append(f"axis {AXES[i]}: e(0) = 0 with δ = 0 makes ε(0) infinite "
+                            "(the paper's Remark 2); choose δ > 0 or a non-zero initial error")
+        elif outside[idx + (i,)]:
+            problems.append(
+                f"axis {AXES[i]}: e(0)/ρ₀ = {z0[idx + (i,)]:.4g} is outside the open band "
+                f"({lo[idx + (i,)]:g}, {hi[idx + (i,)]:g}) of (4) (|e(0)| must be below ρ₀ = "
+                f"{rho0[idx + (i,)]:g})")
+    where = f" (scenario {','.join(map(str, idx))})" if nb else ""
+    raise ValueError(f"initial error{where}: " + "; ".join(problems))

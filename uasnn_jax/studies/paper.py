@@ -21,7 +21,8 @@ from ..analysis.summary import Summary
 from ..control.gains import Gains
 from ..physics.current import FEASIBLE_AMPLITUDE, PAPER_AMPLITUDE, inertial_current
 from ..physics.thrusters import U_MAX
-from ..sim.rollout import Observation, simulate_batch
+from ..sim.rollout import simulate_batch
+from ..sim.scan import Observation
 from ..sim.scenario import PPC_U_MAX, Scenario, paper_scenario, stack_scenarios
 
 TRAJECTORIES = ("straight", "spiral")

@@ -1,0 +1,142 @@
+"""The rollout's running reductions (``Metrics``): memory flat in the horizon, one update per step.
+
+Each step's ``Observation`` (the first RK4 stage's outputs at the step's start) is folded into
+``Metrics`` while the rollout is alive (docs/model.md §4, §9); ``analysis.Summary`` derives every
+reported quantity from them.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._pytree import pytree_dataclass
+from ..control.envelope import band, envelope_value
+from ..control.lyapunov import kappa3
+from ..control.trajectory import desired_pose
+from .stepping import RK4_STABILITY_LIMIT, is_substepped
+
+SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
+SETTLE_BY = 20.0  # s: the paper's convergence requirement, every axis settled within 20 s
+OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
+
+
+@pytree_dataclass
+class MetricsConfig:
+    """The metrics' parameters: μ₂ of κ₂ (26), the settling threshold, the start of the observer's
+    window, and the time by which the error should have settled (``int_unsettled2``)."""
+
+    mu2: jnp.ndarray
+    settle_tol: jnp.ndarray
+    observer_t0: jnp.ndarray
+    settle_by: jnp.ndarray
+
+
+@pytree_dataclass
+class Metrics:
+    """Running reductions over the valid part of a rollout (memory flat in the horizon)."""
+
+    n_valid: jnp.ndarray  # steps counted
+    t_last: jnp.ndarray  # last valid time
+    max_ratio: jnp.ndarray  # max_t,i |e_i|/ρ_i on the bound's side
+    max_ratio_after_onset: jnp.ndarray  # the same from the first fault's onset on (0: no fault, or never reached)
+    min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
+    last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
+    int_unsettled2: jnp.ndarray  # ∫_{t ≥ settle_by} Σ_i (|e_i| − tol)₊² dt: 0 iff settled by settle_by (smooth in the gains)
+    final_abs_error: jnp.ndarray  # (6,)
+    saturated_steps: jnp.ndarray  # steps with any |u_i| > u_max
+    observer_sq: jnp.ndarray  # (6,) Σ (D − D̂)² after observer_t0
+    disturbance_sq: jnp.ndarray  # (6,) Σ D² after observer_t0 (the scale of D)
+    observer_n: jnp.ndarray
+    kappa1_min: jnp.ndarray
+    kappa2_min: jnp.ndarray
+    kappa3: jnp.ndarray
+    stiffness: jnp.ndarray  # max_t,i dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ)
+    stiff_since: jnp.ndarray  # first t with stiffness > RK4_STABILITY_LIMIT (inf: never)
+    substepped_steps: jnp.ndarray  # steps taken as several RK4 steps (``SUBSTEPPING``)
+    ratio_when_stiff: jnp.ndarray  # max_i |e_i|/ρ_i at that time: how far inside the band (0: never)
+    za_norm_max: jnp.ndarray
+    int_epsilon2: jnp.ndarray  # ∫ ‖ε‖² dt
+    int_e2: jnp.ndarray  # ∫ ‖e‖² dt
+    int_uc2: jnp.ndarray  # ∫ ‖u_c‖² dt
+    int_du2: jnp.ndarray  # ∫ ‖u − u_c‖² dt
+
+
+def envelope_ratio(z, lo, hi):
+    """|e_i|/ρ_i relative to the bound on e's side: z/hi for z ≥ 0, z/lo for z < 0."""
+    big = jnp.full_like(z, jnp.inf)
+    up = jnp.where(hi > 0, z / jnp.where(hi > 0, hi, 1.0), big)
+    down = jnp.where(lo < 0, z / jnp.where(lo < 0, lo, -1.0), big)
+    return jnp.where(z >= 0, up, down)
+
+
+def at_start(sc):
+    """η_d(0) and ρ(0) of a scenario (one or a batch-last batch)."""
+    t0 = jnp.zeros_like(sc.dt)
+    return desired_pose(sc.trajectory, t0), envelope_value(sc.envelope, t0)
+
+
+def initial_envelope_ratio(sc):
+    """max_i |e_i(0)|/ρ_i(0) on the bound's side, for one scenario: the floor of the rollout's
+    ``max_ratio`` that no gain can lower (the error starts there)."""
+    eta_d0, rho0 = at_start(sc)
+    e0 = sc.eta0 - eta_d0
+    lo, hi = band(sc.envelope, e0)
+    return jnp.max(envelope_ratio(e0 / rho0, lo, hi), axis=0)
+
+
+def initial_metrics(like, gains):
+    """Zeroed reductions; ``like`` (the scenario's dt) carries the batch shape, () or (B,)."""
+    zero = jnp.zeros(like.shape, like.dtype)
+    vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
+    return Metrics(
+        n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
+        min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), int_unsettled2=zero, final_abs_error=vec(0.0),
+        saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
+        kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
+        kappa3=kappa3(gains) + zero, stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
+        ratio_when_stiff=zero, substepped_steps=zero, za_norm_max=zero,
+        int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
+    )
+
+
+def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff) -> Metrics:
+    """One step's reductions; ``stiff``: the step's stiffness indicator (computed once, in the step)."""
+    dt = sc.dt
+    z = obs.e / obs.rho
+    ratio = envelope_ratio(z, const.lo, const.hi)
+    abs_e = jnp.abs(obs.e)
+    saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
+    past_t0 = obs.t >= cfg.observer_t0
+    first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
+    w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
+    keep = lambda new, old: jnp.where(valid, new, old)
+    return Metrics(
+        n_valid=m.n_valid + w,
+        t_last=keep(obs.t, m.t_last),
+        max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio, axis=0)), m.max_ratio),
+        max_ratio_after_onset=jnp.where(valid & (obs.t >= const.first_onset),
+                                        jnp.maximum(m.max_ratio_after_onset, jnp.max(ratio, axis=0)),
+                                        m.max_ratio_after_onset),
+        min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
+        last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
+        int_unsettled2=m.int_unsettled2 + w * dt * (obs.t >= cfg.settle_by)
+        * jnp.sum(jax.nn.relu(abs_e - cfg.settle_tol) ** 2, axis=0),
+        final_abs_error=keep(abs_e, m.final_abs_error),
+        saturated_steps=m.saturated_steps + w * saturated,
+        observer_sq=m.observer_sq + jnp.where(valid & past_t0, (obs.D - obs.D_hat) ** 2, 0.0),
+        disturbance_sq=m.disturbance_sq + jnp.where(valid & past_t0, obs.D**2, 0.0),
+        observer_n=m.observer_n + w * past_t0,
+        kappa1_min=keep(jnp.minimum(m.kappa1_min, obs.kappa1), m.kappa1_min),
+        kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
+        kappa3=m.kappa3,
+        stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
+        stiff_since=jnp.where(first_stiff, obs.t, m.stiff_since),
+        ratio_when_stiff=jnp.where(first_stiff, jnp.max(ratio, axis=0), m.ratio_when_stiff),
+        substepped_steps=m.substepped_steps + w * is_substepped(stiff),
+        za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
+        int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
+        int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
+        int_uc2=m.int_uc2 + w * dt * jnp.sum(obs.u_c**2, axis=0),
+        int_du2=m.int_du2 + w * dt * jnp.sum((obs.u - obs.u_c) ** 2, axis=0),
+    )

@@ -1,0 +1,212 @@
+"""The rollout: one ``jax.lax.scan`` of steps over the closed loop (docs/model.md §4, §8).
+
+``rollout`` is a pure function of (scenario, gains, loop constants, metrics config) for one scenario
+or a structure-of-arrays batch (every array components first, batch last: ``physics.linalg``). An
+outer scan runs over chunks of steps; each chunk tabulates its time-only signals
+(``signals.tabulate``) and runs an inner scan of steps over them. Each step is taken as
+``sim.stepping`` decides; it records an ``Observation``, folds it into the ``Metrics`` and checks its
+result (``events``). With ``adjoint="discrete"`` every step goes through the hand-written adjoint
+(``sim.adjoint``) and is rematerialised in reverse mode, so the gradient's memory is bounded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.ad_checkpoint import checkpoint_name
+
+from .._pytree import pytree_dataclass, replace, static_field
+from ..control.controller import auxiliary_update, initial_aux_state
+from ..control.lyapunov import kappa1, kappa2
+from .adjoint import rk4_step_adjoint
+from .closed_loop import LoopConstants, LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state
+from .events import Status, end_of_rollout, hold, invalid_inputs, made_safe
+from .metrics import Metrics, MetricsConfig, accumulate, initial_metrics
+from .signals import Sharing, signals_at, tabulate
+from .stepping import rk4_substepped, stiffness_indicator, substep_count
+
+ADJOINTS = ("autodiff", "discrete")
+CHUNK_STEPS = 100  # steps per tabulated chunk (the signals of a chunk stay small next to the state)
+# with adjoint="discrete", reverse mode saves every step's carry and time signals up to this many bytes for
+# the whole horizon; beyond it the chunks are rematerialised as well (docs/model.md §8)
+STEP_REMAT_BYTES = 2**30
+# the name under which reverse mode saves each step's ``alive`` flag: the backward pass needs it (the new
+# carry holds the state where a rollout ended) and nothing else of the step's result, so the step's rerun
+# computes only its adjoint's residuals, not the new state
+STEP_ALIVE = "step_alive"
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutOptions:
+    """The static options of a rollout (one compiled program each; ``simulate`` validates them).
+
+    save_every: record every k-th step (1 when ``metrics_only``).
+    metrics_only: record nothing along time, only the running reductions.
+    adjoint: how reverse mode differentiates the rollout: ``"autodiff"`` (JAX differentiates the
+        forward steps; forward mode too) or ``"discrete"`` (the discrete RK4 adjoint of ``sim.adjoint``,
+        every step rematerialised; reverse mode only, metrics only).
+    checkpoint_every: with ``"discrete"``, the steps per chunk, the unit rematerialised once the saved
+        steps would pass ``STEP_REMAT_BYTES`` (None: ``chunk_length``'s default).
+    """
+
+    save_every: int = 1
+    metrics_only: bool = False
+    adjoint: str = "autodiff"
+    checkpoint_every: int | None = None
+
+
+@pytree_dataclass
+class Observation(StageOutput):
+    """What a rollout records at the start of each saved step: the first RK4 stage's outputs
+    (``StageOutput``) and the state, time, z_a, the κ's of (26) and whether the rollout is alive."""
+
+    t: jnp.ndarray
+    eta: jnp.ndarray
+    nu: jnp.ndarray
+    z_a: jnp.ndarray
+    kappa1: jnp.ndarray
+    kappa2: jnp.ndarray
+    alive: jnp.ndarray  # bool
+
+
+@pytree_dataclass
+class Rollout:
+    """A rollout: the recorded ``trace`` along time (an Observation with a leading time axis;
+    None with ``metrics_only``), the running ``metrics`` and the end-of-rollout ``status``."""
+
+    trace: Observation | None
+    metrics: Metrics
+    status: Status
+    dt: jnp.ndarray
+    save_every: int = static_field(default=1)
+
+
+@pytree_dataclass
+class Carry:
+    """The scan's carry: the integrated state, z_a (held within a step, advanced once per step by (23)),
+    the status and the running metrics."""
+
+    state: LoopState
+    z_a: jnp.ndarray
+    status: Status
+    metrics: Metrics
+
+
+@pytree_dataclass
+class StepParams:
+    """What the vector field takes besides (t, x, signals) during one step: z_a, the scenario, the
+    gains, the loop constants, and whether the rollout is alive (an ended rollout is never sub-stepped)."""
+
+    z_a: jnp.ndarray
+    scenario: object
+    gains: object
+    const: LoopConstants
+    alive: jnp.ndarray
+
+
+def _field(t, x, sig, p: StepParams):
+    return closed_loop_rhs(t, x, p.z_a, p.scenario, p.gains, p.const, sig)
+
+
+def _signals(t, p: StepParams):
+    return signals_at(p.scenario, t)
+
+
+def _count(out, p: StepParams):
+    """RK4 steps the step is taken as, per scenario (``stepping.substep_count``)."""
+    return substep_count(stiffness_indicator(p.scenario.dt, out.r, p.gains), p.alive)
+
+
+def _nbytes(tree):
+    return sum(int(np.prod(x.shape)) * jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
+
+
+def saved_step_bytes(carry, sc, chunk, sharing=Sharing()):
+    """Bytes that reverse mode saves per step when only the steps are rematerialised: the step's
+    carry, its tabulated signals and its ``alive`` flag (``STEP_ALIVE``) (shapes only; nothing is
+    computed)."""
+    signals = jax.eval_shape(lambda: tabulate(sc, jnp.arange(chunk), sharing))
+    return _nbytes(carry) + _nbytes(signals) / chunk + _nbytes(carry.status.alive)
+
+
+def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEPS):
+    """Steps per chunk: ``checkpoint_every`` when given (the rematerialised unit), otherwise the
+    largest multiple of ``save_every`` dividing ``n_steps`` and at most ``max(target, save_every)``."""
+    if checkpoint_every:
+        return checkpoint_every
+    blocks = n_steps // save_every
+    best = 1
+    for m in range(1, blocks + 1):
+        if blocks % m == 0 and m * save_every <= max(target, save_every):
+            best = m
+    return best * save_every
+
+
+def _initial_carry(sc, gains, const, invalid) -> Carry:
+    dt = sc.dt
+    no = jnp.zeros(dt.shape, bool)
+    status = Status(alive=~invalid, invalid=invalid, violated=no, singular=no, diverged=no,
+                    t_end=jnp.where(invalid, 0.0, jnp.inf).astype(dt.dtype), axis_out=jnp.zeros((6,) + dt.shape, bool))
+    return Carry(state=initial_state(sc, gains, const), z_a=initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0),
+                 status=status, metrics=initial_metrics(dt, gains))
+
+
+def _step_fn(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions):
+    """The scan's step: (carry, (step index, its table of signals)) → (carry, Observation or None)."""
+    dt = sc.dt
+    discrete = options.adjoint == "discrete"
+    take_step = rk4_step_adjoint if discrete else rk4_substepped
+
+    def step(carry: Carry, xs):
+        i, table = xs
+        t = i.astype(dt.dtype) * dt
+        params = StepParams(z_a=carry.z_a, scenario=sc, gains=gains, const=const, alive=carry.status.alive)
+        x_new, out = take_step(_field, _signals, _count, t, carry.state, dt, table, params)
+        z_a_new = auxiliary_update(carry.z_a, aux_input_matrix(sc, const, carry.state), out.u - out.u_c, gains.K3,
+                                   sc.sigma, dt, sc.aux_enabled, sc.aux_variant)
+        stage = {f.name: getattr(out, f.name) for f in dataclasses.fields(StageOutput)}
+        obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, z_a=carry.z_a,
+                          kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
+                          alive=carry.status.alive)
+        stiff = stiffness_indicator(dt, out.r, gains)
+        metrics = accumulate(carry.metrics, obs, sc, cfg, const, carry.status.alive, stiff)
+        status = end_of_rollout(carry.status, x_new, t + dt, table[2], sc, const)
+        if discrete:  # saved, so that the step's rerun need not compute x_new (``STEP_ALIVE``)
+            status = replace(status, alive=checkpoint_name(status.alive, STEP_ALIVE))
+        new = Carry(state=hold(status.alive, x_new, carry.state), z_a=hold(status.alive, z_a_new, carry.z_a),
+                    status=status, metrics=metrics)
+        return new, (None if options.metrics_only else obs)
+
+    if discrete:
+        # every step is rerun for its residuals just before it is transposed: the forward pass saves only
+        # each step's carry, signals and alive flag (inside a scan CSE cannot merge the reruns)
+        step = jax.checkpoint(step, prevent_cse=False,
+                              policy=jax.checkpoint_policies.save_only_these_names(STEP_ALIVE))
+    return step
+
+
+def rollout(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions, sharing=Sharing()) -> Rollout:
+    """The scan over one scenario (``sc.dt`` of shape ()) or a batch-last batch (``sc.dt`` (B,))."""
+    invalid = invalid_inputs(sc, gains, const)
+    sc, gains = made_safe(sc, gains, const, invalid)
+    carry0 = _initial_carry(sc, gains, const, invalid)
+    n = sc.n_steps
+    chunk = chunk_length(n, options.save_every, options.checkpoint_every)
+    step = _step_fn(sc, gains, const, cfg, options)
+
+    def run_chunk(carry, start):
+        steps = start + jnp.arange(chunk)
+        carry, obs = jax.lax.scan(step, carry, (steps, tabulate(sc, steps, sharing)))
+        if obs is not None and options.save_every > 1:
+            obs = jax.tree_util.tree_map(lambda x: x[::options.save_every], obs)
+        return carry, obs
+
+    if options.adjoint == "discrete" and saved_step_bytes(carry0, sc, chunk, sharing) * n > STEP_REMAT_BYTES:
+        run_chunk = jax.checkpoint(run_chunk)  # the forward pass saves one carry per chunk
+    carry, trace = jax.lax.scan(run_chunk, carry0, jnp.arange(0, n, chunk))
+    if trace is not None:  # (chunks, samples per chunk, …) → (samples, …)
+        trace = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)
+    return Rollout(trace=trace, metrics=carry.metrics, status=carry.status, dt=sc.dt, save_every=options.save_every)
