@@ -7,7 +7,7 @@ tabulated time signals, the shared trigonometry and the CPU settings), with defa
 ``benchmarks/baseline.py`` extracts that commit's package from git into a temporary folder. Every
 measurement runs in a fresh subprocess (XLA flags are per process; peak RSS is per process) and
 the variants alternate, so each ratio comes from one run on one machine. The numbers go to
-results/benchmarks.json and, through ``benchmarks/render.py``, results/benchmarks.md.
+results/benchmarks.json and, through ``benchmarks/render.py``, docs/performance.md.
 """
 
 from __future__ import annotations
