@@ -14,8 +14,9 @@ from the default ``SamplerSpec`` (its stiff draws included):
 - ``simulate``: one 100 s rollout of the paper's straight line with the incipient fault;
 - the tuning gradient: 8 draws × 10⁴ steps, reverse mode through the discrete adjoint.
 
-Rates are scenario-steps per second of the second call (the first compiles); the gradient is seconds
-per call and its ratio to the forward rollout of the same batch. Writes ``--out`` atomically (``benchmarks/render.py``
+Run times are the best of several calls after the first (which compiles: ``first_call_s``); the
+gradient's ratio to the forward rollout of the same batch is the best of three alternations in one
+process. Writes ``--out`` atomically (``benchmarks/render.py``
 renders it into docs/performance.md); an existing ``--out`` is replaced only with ``--force``.
 """
 
@@ -42,16 +43,19 @@ warnings.simplefilter("ignore")
 which = sys.argv[1]
 G = u.paper_gains()
 
-def timed(fn):
+def timed(fn, calls=5):
     t0 = time.perf_counter(); jax.block_until_ready(fn()); first = time.perf_counter() - t0
-    t0 = time.perf_counter(); jax.block_until_ready(fn()); return first, time.perf_counter() - t0
+    runs = []
+    for _ in range(calls):
+        t0 = time.perf_counter(); jax.block_until_ready(fn()); runs.append(time.perf_counter() - t0)
+    return first, min(runs)
 
 def draws(n, duration):
     return u.sample_scenarios(jax.random.PRNGKey(0), n, u.SamplerSpec(duration=duration))[0]
 
 if which == "run_rollouts":
     sc = draws(1024, 10.0)
-    first, run = timed(lambda: u.run_rollouts(sc, G).max_ratio)
+    first, run = timed(lambda: u.run_rollouts(sc, G).metrics.max_ratio, calls=3)
     out = {"first_call_s": first, "run_s": run, "scenario_steps_per_s": 1024 * 1000 / run}
 elif which == "simulate_batch":
     sc = draws(64, 10.0)
@@ -71,11 +75,12 @@ else:
     raw, ref = from_gains(G), {"int_epsilon2": 20.0, "int_uc2": 4e4, "int_unsettled2": 1.0}
     grad = gradient_fn(cfg, ObjectiveWeights(), Margins())
     forward = jax.jit(lambda r, s: objective(r, s, ref, to_gains, ObjectiveWeights())[0])
-    first, run = timed(lambda: grad(raw, sc, ref))
-    _, fwd = timed(lambda: forward(raw, sc))
+    first, run = timed(lambda: grad(raw, sc, ref), calls=1)
+    _, fwd = timed(lambda: forward(raw, sc), calls=1)
     runs = []
-    for _ in range(3):
-        _, g = timed(lambda: grad(raw, sc, ref)); _, f = timed(lambda: forward(raw, sc)); runs.append(g / f)
+    for _ in range(3):  # alternating in one process: the ratio is free of the drift between processes
+        _, g = timed(lambda: grad(raw, sc, ref), calls=1); _, f = timed(lambda: forward(raw, sc), calls=1)
+        runs.append(g / f)
     out = {"first_call_s": first, "run_s": run, "forward_s": fwd, "ratio_to_forward": min(runs)}
 print("RESULT " + json.dumps(out))
 '''

@@ -159,9 +159,9 @@ def test_tiny_cli_run(tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert config["spec"]["current_amplitude"] == [0.0, 0.5] and config["spec"]["duration"] == SHORT
     data = np.load(out / "metrics.npz")
-    assert data["tsppc_max_ratio"].shape == (6,) and data["param_fault_severity"].shape == (6,)
+    assert data["tsppc/max_ratio"].shape == (6,) and data["param_fault_severity"].shape == (6,)
     assert data["budget_margin"].shape == (6,) and data["worst_k"].shape == (6, 8)
-    assert set(np.unique(data["tsppc_fine_success"])) <= {-1, 0, 1}
+    assert set(np.unique(data["tsppc/fine_success"])) <= {-1, 0, 1}
     assert data["param_current_amplitude"].max() <= 0.5
 
 

@@ -42,4 +42,4 @@ def test_two_processes_equal_one_bit_for_bit(tmp_path):
     assert sorted(one.files) == sorted(two.files)
     for name in one.files:
         np.testing.assert_array_equal(one[name], two[name], err_msg=name)
-    assert one["tsppc_int_e2"].shape == (10,)
+    assert one["tsppc/int_e2"].shape == (10,)

@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import json
 import time
+import zipfile
 from pathlib import Path
 
 import jax
@@ -26,7 +27,7 @@ from jax.flatten_util import ravel_pytree
 
 from uasnn_jax import Summary, make_gains, run_rollouts, stack_gains
 from uasnn_jax.physics import AXES
-from uasnn_jax.output import load_spec, prepare_output, result_folder, run_metadata, with_provenance, write_json, write_npz_atomic, write_text_atomic
+from uasnn_jax.output import flight_array, load_spec, prepare_output, result_folder, run_metadata, with_provenance, write_json, write_npz_atomic, write_text_atomic
 from uasnn_jax.sim import scenario_of_draw
 from uasnn_jax.studies import RESOLVE_FACTOR, TAXONOMY, Flight, first_onset
 
@@ -100,12 +101,46 @@ def _rescues_confirmed(params, indices, spec, gain_sets, kept, envelope, cap, ch
     return confirmed, len(pairs)
 
 
+def read_montecarlo_folder(source):
+    """(spec, config, arrays) of a ``uasnn montecarlo`` result folder, checked: spec.json equal to the
+    spec its config.json recorded, metrics.npz readable with the draws' and every TSPPC flight's
+    arrays, all of one length. Any problem is a ValueError naming the file."""
+    source = Path(source)
+    spec = load_spec(source / "spec.json")
+    config_path, npz_path = source / "config.json", source / "metrics.npz"
+    try:
+        config = json.loads(config_path.read_text())
+    except (OSError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{config_path}: not a readable JSON object ({exc})") from None
+    if not isinstance(config, dict) or not isinstance(config.get("flights"), list) or "spec" not in config:
+        raise ValueError(f"{config_path}: not a Monte Carlo config (expected its 'spec' and 'flights')")
+    if config["spec"] != json.loads(json.dumps(spec.to_dict())):
+        raise ValueError(f"{source / 'spec.json'}: differs from the spec recorded in {config_path}; the folder was "
+                         "edited after the run, so its metrics are not of this spec")
+    try:
+        with np.load(npz_path) as npz:
+            data = {k: np.asarray(npz[k]) for k in npz.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{npz_path}: not a readable metrics.npz ({exc})") from None
+    labels = [f.get("label") for f in config["flights"] if isinstance(f, dict) and f.get("controller") == "tsppc"]
+    needed = ["param_fault_type", "param_fault_onset", "budget_margin"]
+    try:
+        arrays = {k: data[k] for k in needed} | {f"{label} outcome": flight_array(data, label, "outcome")
+                                                 for label in labels}
+    except KeyError as exc:
+        raise ValueError(f"{npz_path}: missing array {exc}") from None
+    lengths = {k: len(v) for k, v in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"{npz_path}: arrays of different lengths {lengths}")
+    return spec, config, data
+
+
 def lost_after_onset(data, config):
     """(indices, {flight label: bool (n,)}) of the draws some TSPPC flight of a Monte Carlo result
     folder (its metrics.npz ``data`` and config.json ``config``) lost after a fault's onset within
     the budget (outcome 'after_fault')."""
     labels = [f["label"] for f in config["flights"] if f["controller"] == "tsppc"]
-    lost = {label: np.asarray(data[f"{label}_outcome"]) == AFTER_FAULT for label in labels}
+    lost = {label: flight_array(data, label, "outcome") == AFTER_FAULT for label in labels}
     return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
 
 
@@ -120,10 +155,8 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     started = run_metadata("uasnn best-of-many", source=str(source), per_centre=per_centre, seed=seed,
                            scales=list(SCALES), confirm_cap=confirm_cap,
                            margins={k: float(getattr(margins, k)) for k in ("kappa1_static", "kappa3")})
-    spec = load_spec(source / "spec.json")
-    config = json.loads((source / "config.json").read_text())
-    data = np.load(source / "metrics.npz")
-    params = {k[len("param_"):]: data[k] for k in data.files if k.startswith("param_")}
+    spec, config, data = read_montecarlo_folder(source)
+    params = {k[len("param_"):]: data[k] for k in data if k.startswith("param_")}
     indices, lost = lost_after_onset(data, config)
     centres = {f["label"]: make_gains(**f["gains"])
                for f in config["flights"] if f["controller"] == "tsppc"}
@@ -154,7 +187,7 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     result = {"source": str(source), "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
               "per_centre": per_centre, "draws": draws, "seconds": time.perf_counter() - t0,
               "saved_by_some_set": int(sum(d["rescues_confirmed_at_fine_dt"] > 0 for d in draws))}
-    with result_folder(out, force=True) as tmp:
+    with result_folder(out, force) as tmp:  # the folder prepare_output claimed
         write_json(tmp / "best_of_many.json", result)
         write_npz_atomic(tmp / "best_of_many.npz", **arrays)
         write_text_atomic(tmp / "report.md", with_provenance(_markdown(result), started))

@@ -154,7 +154,8 @@ def _best_of_many_evidence(mc, paper, raw, margins, cfg):
     """The evidence where gains could not help: every draw some flight lost after a fault's onset,
     tried with BEST_OF gain sets around the paper's and the tuned gains. Returns (sets, kept counts)."""
     codes = {label: np.asarray(outcome(s, mc.feasibility["budget_margin"], first_onset(mc.params),
-                                       mc.resolutions[label].unresolved(s.success)))
+                                       mc.resolutions[label].unresolved(s.success),
+                                       mc.resolutions[label].regardless(len(s))))
              for label, s in mc.summaries.items()}
     lost_after = np.flatnonzero(np.any([c == 3 for c in codes.values()], axis=0))
     sets = random_gain_sets(from_gains(paper, margins), margins, BEST_OF // 2, seed=1) + random_gain_sets(
@@ -163,9 +164,10 @@ def _best_of_many_evidence(mc, paper, raw, margins, cfg):
 
 
 def _write_folder(out, result, started, cfg, history, es_history, mc, flights, margins, es_raw):
-    """Every output into a temporary folder (with the training checkpoint), swapped in at the end."""
+    """Every output into a temporary folder (with the training checkpoint), swapped in at the end: the
+    folder holds only this run's checkpoint, since ``prepare_output`` claimed it before training."""
     gains = {f.label: f.gains for f in flights}
-    with result_folder(out, force=True) as tmp:
+    with result_folder(out) as tmp:
         for name in ("checkpoint.json", "checkpoint.npz"):
             shutil.copy2(out / name, tmp / name)
         provenance = dict(command="uasnn tune", seed=cfg.seed, git_revision=started["git_revision"],
@@ -199,13 +201,13 @@ def _markdown(r):
              f"`{r['config']['objective']}`, {r['seconds_per_iteration']:.1f} s per iteration "
              f"({r['train_wall_seconds']:.0f} s in all).", "",
              "## Success and fault penalty (95 % intervals)", "",
-             "| flight | success | " + " | ".join(f"success, {t}" for t in FAULT_TYPES) + " | lost after a fault's onset |",
-             "|---|---|" + "---|" * (len(FAULT_TYPES) + 1)]
+             "| flight | success | " + " | ".join(f"success, {t}" for t in FAULT_TYPES) + " | lost after a fault's onset: caused by it | lost regardless |",
+             "|---|---|" + "---|" * (len(FAULT_TYPES) + 2)]
     for label in flights:
         wb = mcs["flights"][label]["within_budget"]
         lines.append(f"| {label} | {iv(wb['success'])} | " + " | ".join(iv(wb["success_by_fault_type"][t])
                                                                          for t in FAULT_TYPES)
-                     + f" | {wb['lost_after_fault_onset']} |")
+                     + f" | {wb['lost_after_fault_onset']} | {wb['lost_after_onset_regardless']} |")
     lines += ["", "| flight | " + " | ".join(f"fault penalty, {t}" for t in FAULT_TYPES[1:]) + " |",
               "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
     lines += fault_penalty_rows({label: mcs["flights"][label] for label in flights})

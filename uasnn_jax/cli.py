@@ -37,9 +37,32 @@ def _gains(args):
     from .output.records import load_gains
 
     if getattr(args, "gains", None) is None:
+        if getattr(args, "allow_unstable_gains", False):
+            raise ValueError("--allow-unstable-gains: applies to a --gains file; the Table 4 gains satisfy (26)")
         return paper_gains(), None
-    gains, record = load_gains(args.gains)
-    return gains, record
+    return load_gains(args.gains, allow_unstable=args.allow_unstable_gains)
+
+
+SEED_LIMIT = 2**63  # a PRNG seed is a signed 64-bit integer
+
+
+def _seed(text) -> int:
+    """--seed: an integer in [0, 2⁶³) (argparse names the option in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^63), got {text!r}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^63), got {text}")
+    return value
+
+
+def gains_flight_label(path, envelope) -> str:
+    """The label of a ``--gains FILE`` flight: TSPPC at the file's gains, with its tuned envelope when it
+    has one (``tsppc@tuned_gains``, ``tsppc@tuned_gains+envelope``): "@" never appears in a controller's
+    name, so it cannot collide with a Table 4 flight."""
+    stem = "".join(c if c.isalnum() or c in "_.-" else "_" for c in Path(path).stem) or "gains"
+    return f"tsppc@{stem}" + ("+envelope" if envelope is not None else "")
 
 
 def _format_summary(s: dict) -> str:
@@ -69,9 +92,14 @@ def cmd_simulate(args) -> int:
     from .sim.rollout import simulate
     from .sim.scenario import paper_scenario
 
-    gains, _ = _gains(args)
+    gains, record = _gains(args)
     sc = paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
                         u_max=args.u_max, current_amplitude=args.current, dt=args.dt, duration=args.duration)
+    if record is not None and record.get("envelope"):  # the file's tuned envelope is what flies
+        from .studies.montecarlo import Flight
+
+        sc = Flight("gains", args.controller, gains, (record["envelope"]["k"], record["envelope"]["tf"])).scenarios(sc)
+        args.envelope = f"tuned ({args.gains})"
     t0 = time.perf_counter()
     ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))
     wall = time.perf_counter() - t0
@@ -96,7 +124,11 @@ def cmd_reproduce(args) -> int:
 
     other = {}
     if args.gains is not None:
-        other[Path(args.gains).stem] = _gains(args)[0]
+        gains, record = _gains(args)
+        if record.get("envelope"):
+            raise ValueError(f"--gains: {args.gains} carries a tuned envelope (k, t_f); the reproduction flies the "
+                             "paper's two envelope presets, so it cannot fly it (use simulate or montecarlo --gains)")
+        other[Path(args.gains).stem] = gains
     t0 = time.perf_counter()
     step = [0]
 
@@ -140,7 +172,8 @@ def cmd_montecarlo(args) -> int:
 
     flights = [Flight(c, c, paper_gains()) for c in controllers]
     if args.gains is not None:
-        flights.append(Flight(f"tsppc_{Path(args.gains).stem}", "tsppc", gains))
+        envelope = None if not record.get("envelope") else (record["envelope"]["k"], record["envelope"]["tf"])
+        flights.append(Flight(gains_flight_label(args.gains, envelope), "tsppc", gains, envelope))
 
     def progress(label, done, total, seconds):
         rate = done / seconds if seconds > 0 else float("nan")
@@ -152,7 +185,9 @@ def cmd_montecarlo(args) -> int:
                             resolve=args.resolve)
     config = run_metadata("uasnn montecarlo", n=args.n, seed=args.seed, chunk_size=args.chunk, resolve=args.resolve,
                           spec=spec.to_dict(), spec_file=args.spec, gains_file=args.gains, gains_record=record,
-                          flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains)}
+                          flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains),
+                                    "envelope": None if f.envelope is None else {"k": list(f.envelope[0]),
+                                                                                 "tf": list(f.envelope[1])}}
                                    for f in flights])
     if not writer:
         print(f"process {jax.process_index()}: done; process 0 writes {args.out}")
@@ -243,6 +278,8 @@ def _simulate_parser(sub):
     s.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
     s.add_argument("--duration", type=float, default=DURATION, help=f"horizon in s (default {DURATION:g})")
     s.add_argument("--gains", help=GAINS_HELP + " (default: Table 4)")
+    s.add_argument("--allow-unstable-gains", action="store_true",
+                   help="accept a gains file that breaks the static conditions of (26)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_common(s)
     s.set_defaults(func=cmd_simulate)
@@ -254,6 +291,8 @@ def _reproduce_parser(sub):
     r.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
     r.add_argument("--save-every", type=_positive_int, default=10, help="record every k-th step for the figures")
     r.add_argument("--gains", help=GAINS_HELP + "; its claims are added as a column beside Table 4's")
+    r.add_argument("--allow-unstable-gains", action="store_true",
+                   help="accept a gains file that breaks the static conditions of (26)")
     _add_common(r, "results/paper")
     r.set_defaults(func=cmd_reproduce)
 
@@ -261,7 +300,7 @@ def _reproduce_parser(sub):
 def _montecarlo_parser(sub):
     m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
     m.add_argument("--n", type=_positive_int, default=8192, help="scenarios per flight (default 8192)")
-    m.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
+    m.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the draws (default 0)")
     m.add_argument("--controller", default="both", choices=list(CONTROLLERS) + ["both"],
                    help="controller(s) flown with the Table 4 gains; both = tsppc and ppc")
     m.add_argument("--spec", default="fault_tolerance",
@@ -270,6 +309,8 @@ def _montecarlo_parser(sub):
     m.add_argument("--resolve", type=_non_negative_int, default=1024,
                    help="boundary draws per flight rerun at dt/5 to check the verdicts (default 1024; all if fewer)")
     m.add_argument("--gains", help=GAINS_HELP + "; flown by TSPPC as an extra flight on the same draws")
+    m.add_argument("--allow-unstable-gains", action="store_true",
+                   help="accept a gains file that breaks the static conditions of (26)")
     m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
                    help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")
     m.add_argument("--duration", type=float, help="override the spec's horizon in s")
@@ -304,7 +345,7 @@ def _tune_parser(sub):
     t.add_argument("--es-population", type=_positive_int, default=8, help="ES perturbations per iteration (default 8)")
     t.add_argument("--resolve", type=_non_negative_int, default=256,
                    help="held-out boundary draws per flight rerun at dt/5 (default 256)")
-    t.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="PRNG seed (default 0)")
     t.add_argument("--lr", type=float, default=0.05, help="peak learning rate of Adam (default 0.05)")
     t.add_argument("--duration", type=float, default=DURATION, help=f"horizon per rollout in s (default {DURATION:g})")
     t.add_argument("--mode", default="reverse", choices=["reverse", "forward"], help="autodiff mode of the gradient")
@@ -321,7 +362,7 @@ def _best_of_many_parser(sub):
                    help="a `uasnn montecarlo` result folder (its spec.json, config.json and metrics.npz)")
     b.add_argument("--sets", type=_positive_int, default=1024,
                    help="random gain sets around each of the folder's TSPPC gain sets (default 1024)")
-    b.add_argument("--seed", type=int, default=0, help="PRNG seed of the gain sets (default 0)")
+    b.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the gain sets (default 0)")
     _add_common(b, "results/best_of_many")
     b.set_defaults(func=cmd_best_of_many)
 
@@ -335,6 +376,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     prefix = f"uasnn {args.command}: error:"
     try:
+        distributed = [f"--{name.replace('_', '-')}" for name in ("num_processes", "process_id")
+                       if getattr(args, name, None) is not None]
+        if distributed and not getattr(args, "coordinator", None):
+            raise ValueError(f"{distributed[0]}: runs over several processes only with --coordinator host:port "
+                             "(or UASNN_COORDINATOR); without it the run is one process")
         if getattr(args, "coordinator", None):
             from .runtime import initialize_distributed
 
@@ -357,6 +403,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"uasnn {args.command}: interrupted; no partial result was written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        from .output.records import release_output
+
+        release_output()  # the --out folder this command claimed, whatever happened
 
 
 def run() -> None:

@@ -33,6 +33,9 @@ class Summary:
     @classmethod
     def of(cls, rollout) -> "Summary":
         """From a Rollout of one scenario or of a batch (any leading batch axes are flattened)."""
+        if not all(hasattr(rollout, name) for name in ("metrics", "status", "dt")):
+            raise TypeError(f"Summary.of: expects a Rollout (simulate, simulate_batch, run_rollouts), got "
+                            f"{type(rollout).__name__}")
         metrics, status, dt = jax.device_get((rollout.metrics, rollout.status, rollout.dt))
         batch = np.shape(metrics.max_ratio)
         rows = int(np.prod(batch)) if batch else 1

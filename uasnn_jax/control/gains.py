@@ -38,4 +38,8 @@ def paper_gains(dtype=None) -> Gains:
 def stack_gains(gain_sets) -> Gains:
     """Per-scenario gains (every field (n, 6)) from a list of n gain sets, for ``simulate_batch``
     and ``run_rollouts`` (scenario j flown with ``gain_sets[j]``)."""
+    gain_sets = list(gain_sets)
+    if not gain_sets or not all(isinstance(g, Gains) for g in gain_sets):
+        raise ValueError("stack_gains: expects a non-empty list of Gains (one per scenario), got "
+                         f"{[type(g).__name__ for g in gain_sets] or 'an empty list'}")
     return jax.tree_util.tree_map(lambda *gs: jnp.stack(gs), *gain_sets)

@@ -26,19 +26,34 @@ def budget_limits(spec):
 def flight_arrays(result: MonteCarloResult) -> dict:
     """The per-draw arrays of metrics.npz: ``param_*`` (the draws), the feasibility (``budget_margin``,
     ``budget_peak_time``, ``worst_k``) and, per flight, every Summary column, the ``outcome`` code
-    (``TAXONOMY``) and the verdict check (``fine_success``: 1/0 where rerun at dt/5, −1 elsewhere)."""
+    (``TAXONOMY``) and the verdict check (``fine_success``: 1/0 where rerun at dt/5, −1 elsewhere),
+    under ``LABEL/NAME`` (``flight_key``), so that no flight's column can overwrite another's."""
     arrays = {f"param_{k}": v for k, v in result.params.items()}
     arrays.update(result.feasibility)
     onset = first_onset(result.params)
     for label, s in result.summaries.items():
         res = result.resolutions[label]
-        arrays.update({f"{label}_{k}": v for k, v in s.columns().items()})
-        arrays[f"{label}_outcome"] = outcome(s, result.feasibility["budget_margin"], onset,
-                                             res.unresolved(s.success)).astype(np.int8)
+        arrays.update({flight_key(label, k): v for k, v in s.columns().items()})
+        arrays[flight_key(label, "outcome")] = outcome(s, result.feasibility["budget_margin"], onset,
+                                                       res.unresolved(s.success), res.regardless(len(s))).astype(np.int8)
         fine = np.full(len(s), -1, np.int8)
         fine[res.rerun] = res.fine_success
-        arrays[f"{label}_fine_success"] = fine
+        arrays[flight_key(label, "fine_success")] = fine
     return arrays
+
+
+def flight_key(label, name) -> str:
+    """The key of flight ``label``'s array ``name`` in metrics.npz (labels hold no "/")."""
+    return f"{label}/{name}"
+
+
+def flight_array(data, label, name):
+    """Flight ``label``'s array ``name`` from a metrics.npz, in this layout or the earlier
+    ``LABEL_NAME`` one; a KeyError names what is missing."""
+    for key in (flight_key(label, name), f"{label}_{name}"):
+        if key in data:
+            return np.asarray(data[key])
+    raise KeyError(f"{flight_key(label, name)} (flight {label!r} has no {name!r} array)")
 
 
 def write_montecarlo(result: MonteCarloResult, out, config: dict, force=False):
@@ -85,18 +100,28 @@ def _pct(r):
     return f"{r['rate']:.4f} [{lo:.4f}, {hi:.4f}] (n = {r['n']})"
 
 
+def _never_started(stats) -> list:
+    """A line when some draws' faults begin only after the horizon: they count as no-fault draws."""
+    never = max(st["faults_never_started"] for st in stats["flights"].values())
+    if not never:
+        return []
+    return [f"{never} draw(s) have faults that begin only after the horizon: they count as no-fault draws in "
+            "every statistic below (no verdict on a fault that never started).", ""]
+
+
 def render_report(stats: dict, result: MonteCarloResult) -> str:
     """report.md: the within-budget headline, the fault penalty, the paired tests, the outcomes."""
     w = stats["within_budget_share"]
     lines = [f"# Monte Carlo: n = {result.n} draws per flight, seed {result.seed}", "",
              f"Within the thrust budget (margin ≥ 0): {_pct(w)}.", "",
+             *_never_started(stats),
              "## Success on the within-budget draws, by fault type", "",
-             "| flight | " + " | ".join(FAULT_TYPES) + " | lost after a fault's onset |",
-             "|---|" + "---|" * (len(FAULT_TYPES) + 1)]
+             "| flight | " + " | ".join(FAULT_TYPES) + " | lost after a fault's onset: caused by it | lost regardless |",
+             "|---|" + "---|" * (len(FAULT_TYPES) + 2)]
     for label, st in stats["flights"].items():
         wb = st["within_budget"]
         lines.append(f"| {label} | " + " | ".join(_pct(wb["success_by_fault_type"][t]) for t in FAULT_TYPES)
-                     + f" | {wb['lost_after_fault_onset']} |")
+                     + f" | {wb['lost_after_fault_onset']} | {wb['lost_after_onset_regardless']} |")
     lines += ["", "## Fault penalty (no-fault success − success with the fault; within budget, Newcombe 95 %)", "",
               "| flight | " + " | ".join(FAULT_TYPES[1:]) + " |", "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
     lines += fault_penalty_rows(stats["flights"])

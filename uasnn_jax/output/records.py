@@ -3,11 +3,14 @@ atomically; gains and sampler-spec files read back.
 
 Every command writes its outputs into a temporary folder beside the target and renames it into
 place only when all files are written (``result_folder``); an existing non-empty result folder is
-replaced only with ``force``. ``prepare_output`` checks the location before any compute starts.
+replaced only with ``force``. ``prepare_output`` checks the location before any compute starts and
+claims it: one run at a time writes a folder (a lock file beside it), so two concurrent runs into one
+``--out`` cannot both report success.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
 import datetime
@@ -101,16 +104,14 @@ def _describe(folder: Path) -> str:
 
 
 def prepare_output(target, force=False) -> Path:
-    """Check before any compute that ``target`` can receive a result folder: refuse an existing
-    non-empty folder without ``force`` (saying what is there), a path under a file, and a parent
-    that cannot be written. Returns the target as a Path."""
+    """Check before any compute that ``target`` can receive a result folder, and claim it for this
+    process: refuse an existing non-empty folder without ``force`` (saying what is there), a path under
+    a file, a parent that cannot be written, and a folder another live run has claimed
+    (``claim_output``). Returns the target as a Path."""
     target = Path(target)
     for parent in [target, *target.parents]:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"--out {target}: {parent} is a file, not a folder")
-    if target.exists() and any(target.iterdir()) and not force:
-        raise ValueError(f"--out {target}: the folder already holds results ({_describe(target)}); pass --force "
-                         f"to replace them, or choose another --out (move the folder away to keep it)")
     parent = target.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -119,31 +120,114 @@ def prepare_output(target, force=False) -> Path:
         os.unlink(probe)
     except OSError as exc:
         raise ValueError(f"--out {target}: cannot write in {parent} ({exc.strerror or exc})") from None
+    claim_output(target)
+    if target.exists() and any(target.iterdir()) and not force and target.resolve() not in _fresh:
+        release_output(target)
+        raise ValueError(f"--out {target}: the folder already holds results ({_describe(target)}); pass --force "
+                         f"to replace them, or choose another --out (move the folder away to keep it)")
+    _fresh.add(target.resolve())  # what this run finds or writes there from now on is its own
     return target
+
+
+# --- one run per output folder ------------------------------------------------------------------
+_claims: dict = {}  # resolved target -> its lock file, for the folders this process has claimed
+_fresh: set = set()  # targets this process checked: later writes there are its own
+
+
+def _lock_path(target: Path) -> Path:
+    return target.parent / f".{target.name}.lock"
+
+
+def _lock_owner(lock: Path):
+    """(pid, host) written in a lock file, or None when it cannot be read."""
+    try:
+        pid, host = lock.read_text().split()[:2]
+        return int(pid), host
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def claim_output(target):
+    """Make this process the only run writing ``target``: create ``.NAME.lock`` beside it exclusively
+    (O_EXCL), holding this process's id and host. A lock whose process on this host is gone is taken
+    over; a live one (or one from another host) is refused with one line. Released by
+    ``release_output`` (``result_folder`` does it when the folder is in place, the CLI when a command
+    ends)."""
+    target = Path(target)
+    key = target.resolve()
+    if key in _claims:
+        return
+    lock = _lock_path(target)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _lock_owner(lock)
+            if owner is not None and owner[1] == platform.node() and not _alive(owner[0]):
+                with contextlib.suppress(OSError):
+                    os.unlink(lock)  # a run that died without releasing it
+                continue
+            who = f"process {owner[0]} on {owner[1]}" if owner else "another run"
+            raise ValueError(f"--out {target}: {who} is writing this folder ({lock} exists); wait for it to end "
+                             "or choose another --out") from None
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{os.getpid()} {platform.node()}\n")
+        _claims[key] = lock
+        return
+    raise ValueError(f"--out {target}: could not claim {lock}")
+
+
+def release_output(target=None):
+    """Give up the claim on ``target`` (every claim of this process when None)."""
+    keys = list(_claims) if target is None else [Path(target).resolve()]
+    for key in keys:
+        lock = _claims.pop(key, None)
+        _fresh.discard(key)
+        owner = None if lock is None else _lock_owner(lock)
+        if owner is not None and owner[0] == os.getpid():
+            with contextlib.suppress(OSError):
+                os.unlink(lock)
+
+
+atexit.register(release_output)
 
 
 @contextlib.contextmanager
 def result_folder(target, force=False):
     """Yield a temporary folder beside ``target``; when the block ends without error, the folder
     replaces ``target`` in one rename (the old one is removed only then). On any error or
-    interruption the temporary folder is removed and ``target`` is left as it was."""
+    interruption the temporary folder is removed and ``target`` is left as it was. The folder is
+    claimed for this process (``prepare_output``) until it is in place."""
     target = prepare_output(target, force)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
     try:
-        yield tmp
-        if interrupt_requested():  # an interrupt that native code swallowed: the results may be partial
-            raise KeyboardInterrupt
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if target.exists():
-        old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
-        os.rmdir(old)
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
+        try:
+            yield tmp
+            if interrupt_requested():  # an interrupt that native code swallowed: the results may be partial
+                raise KeyboardInterrupt
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        old = None
+        if target.exists():
+            old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
+            os.rmdir(old)
+            os.replace(target, old)
+        os.replace(tmp, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        release_output(target)
 
 
 # --- provenance -------------------------------------------------------------------------------
@@ -231,9 +315,54 @@ def _read_json(path, what):
         raise ValueError(f"{what} {path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
 
 
-def load_gains(path, dtype=None):
-    """(Gains, record) from a gains file (the ``tuned_gains.json`` that ``uasnn tune`` writes),
-    validated like any gains. The envelope of a record is in ``record["envelope"]`` (or None)."""
+RECORD_KEYS = frozenset({"format", "version", "gains", "envelope", "provenance"})
+LEGACY_KEYS = frozenset(GAIN_NAMES) | {"envelope_k", "envelope_tf"}
+
+
+def _numbers(path, name, value):
+    """A gain or envelope entry: one number or 6 (one per axis), real numbers only (not true, not "0.5")."""
+    items = value if isinstance(value, list) else [value]
+    if not items or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
+        raise ValueError(f"gains file {path}: {name} must be a number or a list of 6 numbers, got {value!r}"[:300])
+    arr = np.asarray(items, dtype=float)
+    if arr.shape not in ((1,), (6,)):
+        raise ValueError(f"gains file {path}: {name} has {arr.size} numbers, expected 6 (one per axis)")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"gains file {path}: {name} must be finite, got {value!r}")
+    return np.broadcast_to(arr, (6,))
+
+
+def _envelope_of(path, env):
+    """The tuned envelope of a gains file: None, or {"k": 6 numbers > 0, "tf": 6 numbers > 0}."""
+    if env is None:
+        return None
+    if not isinstance(env, dict) or set(env) != {"k", "tf"}:
+        raise ValueError(f"gains file {path}: envelope must be null or {{\"k\": [...], \"tf\": [...]}} (the k and "
+                         f"t_f of (5), 6 each), got {env!r}"[:300])
+    out = {name: _numbers(path, f"envelope.{name}", env[name]) for name in ("k", "tf")}
+    for name, arr in out.items():
+        if np.any(arr <= 0):
+            raise ValueError(f"gains file {path}: envelope.{name} must be > 0, got {arr.tolist()}")
+    return out
+
+
+def check_static_conditions(gains, where):
+    """(26)'s conditions that do not depend on the trajectory: κ₁'s static part λ_min(P K₂) − ½ λ_max(P)²
+    > 0 and κ₃ = λ_min(K₃) − ½ λ_max(K₄)² − ½ > 0 (docs/model.md §7)."""
+    from ..control.lyapunov import kappa1_static, kappa3
+
+    for name, value, text in (("kappa1_static", float(kappa1_static(gains)), "λ_min(P K₂) − ½ λ_max(P)² > 0"),
+                              ("kappa3", float(kappa3(gains)), "λ_min(K₃) − ½ λ_max(K₄)² − ½ > 0")):
+        if not value > 0:
+            raise ValueError(f"{where}: the gains break (26): {text} fails ({name} = {value:.4g}); pass "
+                             "--allow-unstable-gains to fly them deliberately")
+
+
+def load_gains(path, dtype=None, allow_unstable=False):
+    """(Gains, record) from a gains file (the ``tuned_gains.json`` that ``uasnn tune`` writes), one
+    schema validated strictly: no unknown keys, real numbers where numbers are expected, an envelope
+    that is null or 6 positive k and t_f, gains valid as any gains and, unless ``allow_unstable``,
+    satisfying (26)'s static conditions. The envelope is in ``record["envelope"]`` (or None)."""
     import jax.numpy as jnp
 
     data = _read_json(path, "gains file")
@@ -242,29 +371,33 @@ def load_gains(path, dtype=None):
     if data.get("format") == GAINS_FORMAT:
         if data.get("version") != GAINS_VERSION:
             raise ValueError(f"gains file {path}: version {data.get('version')!r}, this code reads {GAINS_VERSION}")
-        values, record = data.get("gains"), data
+        unknown = sorted(set(data) - RECORD_KEYS)
+        values, env = data.get("gains"), data.get("envelope")
     else:  # the flat layout written before the format had a version: {lam: [...], …}
+        unknown = sorted(set(data) - LEGACY_KEYS)
         values = {k: data[k] for k in GAIN_NAMES if k in data}
         env = {"k": data["envelope_k"], "tf": data["envelope_tf"]} if "envelope_k" in data else None
-        record = {"format": "legacy", "gains": values, "envelope": env, "provenance": {}}
-    missing = [k for k in GAIN_NAMES if not isinstance(values, dict) or k not in values]
-    if missing:
-        raise ValueError(f"gains file {path}: missing gains {missing} (expected {list(GAIN_NAMES)})")
+    if unknown:
+        raise ValueError(f"gains file {path}: unknown keys {unknown} (a gains file holds "
+                         f"{sorted(RECORD_KEYS)})")
+    if not isinstance(values, dict):
+        raise ValueError(f"gains file {path}: gains must be an object of {list(GAIN_NAMES)}")
+    missing, extra = [k for k in GAIN_NAMES if k not in values], sorted(set(values) - set(GAIN_NAMES))
+    if missing or extra:
+        raise ValueError(f"gains file {path}: " + (f"missing gains {missing}" if missing else f"unknown gains {extra}")
+                         + f" (expected exactly {list(GAIN_NAMES)})")
     dtype = dtype or jnp.result_type(float)
-    arrays = {}
-    for k in GAIN_NAMES:
-        try:
-            arr = np.asarray(values[k], dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"gains file {path}: gains.{k} is not a list of numbers") from None
-        if arr.shape not in ((), (6,)):
-            raise ValueError(f"gains file {path}: gains.{k} has shape {arr.shape}, expected 6 numbers (one per axis)")
-        arrays[k] = jnp.broadcast_to(jnp.asarray(arr, dtype), (6,))
-    gains = Gains(**arrays)
+    gains = Gains(**{k: jnp.asarray(_numbers(path, f"gains.{k}", values[k]), dtype) for k in GAIN_NAMES})
+    envelope = _envelope_of(path, env)
     try:
         check_gains(gains)
     except ValueError as exc:
         raise ValueError(f"gains file {path}: {exc}") from None
+    if not allow_unstable:
+        check_static_conditions(gains, f"gains file {path}")
+    record = dict(data) if data.get("format") == GAINS_FORMAT else {"format": "legacy", "gains": values,
+                                                                    "provenance": {}}
+    record["envelope"] = None if envelope is None else {k: v.tolist() for k, v in envelope.items()}
     return gains, record
 
 

@@ -153,3 +153,17 @@ def check_batching(scenario, gains, batched: bool):
     if not batched and shape:
         raise ValueError(f"simulate: expects one scenario; got a batch of shape {shape} (use simulate_batch with "
                          "shared gains, or jax.vmap(simulate) for per-scenario gains)")
+    check_gains_arrays(gains, like=scenario.dt, who=who)
+
+
+def check_gains_arrays(gains, like, who):
+    """Every gain an array (a list would be six pytree leaves, not one) of the scenario's float dtype."""
+    dtype = jnp.result_type(like)
+    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+        value = getattr(gains, name)
+        if not hasattr(value, "dtype"):
+            raise TypeError(f"{who}: gains.{name} is a {type(value).__name__}, not an array; build gains with "
+                            "make_gains(...) or pass jnp.asarray values")
+        if jnp.result_type(value) != dtype:
+            raise TypeError(f"{who}: gains.{name} is {jnp.result_type(value)} but the scenario is {dtype}; use "
+                            f"gains of the scenario's dtype (e.g. paper_gains({dtype.name}))")

@@ -25,6 +25,7 @@ import time
 import jax
 import numpy as np
 
+from .checks import check_gains_arrays
 from .rollout import rollout_batch_unchecked
 from .signals import Sharing
 from .validation import check_gains, check_scenario
@@ -51,6 +52,29 @@ def is_writer() -> bool:
     return jax.process_index() == 0
 
 
+def _checked(scenarios, gains, chunk_size, devices):
+    """Validate ``run_rollouts``' inputs once, before any chunk runs: (batch size, devices to use)."""
+    from .scenario import Scenario
+
+    if not isinstance(scenarios, Scenario) or np.ndim(scenarios.dt) != 1:
+        raise ValueError("run_rollouts: scenarios must be a batched Scenario with one leading axis "
+                         "(sample_scenarios, stack_scenarios); use simulate for one scenario")
+    check_scenario(scenarios)
+    n = int(np.shape(scenarios.dt)[0])
+    check_gains(gains, batch=n)
+    check_gains_arrays(gains, like=scenarios.dt, who="run_rollouts")
+    if not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
+    devices = list(devices if devices is not None else jax.local_devices())
+    if not devices:
+        raise ValueError("devices: an empty list; pass None (every local device) or some of jax.local_devices()")
+    foreign = [d for d in devices if d.process_index != jax.process_index()]
+    if foreign:
+        raise ValueError(f"devices: {len(foreign)} of them belong to other processes; pass this process's "
+                         "jax.local_devices() (each process runs its own share of the chunks)")
+    return n, devices
+
+
 def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progress=None):
     """The metrics-only rollouts of a batched Scenario, concatenated on the host (numpy leaves).
 
@@ -60,19 +84,10 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     ``devices``: this process's devices to use (default every local device). ``progress(done,
     total, seconds)`` is called as this process's chunks complete. With several processes
     (``jax.distributed``) each runs its share of the chunks and every process gets all metrics."""
-    check_scenario(scenarios)
-    n = int(np.shape(scenarios.dt)[0])
-    check_gains(gains, batch=n)
-    if not (isinstance(chunk_size, int) and chunk_size >= 1):
-        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
+    n, devices = _checked(scenarios, gains, chunk_size, devices)
     host = jax.device_get(scenarios)
     per_scenario = np.ndim(gains.lam) == 2
     gains_host = jax.device_get(gains) if per_scenario else None
-    devices = list(devices if devices is not None else jax.local_devices())
-    foreign = [d for d in devices if d.process_index != jax.process_index()]
-    if foreign:
-        raise ValueError(f"devices: {len(foreign)} of them belong to other processes; pass this process's "
-                         "jax.local_devices() (each process runs its own share of the chunks)")
     # a batch smaller than a chunk per device is split across the devices (rounded up to a multiple of
     # CHUNK_ALIGN, so that nearby sizes, e.g. two flights' dt/5 reruns, share one compiled program)
     per_device = -(-n // (len(devices) * jax.process_count()))

@@ -24,6 +24,9 @@ from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS, fault_profile, fault_s
 from ..physics.vehicle import nominal_vehicle
 from .scenario import DT, build_scenario, n_steps_of
 
+MIN_PERIOD_STEPS = 10  # a sampled current's period spans at least this many steps
+
+
 @dataclasses.dataclass(frozen=True)
 class SamplerSpec:
     """Ranges of the sampled quantities (uniform on each interval unless said).
@@ -87,6 +90,14 @@ class SamplerSpec:
             value = tuple(getattr(self, name))
             if not value or set(value) - set(known):
                 fail(name, f"must be a non-empty subset of {list(known)}")
+            if len(set(value)) != len(value):  # a repeated entry would silently reweight the draw
+                fail(name, "must not repeat an entry (each is drawn with equal probability)")
+        for name in ("current_phase", "current_heading"):
+            if max(abs(v) for v in getattr(self, name)) > 2 * math.pi:
+                fail(name, "must lie in [−2π, 2π] (an angle in radians)")
+        if _is_number(self.dt) and self.current_period[0] < MIN_PERIOD_STEPS * self.dt:
+            fail("current_period", f"must be ≥ {MIN_PERIOD_STEPS} dt = {MIN_PERIOD_STEPS * self.dt:g} s (the current "
+                 "must be resolved by the step)")
         if self.envelope not in ENVELOPE_PRESETS:
             fail("envelope", f"must be one of {sorted(ENVELOPE_PRESETS)}")
         if not (_is_number(self.u_max) and self.u_max > 0):

@@ -40,12 +40,60 @@ class Flight:
         return replace(scenarios, envelope=replace(env, k=k, tf=tf))
 
 
+# what a Monte Carlo holds per draw (the batched scenario, its draws and its thrust budget, on the host
+# and on the device) and per draw and flight (metrics, status, derived columns, the records written)
+BYTES_PER_DRAW = 16_384
+BYTES_PER_DRAW_AND_FLIGHT = 2_048
+STUDY_MEMORY_SHARE = 0.5  # of the machine's memory
+PLANNING_RATE = 3e5  # scenario-steps per second on a 2-core CPU, for the run-time estimate only
+LONGEST_RUN_S = 7 * 86_400
+
+
+def check_study_size(n, spec, flights):
+    """Refuse, before any compute, a study whose arrays would not fit in ``STUDY_MEMORY_SHARE`` of the
+    machine's memory or that would run for more than a week, with the estimate and the ways out."""
+    from ..sim.checks import machine_memory
+
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n: must be a positive integer, got {n!r}")
+    need = n * (BYTES_PER_DRAW + flights * BYTES_PER_DRAW_AND_FLIGHT)
+    limit = STUDY_MEMORY_SHARE * machine_memory()
+    hours = n * spec.n_steps * flights * 1.1 / PLANNING_RATE / 3600  # the dt/5 reruns add about a tenth
+    ways = ("run it as several studies of smaller --n with different --seed values, or over several machines "
+            "(--coordinator, --num-processes)")
+    if limit and need > limit:
+        raise ValueError(f"--n {n}: the study would hold about {need / 2**30:.1f} GiB, above "
+                         f"{STUDY_MEMORY_SHARE:.0%} of this machine's {machine_memory() / 2**30:.1f} GiB "
+                         f"(and run for about {hours:.3g} h); {ways}")
+    if hours * 3600 > LONGEST_RUN_S:
+        raise ValueError(f"--n {n}: the study would run for about {hours / 24:.3g} days at "
+                         f"{PLANNING_RATE:.0e} scenario-steps/s; {ways}")
+
+
+LABEL_CHARACTERS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.@-+")
+
+
+def check_flight_labels(flights):
+    """Every flight's label unique, non-empty and free of "/" (the separator of ``metrics.npz``'s
+    per-flight arrays): results are keyed by label, so two flights with one label would overwrite
+    each other."""
+    seen = set()
+    for f in flights:
+        if not f.label or not set(f.label) <= LABEL_CHARACTERS:
+            raise ValueError(f"flights: label {f.label!r} must be non-empty letters, digits and _ . @ - +")
+        if f.label in seen:
+            raise ValueError(f"flights: two flights are labelled {f.label!r}; every flight needs its own label")
+        seen.add(f.label)
+
+
 def default_flights(gains=None):
     gains = gains if gains is not None else paper_gains()
     return (Flight("tsppc", "tsppc", gains), Flight("ppc", "ppc", gains))
 
 
-TAXONOMY = ("kept", "beyond_budget", "before_fault", "after_fault", "unresolved")  # outcome codes 0–4
+# outcome codes 0–5; "after_fault": lost after a fault's onset within the budget while the same draw without
+# its faults (the fault-free twin) is kept, so the fault caused the loss; "lost_regardless": the twin is lost too
+TAXONOMY = ("kept", "beyond_budget", "before_fault", "after_fault", "unresolved", "lost_regardless")
 BOUNDARY_RATIO = 0.95  # a kept rollout with max |e|/ρ above this is a boundary draw
 RESOLVE_FACTOR = 5  # the verdict check reruns at dt / RESOLVE_FACTOR
 SEVERITY_BANDS = (0.0, 0.25, 0.5, 0.75, 1.0 + 1e-9)
@@ -59,11 +107,19 @@ class Resolution:
     rerun: np.ndarray  # (r,) indices of the draws rerun (all boundary draws, or a stratified sample)
     fine_success: np.ndarray  # (r,) bool: the verdict at dt_fine
     dt_fine: float
+    twins: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, int))  # draws flown without faults
+    twin_success: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
 
     def unresolved(self, coarse_success) -> np.ndarray:
         """(n,) bool: rerun, and the verdict changed."""
         out = np.zeros(len(coarse_success), bool)
         out[self.rerun] = self.fine_success != np.asarray(coarse_success)[self.rerun]
+        return out
+
+    def regardless(self, n) -> np.ndarray:
+        """(n,) bool: flown again without its faults (``fault_free``), and lost all the same."""
+        out = np.zeros(n, bool)
+        out[self.twins] = ~self.twin_success
         return out
 
 
@@ -87,6 +143,13 @@ def first_onset(params) -> np.ndarray:
     return np.minimum(on1, on2)
 
 
+def fault_type_flown(params, horizon) -> np.ndarray:
+    """(n,) each draw's fault type as flown: 0 (no fault) where no fault began within the horizon, so
+    that a fault that never started is never counted as tolerated, nor in a fault penalty."""
+    kind = np.asarray(params["fault_type"])
+    return np.where(first_onset(params) < horizon, kind, 0)
+
+
 def boundary_draws(s: Summary) -> np.ndarray:
     """Rollouts whose verdict a finer step could change: lost, or kept close to the band."""
     return ~s.success | (np.asarray(s.metrics.max_ratio) > BOUNDARY_RATIO)
@@ -106,14 +169,39 @@ def stratified_sample(rng, strata, eligible, size) -> np.ndarray:
     return np.sort(np.concatenate(picked))
 
 
-def outcome(s: Summary, margin, onset, unresolved) -> np.ndarray:
+def outcome(s: Summary, margin, onset, unresolved, regardless=None) -> np.ndarray:
     """(n,) the ``TAXONOMY`` code of every rollout: unresolved (the finer step changed the
     verdict) first, then kept, beyond the budget (margin < 0), lost before any fault's onset
-    (initial transient, or no fault at all), lost after an onset within the budget."""
+    (initial transient, or no fault at all), lost after an onset within the budget: caused by the
+    fault, or lost regardless where ``regardless`` ((n,) bool: the fault-free twin was lost too)."""
     ok = s.success
     t_end = np.asarray(s.status.t_end, float)
     code = np.where(ok, 0, np.where(margin < 0, 1, np.where(t_end < onset, 2, 3)))
+    if regardless is not None:
+        code = np.where((code == 3) & regardless, 5, code)
     return np.where(unresolved, 4, code)
+
+
+def fault_free(params: dict, index) -> dict:
+    """The draws ``index`` of ``params`` with their faults removed and everything else the same
+    (current, model error, start, trajectory): the counterfactual twins of an attribution."""
+    twin = {k: np.asarray(v)[index] for k, v in params.items()}
+    for prefix in ("fault_", "second_fault_"):
+        twin[f"{prefix}type"] = np.zeros_like(twin[f"{prefix}type"])
+        twin[f"{prefix}severity"] = np.zeros_like(twin[f"{prefix}severity"])
+    return twin
+
+
+def _attribute(s, params, feasible, resolution, spec, flight, run):
+    """Fly every draw the flight lost after a fault's onset within the budget again without its
+    faults (``fault_free``); returns the resolution with the twins' verdicts."""
+    code = outcome(s, feasible["budget_margin"], first_onset(params), resolution.unresolved(s.success))
+    twins = np.flatnonzero(code == 3)
+    if not twins.size:
+        return resolution
+    build = functools.partial(scenario_of_draw, spec=spec, controller=flight.controller)
+    part = flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in fault_free(params, twins).items()}))
+    return dataclasses.replace(resolution, twins=twins, twin_success=run(part))
 
 
 def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=None, chunk_size=CHUNK_SIZE, devices=None,
@@ -125,6 +213,8 @@ def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=No
 
     ``progress(label, done, total, seconds)`` is called after every chunk."""
     flights = tuple(flights or default_flights())
+    check_flight_labels(flights)
+    check_study_size(n, spec, len(flights))
     key = jax.random.PRNGKey(seed)
     fine_spec = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
     summaries, wall, resolutions, drawn, feasible = {}, {}, {}, {}, None
@@ -155,7 +245,11 @@ def run_montecarlo(n=4096, seed=0, spec: SamplerSpec = SamplerSpec(), flights=No
                                                     progress(label, d, t, s))
             fine_success = Summary.of(run_rollouts(part, f.gains, chunk_size=chunk_size, devices=devices,
                                                    progress=report)).success
-        resolutions[f.label] = Resolution(boundary, rerun, fine_success, fine_spec.dt)
+        run = lambda part, label=f"{f.label} without faults": Summary.of(run_rollouts(
+            part, f.gains, chunk_size=chunk_size, devices=devices,
+            progress=None if progress is None else (lambda d, t, s_: progress(label, d, t, s_)))).success
+        resolutions[f.label] = _attribute(s, params, feasible, Resolution(boundary, rerun, fine_success, fine_spec.dt),
+                                          spec, f, run)
         wall[f.label] = time.perf_counter() - t0
     return MonteCarloResult(n, seed, spec, flights, {k: np.asarray(v) for k, v in params.items()}, summaries, wall,
                             feasible, resolutions)
@@ -169,17 +263,20 @@ def _counts(code, mask):
     return {name: int((mask & (code == i)).sum()) for i, name in enumerate(TAXONOMY)}
 
 
-def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution) -> dict:
+def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution, horizon=np.inf) -> dict:
     """One flight: its outcome taxonomy (per fault type, thruster and severity band), the success
     rate per fault type on the within-budget draws with the fault penalty (no-fault rate minus the
-    type's rate, Newcombe interval), the verdict check, and percentiles of the continuous metrics."""
+    type's rate, Newcombe interval), the verdict check, and percentiles of the continuous metrics.
+    A draw whose faults all begin at or after ``horizon`` (s) counts as a no-fault draw everywhere
+    (``fault_type_flown``); ``faults_never_started`` says how many there were."""
     ok = s.success
-    kind = np.asarray(params["fault_type"])
+    kind = fault_type_flown(params, horizon)
+    never = int(np.sum((np.asarray(params["fault_type"]) > 0) & (kind == 0)))
     thr = np.asarray(params["fault_thruster"])
     band = _band_of(np.asarray(params["fault_severity"], float))
     within = margin >= 0
     unresolved = resolution.unresolved(ok)
-    code = outcome(s, margin, first_onset(params), unresolved)
+    code = outcome(s, margin, first_onset(params), unresolved, resolution.regardless(len(ok)))
     rerun_ok = ok[resolution.rerun]
     agree = resolution.fine_success == rerun_ok
     by_type, penalty = {}, {}
@@ -193,13 +290,15 @@ def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution) 
     lo_hi = lambda j: f"[{SEVERITY_BANDS[j]:g}, {min(SEVERITY_BANDS[j + 1], 1.0):g}]"
     return {
         "n": len(s),
+        "faults_never_started": never,
         "success": rate(ok),
         "within_budget": {
             "n": int(within.sum()),
             "success": rate(ok[within]),
             "success_by_fault_type": by_type,
             "fault_penalty": penalty,
-            "lost_after_fault_onset": int((code == 3).sum()),
+            "lost_after_fault_onset": int((code == 3).sum()),  # caused by the fault: the twin is kept
+            "lost_after_onset_regardless": int(((code == 5) & within).sum()),  # the twin is lost too
         },
         "outcomes": _counts(code, np.ones_like(ok)),
         "outcomes_by_fault_type": {t: _counts(code, kind == i) for i, t in enumerate(FAULT_TYPES)},
@@ -229,7 +328,7 @@ def study_statistics(result: MonteCarloResult) -> dict:
     pair of flights (all draws, and the within-budget draws: paired counts and exact McNemar)."""
     margin = result.feasibility["budget_margin"]
     within = margin >= 0
-    stats = {label: flight_statistics(s, result.params, margin, result.resolutions[label])
+    stats = {label: flight_statistics(s, result.params, margin, result.resolutions[label], result.spec.duration)
              for label, s in result.summaries.items()}
     labels = list(result.summaries)
     ok = {label: s.success for label, s in result.summaries.items()}
@@ -240,4 +339,4 @@ def study_statistics(result: MonteCarloResult) -> dict:
 
 
 __all__ = ["Flight", "MonteCarloResult", "Resolution", "TAXONOMY", "default_flights", "run_montecarlo",
-           "flight_statistics", "study_statistics", "first_onset", "boundary_draws", "outcome", "stratified_sample"]
+           "flight_statistics", "study_statistics", "first_onset", "fault_type_flown", "fault_free", "boundary_draws", "outcome", "stratified_sample"]
