@@ -197,3 +197,23 @@ def test_best_of_many_checks_the_folder_it_reads(tmp_path):
     np.savez(src / "metrics.npz", param_fault_type=np.zeros(3), budget_margin=np.zeros(3))
     with pytest.raises(ValueError, match=r"metrics.npz: missing array"):
         read_montecarlo_folder(src)
+
+
+def test_result_folders_honour_the_umask_and_file_errors_name_the_file(tmp_path):
+    from uasnn_jax.output.records import result_folder
+
+    old = os.umask(0o022)
+    try:
+        with result_folder(tmp_path / "r") as tmp:
+            (tmp / "a.txt").write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "r").stat().st_mode & 0o777 == 0o755
+    binary = tmp_path / "b.json"
+    binary.write_bytes(b"\xff\xfe\x00\x81")
+    with pytest.raises(ValueError, match=r"gains file .*b.json: not a text file"):
+        load_gains(binary)
+    deep = tmp_path / "d.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=r"gains file .*d.json: nested too deeply"):
+        load_gains(deep)

@@ -202,6 +202,14 @@ def release_output(target=None):
 atexit.register(release_output)
 
 
+def _honour_umask(folder: Path):
+    """A result folder (made by ``mkdtemp``, which gives 0700) gets the permissions a plain ``mkdir``
+    would give it under this process's umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(folder, 0o777 & ~mask)
+
+
 @contextlib.contextmanager
 def result_folder(target, force=False):
     """Yield a temporary folder beside ``target``; when the block ends without error, the folder
@@ -218,6 +226,7 @@ def result_folder(target, force=False):
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        _honour_umask(tmp)
         old = None
         if target.exists():
             old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
@@ -309,10 +318,14 @@ def _read_json(path, what):
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ValueError(f"{what} {path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {path}: not a text file (not UTF-8)") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{what} {path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except RecursionError:
+        raise ValueError(f"{what} {path}: nested too deeply to be a {what}") from None
 
 
 RECORD_KEYS = frozenset({"format", "version", "gains", "envelope", "provenance"})
