@@ -24,8 +24,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import replace, simulate_batch
-from uasnn_jax.sim import initial_envelope_ratio
+from uasnn_jax import simulate_batch
+from uasnn_jax.sim import initial_envelope_ratio, with_envelope as scenario_with_envelope
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,10 +60,7 @@ def with_envelope(scenarios, raw):
     """Scenarios with the envelope's k and t_f from ``raw`` when those are trained."""
     if raw.log_k is None:
         return scenarios
-    env = scenarios.envelope
-    env = replace(env, k=jnp.broadcast_to(jnp.exp(raw.log_k), env.k.shape),
-                  tf=jnp.broadcast_to(jnp.exp(raw.log_tf), env.tf.shape))
-    return replace(scenarios, envelope=env)
+    return scenario_with_envelope(scenarios, jnp.exp(raw.log_k), jnp.exp(raw.log_tf))
 
 
 def batch_metrics(scenarios, gains, checkpoint_every=None, mu2=10.0):

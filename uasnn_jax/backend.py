@@ -21,7 +21,7 @@ backend each reduces to the plain operation:
 
 - ``outside_small_loop_kernels(counter)``: keep a loop (and every loop around it) out of the
   small-loop kernels, where the reverse-mode step's batch-wide loops run slower than op by op.
-- ``select_column(hit, part, whole)``: put one gathered scenario back into its batch by a select,
+- ``select_column(whole, part, hit)``: put one gathered scenario back into its batch by a select,
   never a scatter (XLA:CPU's fusion emitter mis-compiles a scatter inside a ``cond`` with
   multi-output fusion on).
 
@@ -120,8 +120,9 @@ def outside_small_loop_kernels(counter):
     return jnp.sort(jnp.stack([counter, counter]))[0]
 
 
-def select_column(hit, part, whole):
+def select_column(whole, part, hit):
     """``whole`` with the batch column(s) ``hit`` (bool, the batch's shape) taken from ``part``, leaf
     by leaf (``part`` holds one gathered scenario, broadcast along the batch): a select, not a scatter,
-    on every backend, since XLA:CPU mis-compiles a scatter inside a ``cond`` with multi-output fusion on."""
+    since XLA:CPU mis-compiles a scatter inside a ``cond`` with multi-output fusion on. The argument
+    order is ``sim.stepping.each_stiff``'s merge."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(hit, b, a), whole, part)

@@ -96,9 +96,9 @@ def cmd_simulate(args) -> int:
     sc = paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
                         u_max=args.u_max, current_amplitude=args.current, dt=args.dt, duration=args.duration)
     if record is not None and record.get("envelope"):  # the file's tuned envelope is what flies
-        from .studies.montecarlo import Flight
+        from .sim.scenario import with_envelope
 
-        sc = Flight("gains", args.controller, gains, (record["envelope"]["k"], record["envelope"]["tf"])).scenarios(sc)
+        sc = with_envelope(sc, record["envelope"]["k"], record["envelope"]["tf"])
         args.envelope = f"tuned ({args.gains})"
     t0 = time.perf_counter()
     ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))

@@ -120,18 +120,17 @@ def prepare_output(target, force=False) -> Path:
         os.unlink(probe)
     except OSError as exc:
         raise ValueError(f"--out {target}: cannot write in {parent} ({exc.strerror or exc})") from None
+    ours = target.resolve() in _claims  # claimed and checked earlier: what is there now is this run's own
     claim_output(target)
-    if target.exists() and any(target.iterdir()) and not force and target.resolve() not in _fresh:
+    if not ours and not force and target.exists() and any(target.iterdir()):
         release_output(target)
         raise ValueError(f"--out {target}: the folder already holds results ({_describe(target)}); pass --force "
                          f"to replace them, or choose another --out (move the folder away to keep it)")
-    _fresh.add(target.resolve())  # what this run finds or writes there from now on is its own
     return target
 
 
 # --- one run per output folder ------------------------------------------------------------------
 _claims: dict = {}  # resolved target -> its lock file, for the folders this process has claimed
-_fresh: set = set()  # targets this process checked: later writes there are its own
 
 
 def _lock_path(target: Path) -> Path:
@@ -192,7 +191,6 @@ def release_output(target=None):
     keys = list(_claims) if target is None else [Path(target).resolve()]
     for key in keys:
         lock = _claims.pop(key, None)
-        _fresh.discard(key)
         owner = None if lock is None else _lock_owner(lock)
         if owner is not None and owner[0] == os.getpid():
             with contextlib.suppress(OSError):

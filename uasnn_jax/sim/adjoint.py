@@ -25,10 +25,10 @@ import jax.numpy as jnp
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
 from .._pytree import pytree_dataclass
-from ..backend import outside_small_loop_kernels
 from ..physics.linalg import carries_batch
 from .integrator import axpy, rk4_tableau
-from .stepping import BLOCK, each_stiff, replace_column, substeps
+from ..backend import outside_small_loop_kernels, select_column
+from .stepping import BLOCK, each_stiff, substeps
 
 
 def _tree(fn, *trees, is_leaf=None):
@@ -104,7 +104,7 @@ def _forward(f, signals_at, count_of, t, x, dt, table4, params):
     x_new, aux, plain_states = _plain_step(f, t, x, dt, table4, params)
     n = count_of(aux, params)
     run = lambda g: substeps(f, signals_at, g(t), g(x), g(dt), g(params), g(n))
-    return each_stiff(n > 1, run, replace_column, x_new), aux, n, plain_states
+    return each_stiff(n > 1, run, select_column, x_new), aux, n, plain_states
 
 
 def _values(tree):

@@ -27,6 +27,7 @@ import numpy as np
 
 from .checks import check_gains_arrays
 from .rollout import rollout_batch_unchecked
+from .scenario import Scenario
 from .signals import Sharing
 from .validation import check_gains, check_scenario
 
@@ -54,8 +55,6 @@ def is_writer() -> bool:
 
 def _checked(scenarios, gains, chunk_size, devices):
     """Validate ``run_rollouts``' inputs once, before any chunk runs: (batch size, devices to use)."""
-    from .scenario import Scenario
-
     if not isinstance(scenarios, Scenario) or np.ndim(scenarios.dt) != 1:
         raise ValueError("run_rollouts: scenarios must be a batched Scenario with one leading axis "
                          "(sample_scenarios, stack_scenarios); use simulate for one scenario")

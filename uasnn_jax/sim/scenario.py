@@ -167,3 +167,11 @@ def stack_scenarios(scenarios):
     if len(steps) != 1:
         raise ValueError(f"stack_scenarios: all scenarios need the same n_steps, got {sorted(steps)}")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
+
+
+def with_envelope(scenarios, k, tf):
+    """``scenarios`` (one or a batch) flown with the envelope's k and t_f of (5) given per axis (6 each,
+    broadcast to every scenario) in place of their preset's: a tuned envelope."""
+    env = scenarios.envelope
+    k, tf = (jnp.broadcast_to(jnp.asarray(v, env.k.dtype), env.k.shape) for v in (k, tf))
+    return replace(scenarios, envelope=replace(env, k=k, tf=tf))

@@ -135,11 +135,6 @@ def each_stiff(stiff, run, merge, init):
     return jax.lax.cond(jnp.any(stiff), rounds, lambda: init)
 
 
-def replace_column(acc, part, hit):
-    """``each_stiff``'s merge for states: the scenario's column replaced by its sub-stepped state."""
-    return select_column(hit, part, acc)
-
-
 def rk4_substepped(f, signals_at, count_of, t, x, dt, table, params):
     """The forward rollout's step: one RK4 step of dt for the whole batch on ``table`` = (sig(t),
     sig(t + dt/2), sig(t + dt)), then each scenario with n = ``count_of(aux, params)`` > 1 taken again
@@ -148,4 +143,4 @@ def rk4_substepped(f, signals_at, count_of, t, x, dt, table, params):
     x_new, aux = rk4_step(lambda tt, xx, sg: f(tt, xx, sg, params), t, x, dt, table)
     n = count_of(aux, params)
     sub = jax.checkpoint(lambda t_, x_, dt_, p_, n_: substeps(f, signals_at, t_, x_, dt_, p_, n_))
-    return each_stiff(n > 1, lambda g: sub(g(t), g(x), g(dt), g(params), g(n)), replace_column, x_new), aux
+    return each_stiff(n > 1, lambda g: sub(g(t), g(x), g(dt), g(params), g(n)), select_column, x_new), aux

@@ -17,8 +17,8 @@ from ..analysis.summary import Summary
 from ..control.gains import Gains, paper_gains
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
 from ..sim.runner import CHUNK_SIZE, run_rollouts
-from .._pytree import replace
 from ..sim.sampling import SamplerSpec, sample_scenarios, scenario_of_draw
+from ..sim.scenario import with_envelope
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,11 +33,7 @@ class Flight:
 
     def scenarios(self, scenarios):
         """``scenarios`` with this flight's envelope (unchanged without one)."""
-        if self.envelope is None:
-            return scenarios
-        env = scenarios.envelope
-        k, tf = (jnp.broadcast_to(jnp.asarray(v, env.k.dtype), env.k.shape) for v in self.envelope)
-        return replace(scenarios, envelope=replace(env, k=k, tf=tf))
+        return scenarios if self.envelope is None else with_envelope(scenarios, *self.envelope)
 
 
 # what a Monte Carlo holds per draw (the batched scenario, its draws and its thrust budget, on the host
