@@ -8,7 +8,7 @@ import pytest
 from uasnn_jax import paper_gains, paper_scenario, simulate
 from uasnn_jax.physics import kinematics
 from uasnn_jax.sim.closed_loop import LoopState, closed_loop_rhs, loop_constants
-from uasnn_jax.control.controller import apply_input_matrix, auxiliary_update, input_matrix
+from uasnn_jax.control.controller import ObserverState, apply_input_matrix, auxiliary_update, input_matrix
 from uasnn_jax.physics.kinematics import attitude
 from uasnn_jax.physics.vehicle import mass_matrix
 
@@ -70,16 +70,16 @@ def test_observer_identity_along_a_rollout(trajectory, fault):
     const = loop_constants(sc)
     for k in (1, 10, 25, 55):
         t = ro.t[k]
-        z_a = ro.z_a[k]
+        z_a = ro.law.z_a[k]
         nu = ro.nu[k]
         # the identity holds at every state: use the recorded (η, ν) with probe observer states
         z_D = jnp.linspace(-0.3, 0.4, 6)
         I_s = jnp.linspace(0.2, -0.1, 6)
-        x = LoopState(ro.eta[k], nu, z_D, I_s)
+        x = LoopState(ro.eta[k], nu, ObserverState(z_D, I_s))
         f = lambda tt, xx: closed_loop_rhs(tt, xx, z_a, sc, gains, const)
         x_dot, out = f(t, x)
-        D_hat_of = lambda tt, xx: f(tt, xx)[1].D_hat
+        D_hat_of = lambda tt, xx: f(tt, xx)[1].law.D_hat
         _, D_hat_dot = jax.jvp(D_hat_of, (t, x), (jnp.ones_like(t), x_dot))
-        L = gains.K1 * out.r
-        expected = L * (out.D - out.D_hat) + gains.P * out.s
+        L = gains.K1 * out.law.r
+        expected = L * (out.D - out.law.D_hat) + gains.P * out.law.s
         np.testing.assert_allclose(np.asarray(D_hat_dot), np.asarray(expected), rtol=1e-7, atol=1e-7)

@@ -79,6 +79,7 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
     import numpy as np
 
     from uasnn_jax import Summary
+    from uasnn_jax.control.controller import TSPPCMetrics
     from uasnn_jax.sim import Metrics, Status
 
     n = len(max_ratio)
@@ -87,11 +88,12 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
         n_valid=np.full(n, 10000.0), t_last=np.full(n, 99.99), max_ratio=np.asarray(max_ratio, float),
         max_ratio_after_onset=np.asarray(max_ratio, float),
         min_signed_ratio=vec([[0.1]]), last_unsettled=vec(last_unsettled), int_unsettled2=np.zeros(n), final_abs_error=vec(final),
-        saturated_steps=np.zeros(n), observer_sq=vec(observer_sq), disturbance_sq=vec(disturbance_sq),
-        observer_n=np.full(n, 8000.0), kappa1_min=np.full(n, 0.05), kappa2_min=np.full(n, 0.5),
-        kappa3=np.full(n, 0.095), stiffness=np.full(n, 1.4), stiff_since=np.full(n, np.inf),
-        ratio_when_stiff=np.zeros(n), substepped_steps=np.zeros(n), za_norm_max=np.full(n, 0.002),
-        int_epsilon2=np.ones(n), int_e2=np.ones(n), int_uc2=np.ones(n), int_du2=np.zeros(n))
+        saturated_steps=np.zeros(n), disturbance_sq=vec(disturbance_sq),
+        observer_n=np.full(n, 8000.0), stiffness=np.full(n, 1.4), stiff_since=np.full(n, np.inf),
+        ratio_when_stiff=np.zeros(n), substepped_steps=np.zeros(n),
+        int_epsilon2=np.ones(n), int_e2=np.ones(n), int_uc2=np.ones(n), int_du2=np.zeros(n),
+        law=TSPPCMetrics(observer_sq=vec(observer_sq), kappa1_min=np.full(n, 0.05), kappa2_min=np.full(n, 0.5),
+                         kappa3=np.full(n, 0.095), za_norm_max=np.full(n, 0.002)))
     violated = np.asarray(violated, bool)
     status = Status(alive=~violated, invalid=np.zeros(n, bool), violated=violated, singular=np.zeros(n, bool), diverged=np.zeros(n, bool),
                     t_end=np.where(violated, 50.0, np.inf), axis_out=np.zeros((n, 6), bool))

@@ -46,14 +46,14 @@ def test_trace_fields_and_za_never_grows(straight_incipient):
     sc, rollout = straight_incipient
     ro = rollout.trace
     n = sc.n_steps
-    for name in ("t", "eta", "nu", "eta_d", "e", "rho", "u", "u_c", "D", "D_hat", "z_a", "k_fault"):
-        arr = np.asarray(getattr(ro, name))
+    for name in ("t", "eta", "nu", "eta_d", "e", "rho", "u", "u_c", "D", "law.D_hat", "law.z_a", "k_fault"):
+        arr = np.asarray(ro.law.D_hat if name == "law.D_hat" else ro.law.z_a if name == "law.z_a" else getattr(ro, name))
         assert arr.shape[0] == n and np.all(np.isfinite(arr)), name
-    norms = np.linalg.norm(np.asarray(ro.z_a), axis=1)
+    norms = np.linalg.norm(np.asarray(ro.law.z_a), axis=1)
     assert np.all(np.diff(norms) <= 1e-15) and norms[0] == pytest.approx(2e-3)
     assert np.all(np.abs(np.asarray(ro.u_c)) <= 60.0 + 1e-9)
     np.testing.assert_allclose(np.asarray(ro.e), np.asarray(ro.eta - ro.eta_d))
-    np.testing.assert_allclose(np.asarray(ro.D_hat[0]), 0.0, atol=1e-12)  # z_D(0) = −K₁ s(0)
+    np.testing.assert_allclose(np.asarray(ro.law.D_hat[0]), 0.0, atol=1e-12)  # z_D(0) = −K₁ s(0)
 
 
 def test_literal_current_fails_cleanly():
@@ -144,7 +144,7 @@ def test_structure_of_arrays_batch_equals_one_by_one(n=6):
         one = u.simulate(jax.tree_util.tree_map(lambda x: x[i], batch), sets[i], save_every=10)
         assert_trees_close(jax.tree_util.tree_map(lambda x: x[i], (soa.trace, soa.metrics, soa.status)),
                            (one.trace, one.metrics, one.status), rtol=1e-10, atol=1e-12)
-    assert len({float(m) for m in soa.metrics.kappa3}) == n  # each scenario ran under its own gains
+    assert len({float(m) for m in soa.metrics.law.kappa3}) == n  # each scenario ran under its own gains
 
 
 @pytest.mark.slow  # the tuning tests cover step remat too: forward mode (no remat) = reverse with remat

@@ -146,7 +146,7 @@ def test_stiff_start_warns_and_the_first_passage_is_recorded():
     the band the error was then (the initial ratio, computed independently)."""
     sc = short(fault="abrupt")
     stiff = u.replace(GAINS, K2=GAINS.K2 * 0 + 1e4)
-    with pytest.warns(RuntimeWarning, match=r"stiffness indicator dt·r·max gain is 2\d\d at t = 0, past RK4's"):
+    with pytest.warns(RuntimeWarning, match=r"stiffness indicator is 2\d\d at t = 0, past RK4's"):
         m = u.simulate(sc, stiff, metrics_only=True).metrics
     assert float(m.stiff_since) == 0.0
     assert float(m.ratio_when_stiff) == pytest.approx(float(u.sim.initial_envelope_ratio(sc)), rel=1e-12)
@@ -161,7 +161,7 @@ def test_batched_and_unbatched_mix_ups_say_what_was_expected():
         u.simulate(batch, GAINS)
     with pytest.raises(ValueError, match=r"simulate_batch: expects a batch.*got one scenario.*use simulate"):
         u.simulate_batch(sc, GAINS)
-    with pytest.raises(ValueError, match=r"simulate: gains must be a Gains.*got list"):
+    with pytest.raises(ValueError, match=r"simulate: gains must be a controller.*got list"):
         u.simulate(sc, [1.0] * 6)
 
 
@@ -183,9 +183,9 @@ def test_trace_memory_is_estimated_and_guarded(monkeypatch):
     sc = short(duration=0.5)
     trace = u.simulate(sc, GAINS, save_every=5).trace
     real = sum(np.asarray(leaf).size for leaf in jax.tree_util.tree_leaves(trace)) * 8
-    assert checks.trace_bytes(sc, save_every=5) == real
+    assert checks.trace_bytes(sc, GAINS, save_every=5) == real
     monkeypatch.setattr(checks, "machine_memory", lambda: 2 * real - 8)
     with pytest.raises(ValueError, match=r"trace: recording 10 samples.*save_every.*metrics_only=True.*run_rollouts"):
         u.simulate(sc, GAINS, save_every=5)
-    checks.check_trace_memory(sc, save_every=10, metrics_only=False)  # half the samples fit
-    checks.check_trace_memory(sc, save_every=5, metrics_only=True)  # no trace: nothing to guard
+    checks.check_trace_memory(sc, GAINS, save_every=10, metrics_only=False)  # half the samples fit
+    checks.check_trace_memory(sc, GAINS, save_every=5, metrics_only=True)  # no trace: nothing to guard

@@ -139,7 +139,7 @@ def lost_after_onset(data, config):
     """(indices, {flight label: bool (n,)}) of the draws some TSPPC flight of a Monte Carlo result
     folder (its metrics.npz ``data`` and config.json ``config``) lost after a fault's onset within
     the budget (outcome 'after_fault')."""
-    labels = [f["label"] for f in config["flights"] if f["controller"] == "tsppc"]
+    labels = [f["label"] for f in config["flights"] if f["controller"] == "tsppc" and f.get("law", "tsppc") == "tsppc"]
     lost = {label: flight_array(data, label, "outcome") == AFTER_FAULT for label in labels}
     return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
 
@@ -159,7 +159,7 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     params = {k[len("param_"):]: data[k] for k in data if k.startswith("param_")}
     indices, lost = lost_after_onset(data, config)
     centres = {f["label"]: make_gains(**f["gains"])
-               for f in config["flights"] if f["controller"] == "tsppc"}
+               for f in config["flights"] if f["controller"] == "tsppc" and f.get("law", "tsppc") == "tsppc"}
     sets, labels = gain_family(centres, per_centre, margins=margins, seed=seed)
     print(f"{len(indices)} draws lost after a fault's onset × {len(sets)} gain sets", flush=True)
 
@@ -173,7 +173,7 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
         shape = (len(indices), len(sets))
         kept = s.success.reshape(shape)
         after = np.asarray(s.metrics.max_ratio_after_onset).reshape(shape)
-        kappa = np.minimum(np.minimum(s.metrics.kappa1_min, s.metrics.kappa2_min), s.metrics.kappa3).reshape(shape)
+        kappa = np.minimum(np.minimum(s.metrics.law.kappa1_min, s.metrics.law.kappa2_min), s.metrics.law.kappa3).reshape(shape)
         saturation = np.asarray(s.saturation_fraction).reshape(shape)
         print(f"confirming rescues at dt/{RESOLVE_FACTOR} (at most {confirm_cap} per draw)", flush=True)
         confirmed, rerun = _rescues_confirmed(params, indices, spec, sets, kept, None, confirm_cap, chunk_size,

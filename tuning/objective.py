@@ -24,7 +24,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from uasnn_jax import simulate_batch
+from uasnn_jax import Gains, simulate_batch
 from uasnn_jax.sim import initial_envelope_ratio, with_envelope as scenario_with_envelope
 
 
@@ -57,8 +57,9 @@ OBJECTIVES = {
 
 
 def with_envelope(scenarios, raw):
-    """Scenarios with the envelope's k and t_f from ``raw`` when those are trained."""
-    if raw.log_k is None:
+    """Scenarios with the envelope's k and t_f from ``raw`` when those are trained (a baseline's raw
+    parameters have none)."""
+    if getattr(raw, "log_k", None) is None:
         return scenarios
     return scenario_with_envelope(scenarios, jnp.exp(raw.log_k), jnp.exp(raw.log_tf))
 
@@ -84,6 +85,14 @@ def envelope_excess(max_ratio, start_ratio):
     return jax.nn.relu(max_ratio - start_ratio) / (1.0 - start_ratio)
 
 
+def _kappa_penalty(metrics, w: ObjectiveWeights):
+    """relu(m − κ₁,min)² + relu(m − κ₂,min)² for TSPPC; 0 for a law (26) says nothing about."""
+    law = metrics.law
+    if not hasattr(law, "kappa1_min"):
+        return jnp.zeros_like(metrics.max_ratio)
+    return jax.nn.relu(w.kappa_margin - law.kappa1_min) ** 2 + jax.nn.relu(w.kappa_margin - law.kappa2_min) ** 2
+
+
 def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = ObjectiveWeights(), stiffness=None):
     """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum.
 
@@ -101,8 +110,7 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
         # reaches the draws that are lost after a fault, where a clipped barrier would be flat
         "fault": -jnp.log1p(-jnp.clip(metrics.max_ratio_after_onset, 0.0, 1.0) / (1.0 + FAULT_EPS)),
         "settle": metrics.int_unsettled2 / reference["int_unsettled2"],
-        "kappa": jax.nn.relu(w.kappa_margin - metrics.kappa1_min) ** 2
-        + jax.nn.relu(w.kappa_margin - metrics.kappa2_min) ** 2,
+        "kappa": _kappa_penalty(metrics, w),
         "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
     }
     total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
@@ -125,7 +133,8 @@ def objective(raw, scenarios, reference, to_gains, w: ObjectiveWeights = Objecti
     scenarios = with_envelope(scenarios, raw)
     metrics = batch_metrics(scenarios, gains, checkpoint_every, w.mu2)
     start = jax.vmap(initial_envelope_ratio)(scenarios)
-    terms, total = scenario_losses(metrics, reference, start, w, nominal_stiffness(gains, scenarios))
+    stiffness = nominal_stiffness(gains, scenarios) if isinstance(gains, Gains) else None  # else the rollout's own
+    terms, total = scenario_losses(metrics, reference, start, w, stiffness)
     return aggregate(total, w), (terms, total, metrics)
 
 

@@ -223,8 +223,8 @@ def train(cfg: TuneConfig, out, *, weights=None, margins=Margins(), resume=False
         record = {
             "iteration": it, "loss": float(value), "mean_loss": float(jnp.mean(total)),
             **{f"term_{k}": float(jnp.mean(v)) for k, v in terms.items()},
-            "kappa1_min": float(jnp.min(metrics.kappa1_min)), "kappa2_min": float(jnp.min(metrics.kappa2_min)),
-            "kappa3": float(metrics.kappa3[0]), "stiffness_max": float(jnp.max(metrics.stiffness)),
+            "kappa1_min": float(jnp.min(metrics.law.kappa1_min)), "kappa2_min": float(jnp.min(metrics.law.kappa2_min)),
+            "kappa3": float(metrics.law.kappa3[0]), "stiffness_max": float(jnp.max(metrics.stiffness)),
             "max_ratio": float(jnp.max(metrics.max_ratio)),
             "grad_norm": float(optax.tree.norm(g)), "seconds": time.perf_counter() - t0,
         }

@@ -57,12 +57,49 @@ def _seed(text) -> int:
     return value
 
 
-def gains_flight_label(path, envelope) -> str:
-    """The label of a ``--gains FILE`` flight: TSPPC at the file's gains, with its tuned envelope when it
-    has one (``tsppc@tuned_gains``, ``tsppc@tuned_gains+envelope``): "@" never appears in a controller's
-    name, so it cannot collide with a Table 4 flight."""
+def gains_flight_label(path, envelope, law="tsppc") -> str:
+    """The label of a ``--gains FILE`` flight: the file's law at its gains, with its tuned envelope when
+    it has one (``tsppc@tuned_gains``, ``tsppc@tuned_gains+envelope``, ``pid@tuned_gains``): "@" never
+    appears in a controller's name, so it cannot collide with a flight at the default gains."""
     stem = "".join(c if c.isalnum() or c in "_.-" else "_" for c in Path(path).stem) or "gains"
-    return f"tsppc@{stem}" + ("+envelope" if envelope is not None else "")
+    return f"{law}@{stem}" + ("+envelope" if envelope is not None else "")
+
+
+BASELINES = ("pid", "smc")  # laws without an envelope of their own: they fly the "tsppc" scenarios
+
+
+def _controllers(text):
+    """--controller of montecarlo: names of ``CONTROLLERS`` or ``BASELINES``, comma-separated (or both)."""
+    names = ["tsppc", "ppc"] if text == "both" else [c.strip() for c in text.split(",")]
+    known = list(CONTROLLERS) + list(BASELINES)
+    for name in names:
+        if name not in known:
+            raise argparse.ArgumentTypeError(f"unknown controller {name!r}; choose from {', '.join(known)} "
+                                             "(comma-separated) or both")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a controller is named twice in {text!r}")
+    return tuple(names)
+
+
+def _default_flight(name):
+    """A flight at a law's default gains: Table 4 for the TSPPC/PPC variants, the untuned defaults of a
+    baseline (tune it with ``uasnn tune --controller``, fly the file with --gains)."""
+    from .control import paper_gains, pid_gains, smc_gains
+    from .studies.montecarlo import Flight
+
+    if name in BASELINES:
+        return Flight(name, "tsppc", {"pid": pid_gains, "smc": smc_gains}[name]())
+    return Flight(name, name, paper_gains())
+
+
+def _gains_flight(path, allow_unstable):
+    from .output.records import load_gains
+    from .studies.montecarlo import Flight
+
+    gains, record = load_gains(path, allow_unstable=allow_unstable)
+    law = record.get("controller", "tsppc")
+    envelope = None if not record.get("envelope") else (record["envelope"]["k"], record["envelope"]["tf"])
+    return Flight(gains_flight_label(path, envelope, law), "tsppc", gains, envelope), record
 
 
 def _format_summary(s: dict) -> str:
@@ -77,10 +114,11 @@ def _format_summary(s: dict) -> str:
         "final |e|              " + "  ".join(f"{a}:{fmt(v)}" for a, v in zip(AXES, s["final_abs_error"])),
         f"saturation fraction    {fmt(s['saturation_fraction'])}",
         f"observer RMS / D RMS   {fmt(s['observer_relative'])}  (t ≥ 20 s)",
-        f"κ₁ min, κ₂ min, κ₃     {fmt(s['kappa1_min'])}, {fmt(s['kappa2_min'])}, {fmt(s['kappa3'])}",
         f"stiffness              {fmt(s['stiffness'])}",
-        f"max ‖z_a‖              {fmt(s['za_norm_max'])}",
     ]
+    if "kappa1_min" in s:  # TSPPC's own: the κ's of (26) and the auxiliary system
+        lines += [f"κ₁ min, κ₂ min, κ₃     {fmt(s['kappa1_min'])}, {fmt(s['kappa2_min'])}, {fmt(s['kappa3'])}",
+                  f"max ‖z_a‖              {fmt(s['za_norm_max'])}"]
     return "\n".join(lines)
 
 
@@ -128,6 +166,9 @@ def cmd_reproduce(args) -> int:
         if record.get("envelope"):
             raise ValueError(f"--gains: {args.gains} carries a tuned envelope (k, t_f); the reproduction flies the "
                              "paper's two envelope presets, so it cannot fly it (use simulate or montecarlo --gains)")
+        if record.get("controller", "tsppc") != "tsppc":
+            raise ValueError(f"--gains: {args.gains} holds {record['controller']!r} gains; the reproduction flies "
+                             "TSPPC and PPC (fly a baseline with simulate or montecarlo --gains)")
         other[Path(args.gains).stem] = gains
     t0 = time.perf_counter()
     step = [0]
@@ -156,7 +197,8 @@ def cmd_montecarlo(args) -> int:
 
     from .output.montecarlo import write_montecarlo
     from .output.records import load_spec, prepare_output, pytree_to_dict, run_metadata
-    from .studies.montecarlo import Flight, run_montecarlo
+    from .control import law_name
+    from .studies.montecarlo import run_montecarlo
 
     from .sim.runner import is_writer
 
@@ -166,14 +208,14 @@ def cmd_montecarlo(args) -> int:
     spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
     overrides = {k: v for k, v in (("duration", args.duration), ("u_max", args.u_max)) if v is not None}
     spec = dataclasses.replace(spec, **overrides)
-    gains, record = _gains(args)
-    controllers = ("tsppc", "ppc") if args.controller == "both" else (args.controller,)
-    from .control.gains import paper_gains
-
-    flights = [Flight(c, c, paper_gains()) for c in controllers]
-    if args.gains is not None:
-        envelope = None if not record.get("envelope") else (record["envelope"]["k"], record["envelope"]["tf"])
-        flights.append(Flight(gains_flight_label(args.gains, envelope), "tsppc", gains, envelope))
+    if args.allow_unstable_gains and not args.gains:
+        raise ValueError("--allow-unstable-gains: applies to a --gains file; the Table 4 gains satisfy (26)")
+    flights = [_default_flight(c) for c in args.controller]
+    records = []
+    for path in args.gains or ():
+        flight, record = _gains_flight(path, args.allow_unstable_gains)
+        flights.append(flight)
+        records.append(record)
 
     def progress(label, done, total, seconds):
         rate = done / seconds if seconds > 0 else float("nan")
@@ -184,8 +226,9 @@ def cmd_montecarlo(args) -> int:
     result = run_montecarlo(args.n, args.seed, spec, flights, chunk_size=args.chunk, progress=progress,
                             resolve=args.resolve)
     config = run_metadata("uasnn montecarlo", n=args.n, seed=args.seed, chunk_size=args.chunk, resolve=args.resolve,
-                          spec=spec.to_dict(), spec_file=args.spec, gains_file=args.gains, gains_record=record,
-                          flights=[{"label": f.label, "controller": f.controller, "gains": pytree_to_dict(f.gains),
+                          spec=spec.to_dict(), spec_file=args.spec, gains_files=args.gains or [], gains_records=records,
+                          flights=[{"label": f.label, "controller": f.controller, "law": law_name(f.gains),
+                                    "gains": pytree_to_dict(f.gains),
                                     "envelope": None if f.envelope is None else {"k": list(f.envelope[0]),
                                                                                  "tf": list(f.envelope[1])}}
                                    for f in flights])
@@ -209,15 +252,35 @@ def cmd_tune(args) -> int:
     from tuning.report import tune_study
     from tuning.train import TuneConfig
 
+    if args.controller != "tsppc":
+        _refuse_for_baseline(args)
     cfg = TuneConfig(iterations=args.iterations, batch=args.batch, heldout=args.heldout, seed=args.seed,
                      learning_rate=args.lr, duration=args.duration, mode=args.mode,
                      tune_envelope=args.tune_envelope, spec_preset=args.spec,
                      objective=args.objective or ("settling" if args.tune_envelope else "fault_tolerance"),
                      within_budget=not args.all_draws)
+    if args.controller != "tsppc":
+        from tuning.baselines import tune_baseline_study
+
+        tune_baseline_study(args.controller, cfg, out=args.out, force=args.force, resolve=args.resolve)
+        return 0
     tune_study(cfg, out=args.out, resume=args.resume, force=args.force, es=ESConfig(population=args.es_population,
                                                                                      seed=args.seed),
                baseline=not args.no_baseline, resolve=args.resolve)
     return 0
+
+
+# the options of `uasnn tune` that are TSPPC's own: the baselines have no envelope of their own, no ES
+# comparison, no forward-mode run and no checkpoint to resume
+TSPPC_TUNE_OPTIONS = {"tune_envelope": ("--tune-envelope", False), "mode": ("--mode", "reverse"),
+                      "resume": ("--resume", False), "no_baseline": ("--no-baseline", False),
+                      "es_population": ("--es-population", 8)}
+
+
+def _refuse_for_baseline(args):
+    for name, (flag, default) in TSPPC_TUNE_OPTIONS.items():
+        if getattr(args, name) != default:
+            raise ValueError(f"{flag}: applies to --controller tsppc only, not to {args.controller}")
 
 
 def cmd_best_of_many(args) -> int:
@@ -301,14 +364,17 @@ def _montecarlo_parser(sub):
     m = sub.add_parser("montecarlo", help="sampled faults, model error, currents: success rates")
     m.add_argument("--n", type=_positive_int, default=8192, help="scenarios per flight (default 8192)")
     m.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the draws (default 0)")
-    m.add_argument("--controller", default="both", choices=list(CONTROLLERS) + ["both"],
-                   help="controller(s) flown with the Table 4 gains; both = tsppc and ppc")
+    m.add_argument("--controller", default=("tsppc", "ppc"), type=_controllers,
+                   help="controllers flown at their default gains, comma-separated: the TSPPC/PPC variants "
+                        f"({', '.join(CONTROLLERS)}) at Table 4's, the baselines ({', '.join(BASELINES)}) at their "
+                        "untuned defaults; both = tsppc,ppc (the default)")
     m.add_argument("--spec", default="fault_tolerance",
                    help="sampler ranges: a preset (fault_tolerance, wide) or a JSON/TOML file of SamplerSpec fields, "
                         "e.g. a result folder's spec.json (default fault_tolerance)")
     m.add_argument("--resolve", type=_non_negative_int, default=1024,
                    help="boundary draws per flight rerun at dt/5 to check the verdicts (default 1024; all if fewer)")
-    m.add_argument("--gains", help=GAINS_HELP + "; flown by TSPPC as an extra flight on the same draws")
+    m.add_argument("--gains", action="append", help=GAINS_HELP + " (or `uasnn tune --controller pid|smc`), "
+                   "flown by its law as an extra flight on the same draws; repeat for several")
     m.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
     m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
@@ -330,6 +396,9 @@ def _tune_parser(sub):
     from tuning.objective import OBJECTIVES  # the CLI sits on top of the library and of tuning/
 
     t = sub.add_parser("tune", help="gradient gain tuning under the Lyapunov conditions (26)")
+    t.add_argument("--controller", default="tsppc", choices=["tsppc", *BASELINES],
+                   help="the law tuned: tsppc (under (26)), or a baseline (pid, smc: positive gains on the log "
+                        "scale, the same objective and draws; write to their own --out)")
     t.add_argument("--iterations", type=_positive_int, default=200, help="optimiser iterations (default 200)")
     t.add_argument("--batch", type=_positive_int, default=32, help="training scenarios per iteration (default 32)")
     t.add_argument("--heldout", type=_positive_int, default=4096,

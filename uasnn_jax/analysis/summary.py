@@ -95,16 +95,22 @@ class Summary:
         n = np.asarray(self.metrics.n_valid, dtype=float)
         return _ratio(np.asarray(self.metrics.saturated_steps, dtype=float), n)
 
+    def _observer_sq(self) -> np.ndarray:
+        """(n, 6) Σ (D − D̂)² of a law with an observer (TSPPC's ``observer_sq``); NaN for one without."""
+        sq = getattr(self.metrics.law, "observer_sq", None)
+        return np.full((len(self), 6), np.nan) if sq is None else np.asarray(sq, dtype=float)
+
     @property
     def observer_rms_axis(self) -> np.ndarray:
-        """(n, 6): RMS of D − D̂ per axis over the valid steps after the observer window's start."""
+        """(n, 6): RMS of D − D̂ per axis over the valid steps after the observer window's start (NaN for a
+        law without a disturbance estimate)."""
         n = np.asarray(self.metrics.observer_n, dtype=float)[:, None]
-        return np.sqrt(_ratio(np.asarray(self.metrics.observer_sq, dtype=float), n))
+        return np.sqrt(_ratio(self._observer_sq(), n))
 
     @property
     def observer_rms(self) -> np.ndarray:
         n = 6 * np.asarray(self.metrics.observer_n, dtype=float)
-        return np.sqrt(_ratio(np.asarray(self.metrics.observer_sq, dtype=float).sum(axis=1), n))
+        return np.sqrt(_ratio(self._observer_sq().sum(axis=1), n))
 
     @property
     def disturbance_rms(self) -> np.ndarray:
@@ -118,8 +124,12 @@ class Summary:
 
     # --- records --------------------------------------------------------------------------
     def columns(self) -> dict:
-        """{name: array} of every metric, status field and derived quantity (for NPZ files)."""
-        out = {f.name: np.asarray(getattr(self.metrics, f.name)) for f in dataclasses.fields(Metrics)}
+        """{name: array} of every metric (the controller's own, ``Metrics.law``, by their names), status
+        field and derived quantity (for NPZ files)."""
+        out = {f.name: np.asarray(getattr(self.metrics, f.name)) for f in dataclasses.fields(Metrics) if f.name != "law"}
+        law = self.metrics.law
+        if law is not None:
+            out.update({f.name: np.asarray(getattr(law, f.name)) for f in dataclasses.fields(law)})
         out.update({f.name: np.asarray(getattr(self.status, f.name)) for f in dataclasses.fields(Status)})
         out.update({name: np.asarray(getattr(self, name)) for name in DERIVED})
         return out

@@ -1,4 +1,4 @@
-"""Controller and observer gains (Table 4), per-axis diagonals, and the static checks."""
+"""Controller and observer gains (Table 4), per-axis diagonals: the TSPPC/PPC controller."""
 
 from __future__ import annotations
 
@@ -6,14 +6,16 @@ import jax
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
+from .controller import PrescribedPerformance
 
 # Table 4 (each times I₆)
 PAPER_GAINS = dict(lam=0.125, P=0.1, K1=0.5, K2=0.8, K3=0.6, K4=0.1)
 
 
 @pytree_dataclass
-class Gains:
-    """λ, P, K₁ … K₄ of (18), (23)–(25) as per-axis diagonals, each (6,)."""
+class Gains(PrescribedPerformance):
+    """λ, P, K₁ … K₄ of (18), (23)–(25) as per-axis diagonals, each (6,): the parameters of the TSPPC/PPC
+    law, and so that law itself (``control.interface.Controller``)."""
 
     lam: jnp.ndarray
     P: jnp.ndarray

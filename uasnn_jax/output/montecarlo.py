@@ -122,6 +122,16 @@ def render_report(stats: dict, result: MonteCarloResult) -> str:
         wb = st["within_budget"]
         lines.append(f"| {label} | " + " | ".join(_pct(wb["success_by_fault_type"][t]) for t in FAULT_TYPES)
                      + f" | {wb['lost_after_fault_onset']} | {wb['lost_after_onset_regardless']} |")
+    lines += ["", "## Success, tracking, effort and settling", "",
+              "Medians [p25, p75] over the draws each flight kept within the budget; settled: every axis within "
+              "0.01 by the end, and the worst axis's settling time.", "",
+              "| flight | success, all draws | within budget | ∫‖e‖² dt | ∫‖u_c‖² dt | settled | settling time (s) |",
+              "|---|---|---|---|---|---|---|"]
+    quartiles = lambda q: f"{q['p50']:.4g} [{q['p25']:.4g}, {q['p75']:.4g}]"
+    for label, st in stats["flights"].items():
+        lines.append(f"| {label} | {_pct(st['success'])} | {_pct(st['within_budget']['success'])} | "
+                     f"{quartiles(st['int_e2_kept'])} | {quartiles(st['int_uc2_kept'])} | {st['settled_share']:.3f} | "
+                     f"{quartiles(st['settling_time_max'])} |")
     lines += ["", "## Fault penalty (no-fault success − success with the fault; within budget, Newcombe 95 %)", "",
               "| flight | " + " | ".join(FAULT_TYPES[1:]) + " |", "|---|" + "---|" * (len(FAULT_TYPES) - 1)]
     lines += fault_penalty_rows(stats["flights"])

@@ -34,7 +34,7 @@ def write_figures(result: study.PaperResult, folder):
         title = f"{tr} line, {f} fault, table3 envelope, A = {A:g} m/s, {U_MAX:g} N"
         plots.tracking_errors(folder / f"fig{fig_e:02d}_tracking_{tr}_{f}.png", t, r.e, r.rho, lo, hi, r.alive,
                               f"Fig. {fig_e}: tracking errors — {title}")
-        plots.observation_errors(folder / f"fig{fig_d:02d}_observer_{tr}_{f}.png", t, r.D, r.D_hat, r.alive,
+        plots.observation_errors(folder / f"fig{fig_d:02d}_observer_{tr}_{f}.png", t, r.D, r.law.D_hat, r.alive,
                                  f"Fig. {fig_d}: observation errors — {title}")
     for fig_no, axis, axis_name in ((16, 0, "surge"), (17, 5, "yaw")):
         series = {}

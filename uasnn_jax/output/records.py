@@ -27,13 +27,14 @@ import jax
 import numpy as np
 
 from ..control.gains import Gains
+from ..control.laws import LAWS, law_name
 from ..runtime import interrupt_requested
 from ..sim.sampling import SamplerSpec
 from ..sim.validation import check_gains
 
 GAINS_FORMAT = "uasnn_jax.gains"
 GAINS_VERSION = 1
-GAIN_NAMES = tuple(f.name for f in dataclasses.fields(Gains))
+GAIN_NAMES = tuple(f.name for f in dataclasses.fields(Gains))  # TSPPC's: a file without "controller"
 
 
 def jsonable(x):
@@ -301,11 +302,14 @@ def signature_defaults(fn):
 
 
 # --- gains files ------------------------------------------------------------------------------
-def gains_record(gains: Gains, envelope=None, **provenance) -> dict:
-    """The content of a gains file: format, version, the six per-axis gains, an optional tuned
-    envelope (k, t_f) and where the gains came from."""
-    return {"format": GAINS_FORMAT, "version": GAINS_VERSION,
-            "gains": {k: np.asarray(getattr(gains, k)).tolist() for k in GAIN_NAMES},
+def gains_record(gains, envelope=None, **provenance) -> dict:
+    """The content of a gains file: format, version, the law (``LAWS``: "tsppc" for TSPPC/PPC's Gains),
+    its per-axis parameters and static options, an optional tuned envelope (k, t_f) and where the gains
+    came from."""
+    options = {f.name: getattr(gains, f.name) for f in dataclasses.fields(gains) if f.metadata.get("static")}
+    return {"format": GAINS_FORMAT, "version": GAINS_VERSION, "controller": law_name(gains),
+            "gains": {k: np.asarray(getattr(gains, k)).tolist() for k in gains.parameter_names()},
+            **({"options": options} if options else {}),
             "envelope": None if envelope is None else {k: np.asarray(v).tolist() for k, v in envelope.items()},
             "provenance": jsonable(provenance)}
 
@@ -326,7 +330,7 @@ def _read_json(path, what):
         raise ValueError(f"{what} {path}: nested too deeply to be a {what}") from None
 
 
-RECORD_KEYS = frozenset({"format", "version", "gains", "envelope", "provenance"})
+RECORD_KEYS = frozenset({"format", "version", "controller", "gains", "options", "envelope", "provenance"})
 LEGACY_KEYS = frozenset(GAIN_NAMES) | {"envelope_k", "envelope_tf"}
 
 
@@ -369,6 +373,23 @@ def check_static_conditions(gains, where):
                              "--allow-unstable-gains to fly them deliberately")
 
 
+def _law_of(path, data):
+    """The law class and static options of a gains file ("controller" absent: TSPPC's Gains)."""
+    name = data.get("controller", "tsppc")
+    if name not in LAWS:
+        raise ValueError(f"gains file {path}: controller must be one of {sorted(LAWS)}, got {name!r}"[:300])
+    cls = LAWS[name]
+    allowed = {f.name: f.default for f in dataclasses.fields(cls) if f.metadata.get("static")}
+    options = data.get("options", {})
+    if not isinstance(options, dict) or set(options) - set(allowed):
+        raise ValueError(f"gains file {path}: options must be an object of {sorted(allowed)} for controller "
+                         f"{name!r}, got {options!r}"[:300])
+    for key, value in options.items():
+        if type(value) is not type(allowed[key]):
+            raise ValueError(f"gains file {path}: options.{key} must be a {type(allowed[key]).__name__}, got {value!r}")
+    return cls, options
+
+
 def load_gains(path, dtype=None, allow_unstable=False):
     """(Gains, record) from a gains file (the ``tuned_gains.json`` that ``uasnn tune`` writes), one
     schema validated strictly: no unknown keys, real numbers where numbers are expected, an envelope
@@ -391,20 +412,22 @@ def load_gains(path, dtype=None, allow_unstable=False):
     if unknown:
         raise ValueError(f"gains file {path}: unknown keys {unknown} (a gains file holds "
                          f"{sorted(RECORD_KEYS)})")
+    cls, options = _law_of(path, data)
+    names = tuple(f.name for f in dataclasses.fields(cls) if not f.metadata.get("static"))
     if not isinstance(values, dict):
-        raise ValueError(f"gains file {path}: gains must be an object of {list(GAIN_NAMES)}")
-    missing, extra = [k for k in GAIN_NAMES if k not in values], sorted(set(values) - set(GAIN_NAMES))
+        raise ValueError(f"gains file {path}: gains must be an object of {list(names)}")
+    missing, extra = [k for k in names if k not in values], sorted(set(values) - set(names))
     if missing or extra:
         raise ValueError(f"gains file {path}: " + (f"missing gains {missing}" if missing else f"unknown gains {extra}")
-                         + f" (expected exactly {list(GAIN_NAMES)})")
+                         + f" (expected exactly {list(names)})")
     dtype = dtype or jnp.result_type(float)
-    gains = Gains(**{k: jnp.asarray(_numbers(path, f"gains.{k}", values[k]), dtype) for k in GAIN_NAMES})
+    gains = cls(**{k: jnp.asarray(_numbers(path, f"gains.{k}", values[k]), dtype) for k in names}, **options)
     envelope = _envelope_of(path, env)
     try:
         check_gains(gains)
     except ValueError as exc:
         raise ValueError(f"gains file {path}: {exc}") from None
-    if not allow_unstable:
+    if not allow_unstable and cls is Gains:
         check_static_conditions(gains, f"gains file {path}")
     record = dict(data) if data.get("format") == GAINS_FORMAT else {"format": "legacy", "gains": values,
                                                                     "provenance": {}}

@@ -154,7 +154,7 @@ def _split(tree, marks):
     """The leaves of ``tree`` marked as carrying a tangent, a function that rebuilds the tree from new
     values of those leaves, and one that builds the cotangent tree (None where unmarked)."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    on = [m is not None for m in jax.tree_util.tree_flatten(marks, is_leaf=lambda m: m is None)[0]]
+    on = [m is not None for m in treedef.flatten_up_to(marks)]  # a None of ``tree`` (no leaves) stays out
     chosen = [a for a, o in zip(leaves, on) if o]
 
     def rebuild(values):

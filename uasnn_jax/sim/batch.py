@@ -32,8 +32,9 @@ def batch_first(tree):
 
 
 def per_scenario_gains(gains) -> bool:
-    """Whether ``gains`` hold one set per scenario (every field (B, 6)) rather than one shared set."""
-    return jnp.ndim(gains.lam) == 2
+    """Whether a controller holds one parameter set per scenario (every field (B, 6)) rather than one
+    shared set (every field (6,))."""
+    return jnp.ndim(getattr(gains, gains.parameter_names()[0])) == 2
 
 
 def rollout_batch(scenarios, gains, cfg, options: RolloutOptions, sharing=Sharing()):

@@ -17,8 +17,9 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .._pytree import replace
+from .batch import per_scenario_gains
 from .closed_loop import closed_loop_rhs, initial_state, loop_constants
-from .stepping import RK4_STABILITY_LIMIT, stiffness_indicator
+from .stepping import RK4_STABILITY_LIMIT
 from .validation import is_concrete
 
 
@@ -32,17 +33,17 @@ CHECK_BATCH = 32  # scenarios per call of the start linearisation (one compilati
 
 @jax.jit
 def _start_linearisation(sc, gains):
-    """At t = 0, for a (CHECK_BATCH,)-batch of scenarios and their gains: the stiffness indicator
-    dt·max_i r_i max(K₁, K₂, λ) and the Jacobian of the closed loop's vector field with respect to
-    its 24 integrated states."""
+    """At t = 0, for a (CHECK_BATCH,)-batch of scenarios and their controllers: the controller's
+    stiffness indicator (``Controller.stiffness``) and the Jacobian of the closed loop's vector field
+    with respect to its integrated states (24 for TSPPC), the held state at its initial value."""
     def one(sc, gains):
         const = loop_constants(sc)
-        x0 = initial_state(sc, gains, const)
-        t0, z_a = jnp.zeros_like(sc.dt), jnp.zeros_like(sc.eta0)
-        _, out = closed_loop_rhs(t0, x0, z_a, sc, gains, const)
-        stiff = stiffness_indicator(sc.dt, out.r, gains)
+        x0, held = initial_state(sc, gains, const)
+        t0 = jnp.zeros_like(sc.dt)
+        _, out = closed_loop_rhs(t0, x0, held, sc, gains, const)
+        stiff = gains.stiffness(sc.dt, out.law)
         flat, unravel = ravel_pytree(x0)
-        field = lambda v: ravel_pytree(closed_loop_rhs(t0, unravel(v), z_a, sc, gains, const)[0])[0]
+        field = lambda v: ravel_pytree(closed_loop_rhs(t0, unravel(v), held, sc, gains, const)[0])[0]
         return stiff, jax.jacfwd(field)(flat)
     return jax.vmap(one)(sc, gains)
 
@@ -82,7 +83,7 @@ def check_step_size(sc, gains):
     if np.any(stiff > RK4_STABILITY_LIMIT):
         b = int(np.argmax(stiff))
         where = f" (scenario {b})" if batch else ""
-        warnings.warn(f"the stiffness indicator dt·r·max gain is {stiff[b]:.3g} at t = 0{where}, past RK4's "
+        warnings.warn(f"the controller's stiffness indicator is {stiff[b]:.3g} at t = 0{where}, past RK4's "
                       f"limit {RK4_STABILITY_LIMIT:.4g}: the verdict may be a numerical artefact; rerun at a "
                       "smaller dt to check it", RuntimeWarning, stacklevel=3)
 
@@ -98,9 +99,6 @@ def _largest_stable_step(lam, iters=60):
     return lo
 
 
-TRACE_NUMBERS = 100  # numbers per scenario and recorded sample of an Observation (a test counts them)
-
-
 TRACE_MEMORY_SHARE = 0.5  # a recorded trace may take at most this share of the machine's memory
 
 
@@ -112,19 +110,38 @@ def machine_memory() -> int:
         return 0
 
 
-def trace_bytes(scenario, save_every=1) -> int:
+def trace_numbers(scenario, controller) -> int:
+    """Numbers per scenario and recorded sample of an ``Observation`` under ``controller``: the stage's
+    outputs (its record included) and t, η, ν, alive (shapes only; nothing is computed)."""
+    batched = np.ndim(scenario.dt) > 0
+    one = lambda tree, drop: jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(np.shape(x)[drop:], jnp.result_type(x)), tree)
+    sc = one(scenario, 1 if batched else 0)
+    ctrl = one(controller, 1 if batched and per_scenario_gains(controller) else 0)
+
+    def stage(sc, ctrl):
+        const = loop_constants(sc)
+        x0, held = initial_state(sc, ctrl, const)
+        return closed_loop_rhs(jnp.zeros_like(sc.dt), x0, held, sc, ctrl, const)[1]
+
+    out = jax.eval_shape(stage, sc, ctrl)
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(out)) + 1 + 6 + 6 + 1
+
+
+def trace_bytes(scenario, controller, save_every=1) -> int:
     """Memory of the trace that ``simulate``/``simulate_batch`` would record, in bytes."""
     batch = int(np.prod(np.shape(scenario.dt))) if np.ndim(scenario.dt) else 1
     samples = scenario.n_steps // save_every
-    return samples * batch * TRACE_NUMBERS * jnp.dtype(jnp.asarray(scenario.dt).dtype).itemsize
+    itemsize = jnp.dtype(jnp.asarray(scenario.dt).dtype).itemsize
+    return samples * batch * trace_numbers(scenario, controller) * itemsize
 
 
-def check_trace_memory(scenario, save_every, metrics_only):
+def check_trace_memory(scenario, controller, save_every, metrics_only):
     """Refuse a recorded trace above TRACE_MEMORY_SHARE of the machine's memory, with the ways out."""
     limit = TRACE_MEMORY_SHARE * machine_memory()
     if metrics_only or not limit:
         return
-    need = trace_bytes(scenario, save_every)
+    need = trace_bytes(scenario, controller, save_every)
     if need > limit:
         raise ValueError(f"trace: recording {scenario.n_steps // save_every} samples of "
                          f"{int(np.prod(np.shape(scenario.dt)) or 1)} scenario(s) needs {need / 2**30:.1f} GiB, above "
@@ -135,16 +152,17 @@ def check_trace_memory(scenario, save_every, metrics_only):
 
 def check_batching(scenario, gains, batched: bool):
     """One scenario for ``simulate``, one leading batch axis for ``simulate_batch`` (also under
-    jit/vmap: shapes are known while tracing), and a Gains pytree."""
-    from ..control.gains import Gains
+    jit/vmap: shapes are known while tracing), and a controller (``Controller``: ``Gains`` for TSPPC)."""
+    from ..control.interface import Controller
     from .scenario import Scenario
 
     who = "simulate_batch" if batched else "simulate"
     if not isinstance(scenario, Scenario):
         raise ValueError(f"{who}: scenario must be a Scenario (paper_scenario, build_scenario, sample_scenarios), "
                          f"got {type(scenario).__name__}")
-    if not isinstance(gains, Gains):
-        raise ValueError(f"{who}: gains must be a Gains (paper_gains(), load_gains(FILE)), got {type(gains).__name__}")
+    if not isinstance(gains, Controller):
+        raise ValueError(f"{who}: gains must be a controller (paper_gains(), load_gains(FILE), or a "
+                         f"control.interface.Controller), got {type(gains).__name__}")
     shape = np.shape(scenario.dt)
     if batched and len(shape) != 1:
         raise ValueError(f"simulate_batch: expects a batch of scenarios with one leading axis (stack_scenarios, "
@@ -157,9 +175,9 @@ def check_batching(scenario, gains, batched: bool):
 
 
 def check_gains_arrays(gains, like, who):
-    """Every gain an array (a list would be six pytree leaves, not one) of the scenario's float dtype."""
+    """Every parameter an array (a list would be six pytree leaves, not one) of the scenario's float dtype."""
     dtype = jnp.result_type(like)
-    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+    for name in gains.parameter_names():
         value = getattr(gains, name)
         if not hasattr(value, "dtype"):
             raise TypeError(f"{who}: gains.{name} is a {type(value).__name__}, not an array; build gains with "

@@ -1,19 +1,23 @@
-"""The closed-loop vector field: vehicle + TSPPC/PPC, one RK4 stage (docs/model.md §5, §8).
+"""The closed-loop vector field: the vehicle under any ``Controller``, one RK4 stage (docs/model.md §5, §8).
 
-Integrated state ``LoopState`` (η, ν, z_D, I_s: 24 numbers); z_a is held constant within a
-step and advanced once per step by the rollout (docs/model.md §5).
+Integrated state ``LoopState``: the vehicle's η, ν and the controller's flow state (TSPPC: z_D, ∫s, so
+24 numbers); the controller's held state (TSPPC: z_a) is constant within a step and advanced once per
+step by the rollout (``advance_held``, docs/model.md §5). The controller sees ``Plant``, ``Reference``
+and ``DesignModel`` (``control.interface``); the true vehicle, the faults and the current act here.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
-from ..control.controller import (apply_input_matrix, control_law, input_matrix, nominal_drift,
-                                  observer_estimate, observer_rhs)
+from ..control.controller import apply_input_matrix, nominal_drift
 from ..control.envelope import band, branch
+from ..control.interface import Command, DesignModel, LawState, Plant, Reference
 from ..control.trajectory import desired_pose
-from ..control.transform import clamp_to_band, error_state
+from ..control.transform import clamp_to_band, transform_inv
 from ..physics.current import body_frame_current
 from ..physics.kinematics import attitude
 from ..physics.linalg import matvec
@@ -51,75 +55,90 @@ def loop_constants(sc) -> LoopConstants:
 
 @pytree_dataclass
 class LoopState:
-    """The state RK4 integrates (each (6,), or (6, B) for a batch); its time derivative has
-    the same type."""
+    """The state RK4 integrates (each (6,), or (6, B) for a batch): the vehicle's η and ν and the
+    controller's ``flow`` state (``LawState.flow``); its time derivative has the same type."""
 
     eta: jnp.ndarray  # pose η
     nu: jnp.ndarray  # body velocity ν
-    z_D: jnp.ndarray  # observer state of (24)
-    I_s: jnp.ndarray  # ∫ s dt
+    law: Any = None  # the controller's integrated state (TSPPC: z_D of (24) and ∫ s dt)
 
 
 @pytree_dataclass
 class StageOutput:
-    """Everything the loop computes at one (t, state) besides the state's derivative."""
+    """Everything the loop computes at one (t, state) besides the state's derivative: the reference, the
+    error against the prescribed envelope (the specification every controller is scored by), the
+    thrusts, the lumped uncertainty and the faults, and the law's own ``record``."""
 
     eta_d: jnp.ndarray
     e: jnp.ndarray  # η − η_d (unclamped)
     rho: jnp.ndarray
-    epsilon: jnp.ndarray
-    s: jnp.ndarray
-    r: jnp.ndarray
-    r_dot: jnp.ndarray
+    epsilon: jnp.ndarray  # ε = S⁻¹(z) of (15), z of the error clamped into the band
     u: jnp.ndarray  # (8,) commanded
     u_c: jnp.ndarray  # (8,) saturated
-    D: jnp.ndarray  # true lumped uncertainty, ë − G − H u_c
-    D_hat: jnp.ndarray
+    D: jnp.ndarray  # the lumped uncertainty of (20) the nominal model leaves: ë − G − H u_c
     k_fault: jnp.ndarray  # (8,)
+    law: Any  # the controller's ``Command.record``
 
 
-def closed_loop_rhs(t, x: LoopState, z_a, sc, gains, const: LoopConstants, sig: TimeSignals | None = None):
-    """The state's derivative (η̇, ν̇, ż_D, s) and the stage's outputs. ``sig``: the time-only
-    signals at ``t`` (``signals.tabulate``), evaluated here when not given."""
+def design_model(sc, const: LoopConstants) -> DesignModel:
+    """What the scenario lets a controller know (``control.interface.DesignModel``)."""
+    return DesignModel(nominal=sc.nominal, m0=const.m0, B0=sc.B0, B0_pinv=const.B0_pinv, u_max=sc.u_max,
+                       lo=const.lo, hi=const.hi, sigma=sc.sigma, aux_enabled=sc.aux_enabled,
+                       aux_variant=sc.aux_variant)
+
+
+def measure(t, eta, nu) -> Plant:
+    """The measured state and its kinematics (every sin/cos of the stage, once)."""
+    att = attitude(eta)
+    return Plant(t=t, eta=eta, nu=nu, att=att, eta_dot=att.J_apply(nu), J_dot_nu=att.J_dot_apply(nu))
+
+
+def reference(sig: TimeSignals, like) -> Reference:
+    """The time signals a controller may see; a signal shared by the batch (batch axis 1) is
+    broadcast to ``like``."""
+    full = lambda a: jnp.broadcast_to(a, like.shape)
+    return Reference(eta_d=full(sig.eta_d), eta_d_dot=sig.eta_d_dot, eta_d_ddot=sig.eta_d_ddot, rho=full(sig.rho),
+                     rho_dot=sig.rho_dot, rho_ddot=sig.rho_ddot)
+
+
+def closed_loop_rhs(t, x: LoopState, held, sc, controller, const: LoopConstants, sig: TimeSignals | None = None):
+    """The state's derivative (η̇, ν̇, the law's flow) and the stage's outputs under ``controller``
+    (``held``: its held state). ``sig``: the time-only signals at ``t`` (``signals.tabulate``),
+    evaluated here when not given."""
     sig = signals_at(sc, t) if sig is None else sig
-    eta, nu, z_D, I_s = x.eta, x.nu, x.z_D, x.I_s
-    full = lambda a, like: jnp.broadcast_to(a, like.shape)  # a signal shared by the batch has batch axis 1
-    eta_d, eta_d_dot, eta_d_ddot = full(sig.eta_d, eta), sig.eta_d_dot, sig.eta_d_ddot
-    rho, rho_dot, rho_ddot = full(sig.rho, eta), sig.rho_dot, sig.rho_ddot
-    att = attitude(eta)  # every sin/cos of the stage, once
-    eta_dot = att.J_apply(nu)
-    J_dot_nu = att.J_dot_apply(nu)
-    e = eta - eta_d
-    e_dot = eta_dot - eta_d_dot
-    e_c = clamp_to_band(e / rho, const.lo, const.hi) * rho
-    err = error_state(e_c, e_dot, rho, rho_dot, rho_ddot, const.lo, const.hi, gains.lam)
+    plant = measure(t, x.eta, x.nu)
+    ref = reference(sig, x.eta)
+    model = design_model(sc, const)
+    cmd = controller.command(plant, ref, LawState(flow=x.law, held=held), model)
+    u_c = saturate(cmd.u, sc.u_max)
 
-    G = nominal_drift(sc.nominal, const.m0, att, nu, J_dot_nu, eta_d_ddot)
-    D_hat = observer_estimate(gains, z_D, err.s, I_s)
-    u = control_law(gains, err, G, D_hat, z_a, sc.aux_enabled, const.B0_pinv, const.m0, att)
-    u_c = saturate(u, sc.u_max)
-    H_u_c = apply_input_matrix(sc.B0, const.m0, att, u_c)
-    z_D_dot = observer_rhs(gains, err, z_D, I_s, G, H_u_c)
-
-    k_fault = full(sig.k_fault, u_c)
+    att, nu = plant.att, x.nu
+    k_fault = jnp.broadcast_to(sig.k_fault, u_c.shape)
     tau = matvec(sc.B0, (1.0 - k_fault) * u_c)
     nu_c, nu_c_dot = body_frame_current(sig.v_c, sig.v_c_dot, att, nu)
     nu_dot = acceleration(sc.truth, att, nu, tau, nu_c, nu_c_dot)
-    D = att.J_apply(nu_dot) + J_dot_nu - eta_d_ddot - G - H_u_c
+    G = nominal_drift(sc.nominal, const.m0, att, nu, plant.J_dot_nu, ref.eta_d_ddot)
+    H_u_c = apply_input_matrix(sc.B0, const.m0, att, u_c)
+    D = att.J_apply(nu_dot) + plant.J_dot_nu - ref.eta_d_ddot - G - H_u_c
 
-    x_dot = LoopState(eta=eta_dot, nu=nu_dot, z_D=z_D_dot, I_s=err.s)
-    out = StageOutput(eta_d, e, rho, err.epsilon, err.s, err.r, err.r_dot, u, u_c, D, D_hat, k_fault)
+    e = x.eta - ref.eta_d
+    z = clamp_to_band(e / ref.rho, const.lo, const.hi) * ref.rho / ref.rho  # the clamped error's z, as the law's
+    x_dot = LoopState(eta=plant.eta_dot, nu=nu_dot, law=cmd.flow_dot)
+    out = StageOutput(eta_d=ref.eta_d, e=e, rho=ref.rho, epsilon=transform_inv(z, const.lo, const.hi), u=cmd.u,
+                      u_c=u_c, D=D, k_fault=k_fault, law=cmd.record)
     return x_dot, out
 
 
-def aux_input_matrix(sc, const: LoopConstants, x: LoopState):
-    """H = J M₀⁻¹ B₀ at a step's start: the z_a update of (23) needs it once per step."""
-    return input_matrix(sc.B0, const.m0, attitude(x.eta))
+def initial_state(sc, controller, const: LoopConstants):
+    """(the integrated state at t = 0, the controller's held state): η₀, ν₀ and ``controller.init``."""
+    t0 = jnp.zeros_like(sc.dt)
+    plant = measure(t0, sc.eta0, sc.nu0)
+    law = controller.init(plant, reference(signals_at(sc, t0), sc.eta0), design_model(sc, const))
+    return LoopState(sc.eta0, sc.nu0, law.flow), law.held
 
 
-def initial_state(sc, gains, const: LoopConstants) -> LoopState:
-    """(η₀, ν₀, z_D(0) = −K₁ s(0), I_s = 0) so that D̂(0) = 0 (docs/model.md §5)."""
-    zero = jnp.zeros_like(sc.eta0)
-    x = LoopState(sc.eta0, sc.nu0, zero, zero)
-    _, out = closed_loop_rhs(jnp.zeros_like(sc.dt), x, zero, sc, gains, const)
-    return LoopState(sc.eta0, sc.nu0, -gains.K1 * out.s, zero)
+def advance_held(controller, held, sc, const: LoopConstants, x: LoopState, t, out: StageOutput, dt):
+    """The controller's held state after the step from ``x`` at ``t`` (its first stage's ``out``)."""
+    cmd = Command(u=out.u, record=out.law)
+    return controller.advance(LawState(flow=x.law, held=held), measure(t, x.eta, x.nu), cmd,
+                              design_model(sc, const), dt)

@@ -64,29 +64,27 @@ def end_of_rollout(status: Status, x_new: LoopState, t_new, sig_new: TimeSignals
 SAFE_DT = 0.01  # what an invalid scenario is flown with (never recorded as valid: it ends at t = 0)
 
 
-def invalid_inputs(sc, gains, const):
+def invalid_inputs(sc, controller, const):
     """Per scenario, inside the trace (under ``jit``/``vmap``/``grad`` the eager checks cannot run):
-    dt ≤ 0 or non-finite; a gain non-finite, or ≤ 0 (K₄ < 0); a non-finite start; e(0) outside or
-    on the open band of (4), which includes e(0) = 0 with δ = 0."""
+    dt ≤ 0 or non-finite; a controller parameter non-finite or outside its bound
+    (``Controller.invalid``); a non-finite start; e(0) outside or on the open band of (4), which
+    includes e(0) = 0 with δ = 0."""
     bad = ~(jnp.isfinite(sc.dt) & (sc.dt > 0))
-    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
-        g = getattr(gains, name)
-        ok = jnp.isfinite(g) & ((g >= 0) if name == "K4" else (g > 0))
-        bad = bad | ~jnp.all(ok, axis=0)
+    bad = bad | controller.invalid()
     bad = bad | ~jnp.all(jnp.isfinite(sc.eta0) & jnp.isfinite(sc.nu0), axis=0)
     eta_d0, rho0 = at_start(sc)
     z0 = (sc.eta0 - eta_d0) / rho0
     return bad | ~jnp.all((z0 > const.lo) & (z0 < const.hi), axis=0)
 
 
-def made_safe(sc, gains, const, invalid):
-    """Scenario and gains with the inputs of invalid scenarios replaced by harmless ones (dt 0.01,
-    unit gains, the band's centre as start), so that an invalid rollout holds a finite state."""
+def made_safe(sc, controller, const, invalid):
+    """Scenario and controller with the inputs of invalid scenarios replaced by harmless ones (dt 0.01,
+    unit parameters, the band's centre as start), so that an invalid rollout holds a finite state."""
     eta_d0, rho0 = at_start(sc)
     centre = eta_d0 + rho0 * 0.5 * (const.lo + const.hi)
     sc = replace(sc, dt=jnp.where(invalid, SAFE_DT, sc.dt), eta0=jnp.where(invalid, centre, sc.eta0),
                  nu0=jnp.where(invalid, 0.0, sc.nu0))
-    return sc, jax.tree_util.tree_map(lambda g: jnp.where(invalid, 1.0, g), gains)
+    return sc, jax.tree_util.tree_map(lambda g: jnp.where(invalid, 1.0, g), controller)
 
 
 def hold(alive, new, old):

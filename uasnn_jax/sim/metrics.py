@@ -12,7 +12,6 @@ import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
 from ..control.envelope import band, envelope_value
-from ..control.lyapunov import kappa3
 from ..control.trajectory import desired_pose
 from .stepping import RK4_STABILITY_LIMIT, is_substepped
 
@@ -45,21 +44,17 @@ class Metrics:
     int_unsettled2: jnp.ndarray  # ∫_{t ≥ settle_by} Σ_i (|e_i| − tol)₊² dt: 0 iff settled by settle_by (smooth in the gains)
     final_abs_error: jnp.ndarray  # (6,)
     saturated_steps: jnp.ndarray  # steps with any |u_i| > u_max
-    observer_sq: jnp.ndarray  # (6,) Σ (D − D̂)² after observer_t0
     disturbance_sq: jnp.ndarray  # (6,) Σ D² after observer_t0 (the scale of D)
-    observer_n: jnp.ndarray
-    kappa1_min: jnp.ndarray
-    kappa2_min: jnp.ndarray
-    kappa3: jnp.ndarray
-    stiffness: jnp.ndarray  # max_t,i dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ)
+    observer_n: jnp.ndarray  # steps after observer_t0
+    stiffness: jnp.ndarray  # max_t of the controller's stiffness estimate (TSPPC: dt r_i max(K₁ᵢ, K₂ᵢ, λᵢ))
     stiff_since: jnp.ndarray  # first t with stiffness > RK4_STABILITY_LIMIT (inf: never)
     substepped_steps: jnp.ndarray  # steps taken as several RK4 steps (``SUBSTEPPING``)
     ratio_when_stiff: jnp.ndarray  # max_i |e_i|/ρ_i at that time: how far inside the band (0: never)
-    za_norm_max: jnp.ndarray
     int_epsilon2: jnp.ndarray  # ∫ ‖ε‖² dt
     int_e2: jnp.ndarray  # ∫ ‖e‖² dt
     int_uc2: jnp.ndarray  # ∫ ‖u_c‖² dt
     int_du2: jnp.ndarray  # ∫ ‖u − u_c‖² dt
+    law: object  # the controller's own reductions (``Controller.initial_metrics``; TSPPC: the κ's, D − D̂)
 
 
 def envelope_ratio(z, lo, hi):
@@ -85,23 +80,23 @@ def initial_envelope_ratio(sc):
     return jnp.max(envelope_ratio(e0 / rho0, lo, hi), axis=0)
 
 
-def initial_metrics(like, gains):
+def initial_metrics(like, controller):
     """Zeroed reductions; ``like`` (the scenario's dt) carries the batch shape, () or (B,)."""
     zero = jnp.zeros(like.shape, like.dtype)
     vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
         n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
         min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), int_unsettled2=zero, final_abs_error=vec(0.0),
-        saturated_steps=zero, observer_sq=vec(0.0), disturbance_sq=vec(0.0), observer_n=zero,
-        kappa1_min=jnp.full(like.shape, jnp.inf, like.dtype), kappa2_min=jnp.full(like.shape, jnp.inf, like.dtype),
-        kappa3=kappa3(gains) + zero, stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
-        ratio_when_stiff=zero, substepped_steps=zero, za_norm_max=zero,
-        int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero,
+        saturated_steps=zero, disturbance_sq=vec(0.0), observer_n=zero,
+        stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
+        ratio_when_stiff=zero, substepped_steps=zero,
+        int_epsilon2=zero, int_e2=zero, int_uc2=zero, int_du2=zero, law=controller.initial_metrics(like),
     )
 
 
-def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff) -> Metrics:
-    """One step's reductions; ``stiff``: the step's stiffness indicator (computed once, in the step)."""
+def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff, controller) -> Metrics:
+    """One step's reductions; ``stiff``: the step's stiffness indicator (computed once, in the step);
+    the controller folds in its own (``Controller.accumulate``)."""
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
@@ -124,19 +119,15 @@ def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff) -> 
         * jnp.sum(jax.nn.relu(abs_e - cfg.settle_tol) ** 2, axis=0),
         final_abs_error=keep(abs_e, m.final_abs_error),
         saturated_steps=m.saturated_steps + w * saturated,
-        observer_sq=m.observer_sq + jnp.where(valid & past_t0, (obs.D - obs.D_hat) ** 2, 0.0),
         disturbance_sq=m.disturbance_sq + jnp.where(valid & past_t0, obs.D**2, 0.0),
         observer_n=m.observer_n + w * past_t0,
-        kappa1_min=keep(jnp.minimum(m.kappa1_min, obs.kappa1), m.kappa1_min),
-        kappa2_min=keep(jnp.minimum(m.kappa2_min, obs.kappa2), m.kappa2_min),
-        kappa3=m.kappa3,
         stiffness=keep(jnp.maximum(m.stiffness, stiff), m.stiffness),
         stiff_since=jnp.where(first_stiff, obs.t, m.stiff_since),
         ratio_when_stiff=jnp.where(first_stiff, jnp.max(ratio, axis=0), m.ratio_when_stiff),
         substepped_steps=m.substepped_steps + w * is_substepped(stiff),
-        za_norm_max=keep(jnp.maximum(m.za_norm_max, jnp.sqrt(jnp.sum(obs.z_a**2, axis=0))), m.za_norm_max),
         int_epsilon2=m.int_epsilon2 + w * dt * jnp.sum(obs.epsilon**2, axis=0),
         int_e2=m.int_e2 + w * dt * jnp.sum(obs.e**2, axis=0),
         int_uc2=m.int_uc2 + w * dt * jnp.sum(obs.u_c**2, axis=0),
         int_du2=m.int_du2 + w * dt * jnp.sum((obs.u - obs.u_c) ** 2, axis=0),
+        law=controller.accumulate(m.law, obs, cfg, valid),
     )

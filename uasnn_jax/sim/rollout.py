@@ -81,7 +81,7 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="auto
     options = rollout_options(scenario, save_every=save_every, metrics_only=metrics_only, adjoint=adjoint,
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenario, mu2, settle_tol, observer_t0, settle_by)
-    check_trace_memory(scenario, save_every, metrics_only)
+    check_trace_memory(scenario, gains, save_every, metrics_only)
     check_step_size(scenario, gains)
     return _rollout_jit(scenario, gains, cfg, options)
 
@@ -106,7 +106,7 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoin
     options = rollout_options(scenarios, save_every=save_every, metrics_only=metrics_only, adjoint=adjoint,
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
-    check_trace_memory(scenarios, save_every, metrics_only)
+    check_trace_memory(scenarios, gains, save_every, metrics_only)
     check_step_size(scenarios, gains)
     return _rollout_batch_jit(scenarios, gains, cfg, options, sharing=Sharing.detect(scenarios),
                               mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))

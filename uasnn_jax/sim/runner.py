@@ -25,6 +25,7 @@ import time
 import jax
 import numpy as np
 
+from .batch import per_scenario_gains
 from .checks import check_gains_arrays
 from .rollout import rollout_batch_unchecked
 from .scenario import Scenario
@@ -85,7 +86,7 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     (``jax.distributed``) each runs its share of the chunks and every process gets all metrics."""
     n, devices = _checked(scenarios, gains, chunk_size, devices)
     host = jax.device_get(scenarios)
-    per_scenario = np.ndim(gains.lam) == 2
+    per_scenario = per_scenario_gains(gains)
     gains_host = jax.device_get(gains) if per_scenario else None
     # a batch smaller than a chunk per device is split across the devices (rounded up to a multiple of
     # CHUNK_ALIGN, so that nearby sizes, e.g. two flights' dt/5 reruns, share one compiled program)

@@ -1,6 +1,6 @@
 """The rollout: one ``jax.lax.scan`` of steps over the closed loop (docs/model.md §4, §8).
 
-``rollout`` is a pure function of (scenario, gains, loop constants, metrics config) for one scenario
+``rollout`` is a pure function of (scenario, controller, loop constants, metrics config) for one scenario
 or a structure-of-arrays batch (every array components first, batch last: ``physics.linalg``). An
 outer scan runs over chunks of steps; each chunk tabulates its time-only signals
 (``signals.tabulate``) and runs an inner scan of steps over them. Each step is taken as
@@ -19,14 +19,12 @@ import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
 from .._pytree import pytree_dataclass, replace, static_field
-from ..control.controller import auxiliary_update, initial_aux_state
-from ..control.lyapunov import kappa1, kappa2
 from .adjoint import rk4_step_adjoint
-from .closed_loop import LoopConstants, LoopState, StageOutput, aux_input_matrix, closed_loop_rhs, initial_state
+from .closed_loop import LoopConstants, LoopState, StageOutput, advance_held, closed_loop_rhs, initial_state
 from .events import Status, end_of_rollout, hold, invalid_inputs, made_safe
 from .metrics import Metrics, MetricsConfig, accumulate, initial_metrics
 from .signals import Sharing, signals_at, tabulate
-from .stepping import rk4_substepped, stiffness_indicator, substep_count
+from .stepping import rk4_substepped, substep_count
 
 ADJOINTS = ("autodiff", "discrete")
 CHUNK_STEPS = 100  # steps per tabulated chunk (the signals of a chunk stay small next to the state)
@@ -61,14 +59,12 @@ class RolloutOptions:
 @pytree_dataclass
 class Observation(StageOutput):
     """What a rollout records at the start of each saved step: the first RK4 stage's outputs
-    (``StageOutput``) and the state, time, z_a, the κ's of (26) and whether the rollout is alive."""
+    (``StageOutput``, the controller's record in ``law``) and the time, the vehicle's state and whether
+    the rollout is alive."""
 
     t: jnp.ndarray
     eta: jnp.ndarray
     nu: jnp.ndarray
-    z_a: jnp.ndarray
-    kappa1: jnp.ndarray
-    kappa2: jnp.ndarray
     alive: jnp.ndarray  # bool
 
 
@@ -86,29 +82,30 @@ class Rollout:
 
 @pytree_dataclass
 class Carry:
-    """The scan's carry: the integrated state, z_a (held within a step, advanced once per step by (23)),
-    the status and the running metrics."""
+    """The scan's carry: the integrated state, the controller's held state (constant within a step,
+    advanced once per step: TSPPC's z_a of (23)), the status and the running metrics."""
 
     state: LoopState
-    z_a: jnp.ndarray
+    held: object
     status: Status
     metrics: Metrics
 
 
 @pytree_dataclass
 class StepParams:
-    """What the vector field takes besides (t, x, signals) during one step: z_a, the scenario, the
-    gains, the loop constants, and whether the rollout is alive (an ended rollout is never sub-stepped)."""
+    """What the vector field takes besides (t, x, signals) during one step: the controller's held state,
+    the scenario, the controller, the loop constants, and whether the rollout is alive (an ended rollout
+    is never sub-stepped)."""
 
-    z_a: jnp.ndarray
+    held: object
     scenario: object
-    gains: object
+    controller: object
     const: LoopConstants
     alive: jnp.ndarray
 
 
 def _field(t, x, sig, p: StepParams):
-    return closed_loop_rhs(t, x, p.z_a, p.scenario, p.gains, p.const, sig)
+    return closed_loop_rhs(t, x, p.held, p.scenario, p.controller, p.const, sig)
 
 
 def _signals(t, p: StepParams):
@@ -116,8 +113,9 @@ def _signals(t, p: StepParams):
 
 
 def _count(out, p: StepParams):
-    """RK4 steps the step is taken as, per scenario (``stepping.substep_count``)."""
-    return substep_count(stiffness_indicator(p.scenario.dt, out.r, p.gains), p.alive)
+    """RK4 steps the step is taken as, per scenario: the controller's stiffness estimate through
+    ``stepping.substep_count``."""
+    return substep_count(p.controller.stiffness(p.scenario.dt, out.law), p.alive)
 
 
 def _nbytes(tree):
@@ -145,16 +143,16 @@ def chunk_length(n_steps, save_every=1, checkpoint_every=None, target=CHUNK_STEP
     return best * save_every
 
 
-def _initial_carry(sc, gains, const, invalid) -> Carry:
+def _initial_carry(sc, controller, const, invalid) -> Carry:
     dt = sc.dt
     no = jnp.zeros(dt.shape, bool)
     status = Status(alive=~invalid, invalid=invalid, violated=no, singular=no, diverged=no,
                     t_end=jnp.where(invalid, 0.0, jnp.inf).astype(dt.dtype), axis_out=jnp.zeros((6,) + dt.shape, bool))
-    return Carry(state=initial_state(sc, gains, const), z_a=initial_aux_state(sc.sigma, sc.aux_enabled, sc.eta0),
-                 status=status, metrics=initial_metrics(dt, gains))
+    state, held = initial_state(sc, controller, const)
+    return Carry(state=state, held=held, status=status, metrics=initial_metrics(dt, controller))
 
 
-def _step_fn(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions):
+def _step_fn(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions):
     """The scan's step: (carry, (step index, its table of signals)) → (carry, Observation or None)."""
     dt = sc.dt
     discrete = options.adjoint == "discrete"
@@ -163,20 +161,18 @@ def _step_fn(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions):
     def step(carry: Carry, xs):
         i, table = xs
         t = i.astype(dt.dtype) * dt
-        params = StepParams(z_a=carry.z_a, scenario=sc, gains=gains, const=const, alive=carry.status.alive)
+        params = StepParams(held=carry.held, scenario=sc, controller=controller, const=const,
+                            alive=carry.status.alive)
         x_new, out = take_step(_field, _signals, _count, t, carry.state, dt, table, params)
-        z_a_new = auxiliary_update(carry.z_a, aux_input_matrix(sc, const, carry.state), out.u - out.u_c, gains.K3,
-                                   sc.sigma, dt, sc.aux_enabled, sc.aux_variant)
+        held_new = advance_held(controller, carry.held, sc, const, carry.state, t, out, dt)
         stage = {f.name: getattr(out, f.name) for f in dataclasses.fields(StageOutput)}
-        obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, z_a=carry.z_a,
-                          kappa1=kappa1(gains, out.r, out.r_dot), kappa2=kappa2(gains, out.r, cfg.mu2),
-                          alive=carry.status.alive)
-        stiff = stiffness_indicator(dt, out.r, gains)
-        metrics = accumulate(carry.metrics, obs, sc, cfg, const, carry.status.alive, stiff)
+        obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, alive=carry.status.alive)
+        stiff = controller.stiffness(dt, out.law)
+        metrics = accumulate(carry.metrics, obs, sc, cfg, const, carry.status.alive, stiff, controller)
         status = end_of_rollout(carry.status, x_new, t + dt, table[2], sc, const)
         if discrete:  # saved, so that the step's rerun need not compute x_new (``STEP_ALIVE``)
             status = replace(status, alive=checkpoint_name(status.alive, STEP_ALIVE))
-        new = Carry(state=hold(status.alive, x_new, carry.state), z_a=hold(status.alive, z_a_new, carry.z_a),
+        new = Carry(state=hold(status.alive, x_new, carry.state), held=hold(status.alive, held_new, carry.held),
                     status=status, metrics=metrics)
         return new, (None if options.metrics_only else obs)
 
@@ -188,14 +184,15 @@ def _step_fn(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions):
     return step
 
 
-def rollout(sc, gains, const, cfg: MetricsConfig, options: RolloutOptions, sharing=Sharing()) -> Rollout:
-    """The scan over one scenario (``sc.dt`` of shape ()) or a batch-last batch (``sc.dt`` (B,))."""
-    invalid = invalid_inputs(sc, gains, const)
-    sc, gains = made_safe(sc, gains, const, invalid)
-    carry0 = _initial_carry(sc, gains, const, invalid)
+def rollout(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions, sharing=Sharing()) -> Rollout:
+    """The scan over one scenario (``sc.dt`` of shape ()) or a batch-last batch (``sc.dt`` (B,)) under
+    ``controller`` (a ``control.interface.Controller``: ``Gains`` for TSPPC/PPC)."""
+    invalid = invalid_inputs(sc, controller, const)
+    sc, controller = made_safe(sc, controller, const, invalid)
+    carry0 = _initial_carry(sc, controller, const, invalid)
     n = sc.n_steps
     chunk = chunk_length(n, options.save_every, options.checkpoint_every)
-    step = _step_fn(sc, gains, const, cfg, options)
+    step = _step_fn(sc, controller, const, cfg, options)
 
     def run_chunk(carry, start):
         steps = start + jnp.arange(chunk)

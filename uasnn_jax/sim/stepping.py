@@ -1,8 +1,9 @@
 """How the rollout takes each step: the step policy and its one implementation (docs/model.md §8).
 
 **Policy.** A step is one classical RK4 step of dt for the whole batch, on the step's table of time
-signals. A scenario whose loop is stiff at the step's start — its stiffness indicator
-dt · max_i r_i max(K₁ᵢ, K₂ᵢ, λᵢ) past a threshold of ``SUBSTEPPING`` — takes the step again from its
+signals. A scenario whose loop is stiff at the step's start — its controller's stiffness indicator
+(``Controller.stiffness``: dt times the loop's fastest rate; TSPPC's is dt · max_i r_i max(K₁ᵢ, K₂ᵢ, λᵢ))
+past a threshold of ``SUBSTEPPING`` — takes the step again from its
 start as n RK4 steps of dt/n (``substep_count``: n = 8 or 64), with the time signals evaluated at the
 sub-stage times and z_a held as in every step. The stiff scenarios are gathered out of the batch one at
 a time (``each_stiff``), so a stiff scenario costs its own sub-steps, not the batch's, and a step with
@@ -45,11 +46,6 @@ def _tree(fn, *trees):
 
 def _zeros(tree):
     return _tree(lambda a: jnp.zeros(a.shape, a.dtype), tree)
-
-
-def stiffness_indicator(dt, r, gains):
-    """dt · max_i r_i max(K₁ᵢ, K₂ᵢ, λᵢ): the fastest rate of the observer and s-loops times dt (§4)."""
-    return dt * jnp.max(r * jnp.maximum(jnp.maximum(gains.K1, gains.K2), gains.lam), axis=0)
 
 
 def is_substepped(stiff):

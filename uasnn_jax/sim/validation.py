@@ -74,24 +74,26 @@ def _finite(prefix, tree, allow_inf=()):
 
 
 def check_gains(gains, batch=None):
-    """λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0, finite, per-axis 6-vectors. ``batch``: the batch size of a
-    ``simulate_batch`` call, where the gains are either one set shared by the batch (every field
+    """A controller's parameters (``Controller``; TSPPC's ``Gains``: λ, P, K₁, K₂, K₃ > 0 and K₄ ≥ 0):
+    finite, per-axis 6-vectors, > 0 (≥ 0 for the law's ``NONNEGATIVE``). ``batch``: the batch size of a
+    ``simulate_batch`` call, where the parameters are either one set shared by the batch (every field
     (6,)) or one set per scenario (every field (batch, 6))."""
+    names = gains.parameter_names()
     if batch is not None:
-        names = ("lam", "P", "K1", "K2", "K3", "K4")
         shapes = {name: tuple(np.shape(getattr(gains, name))) for name in names}
+        first = shapes[names[0]]
         if not (all(s == (6,) for s in shapes.values()) or all(s == (batch, 6) for s in shapes.values())):
-            name = next(n for n in names if shapes[n] not in ((6,), (batch, 6)) or shapes[n] != shapes["lam"])
+            name = next(n for n in names if shapes[n] not in ((6,), (batch, 6)) or shapes[n] != first)
             raise ValueError(f"gains.{name}: shape {shapes[name]}; a batch of {batch} scenarios takes one gain set "
                              f"shared by all (every field (6,)) or one per scenario (every field ({batch}, 6))")
     if not is_concrete(gains):
         return
     _finite("gains", gains)
-    for name in ("lam", "P", "K1", "K2", "K3", "K4"):
+    for name in names:
         value = np.asarray(getattr(gains, name))
         if value.shape[-1:] != (6,):
             raise ValueError(f"gains.{name}: shape {value.shape}, expected (6,) per axis")
-        strict = name != "K4"
+        strict = name not in gains.NONNEGATIVE
         _check(f"gains.{name}", value, value > 0 if strict else value >= 0,
                "> 0" if strict else "≥ 0", value.ndim - 1, AXES)
 

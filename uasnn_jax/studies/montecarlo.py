@@ -14,7 +14,8 @@ import numpy as np
 from ..analysis.feasibility import feasibility, feasible_draws
 from ..analysis.statistics import difference_interval, paired, percentiles, rate
 from ..analysis.summary import Summary
-from ..control.gains import Gains, paper_gains
+from ..control.gains import paper_gains
+from ..control.interface import Controller
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS
 from ..sim.runner import CHUNK_SIZE, run_rollouts
 from ..sim.sampling import SamplerSpec, sample_scenarios, scenario_of_draw
@@ -23,12 +24,14 @@ from ..sim.scenario import with_envelope
 
 @dataclasses.dataclass(frozen=True)
 class Flight:
-    """One arm of the study: a label, the controller (a ``CONTROLLERS`` name), its gains, and
-    optionally the envelope's k and t_f of (5) (6-vectors) in place of the spec's preset."""
+    """One arm of the study: a label, the scenario kind (a ``CONTROLLERS`` name: a baseline law flies
+    "tsppc"'s, the envelope (5) as its specification), the controller that flies it (``Gains`` for
+    TSPPC/PPC, or any ``Controller``), and optionally the envelope's k and t_f of (5) (6-vectors) in
+    place of the spec's preset."""
 
     label: str
     controller: str
-    gains: Gains
+    gains: Controller
     envelope: tuple | None = None  # (k, t_f)
 
     def scenarios(self, scenarios):
@@ -274,9 +277,7 @@ def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution, 
     unresolved = resolution.unresolved(ok)
     code = outcome(s, margin, first_onset(params), unresolved, resolution.regardless(len(ok)))
     rerun_ok = ok[resolution.rerun]
-    agree = resolution.fine_success == rerun_ok
-    by_type, penalty = {}, {}
-    base = ok[within & (kind == 0)]
+    agree, by_type, penalty, base = resolution.fine_success == rerun_ok, {}, {}, ok[within & (kind == 0)]
     for i, t in enumerate(FAULT_TYPES):
         sel = within & (kind == i)
         by_type[t] = rate(ok[sel])
@@ -309,6 +310,9 @@ def flight_statistics(s: Summary, params: dict, margin, resolution: Resolution, 
             "lost_at_dt_kept_at_fine": int((~rerun_ok & resolution.fine_success).sum()),
         },
         "max_ratio": percentiles(s.metrics.max_ratio),
+        # ∫‖e‖² dt and ∫‖u_c‖² dt over the draws kept within the budget (a lost rollout's stop at its end)
+        "int_e2_kept": percentiles(s.metrics.int_e2[ok & within]),
+        "int_uc2_kept": percentiles(s.metrics.int_uc2[ok & within]),
         "settling_time_max": percentiles(s.settling_time_max),
         "settled_share": float(np.isfinite(s.settling_time_max).mean()),
         "observer_relative_kept": percentiles(s.observer_relative[ok]),
