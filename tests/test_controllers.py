@@ -155,7 +155,7 @@ def test_sliding_variable_obeys_the_reaching_law():
 def test_the_baselines_have_their_own_stiffness_estimate_and_no_tsppc_metrics():
     sc = _scenarios(1)[0]
     r = u.simulate(sc, smc_gains(Kd=1.0, K=0.2, phi=0.1, Lambda=0.5), metrics_only=True)
-    assert float(r.metrics.stiffness) == pytest.approx(0.01 * (1.0 + 0.2 / 0.1))
+    assert float(r.metrics.stiffness) == pytest.approx(0.01 * (1.0 + 0.2 / 0.1))  # max(K_d + K/φ, Λ)
     assert r.metrics.law is None
     row = u.Summary.of(r).row()
     assert np.isnan(row["observer_relative"]) and "kappa1_min" not in row

@@ -59,12 +59,13 @@ class Envelope:
     finite_time: jnp.ndarray  # () bool
 
 
-def paper_envelope(preset="table3", finite_time=True, dtype=None) -> Envelope:
-    """Table 3 (``table3``: t_f = 80 s) or the ``tf20`` preset; ``finite_time=False`` gives (3)."""
+def paper_envelope(preset="table3", finite_time=True, dtype=None, delta=DELTA) -> Envelope:
+    """Table 3 (``table3``: t_f = 80 s) or the ``tf20`` preset; ``finite_time=False`` gives (3); ``delta``:
+    δ of (4) (Table 3's 0 unless given)."""
     if preset not in ENVELOPE_PRESETS:
         raise ValueError(f"envelope: unknown preset {preset!r}; choose one of {sorted(ENVELOPE_PRESETS)}")
     f = lambda x: jnp.full((6,), x, dtype=dtype or jnp.result_type(float))
-    return Envelope(f(RHO0), f(RHO_INF), f(RATE), f(ENVELOPE_PRESETS[preset]), f(DELTA),
+    return Envelope(f(RHO0), f(RHO_INF), f(RATE), f(ENVELOPE_PRESETS[preset]), f(delta),
                     jnp.asarray(finite_time, dtype=bool))
 
 

@@ -25,7 +25,7 @@ from ..physics.linalg import matvec
 from ..physics.thrusters import saturate
 from .interface import Command, Controller, LawState, per_axis
 
-PID_DEFAULTS = dict(Kp=1.0, Ki=0.05, Kd=2.0, k_aw=1.0)  # untuned: ζ = 1, ω = 1 rad/s per axis
+PID_DEFAULTS = dict(Kp=1.0, Ki=0.05, Kd=2.0, k_aw=1.0)  # the start of tuning: ζ = 1, ω = 1 rad/s per axis
 
 
 @pytree_dataclass

@@ -22,7 +22,7 @@ from ..physics.linalg import matvec
 from .controller import nominal_drift
 from .interface import Command, Controller, per_axis
 
-SMC_DEFAULTS = dict(Lambda=0.5, Kd=1.0, K=0.2, phi=0.1)  # untuned
+SMC_DEFAULTS = dict(Lambda=2.0, Kd=4.0, K=1.0, phi=0.1)  # the start of tuning (docs/controllers.md)
 
 
 @pytree_dataclass

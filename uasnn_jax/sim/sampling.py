@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..control.controller import CONTROLLERS
-from ..control.envelope import ENVELOPE_PRESETS, paper_envelope
+from ..control.envelope import DELTA, ENVELOPE_PRESETS, paper_envelope
 from ..control.trajectory import TRAJECTORY_TYPES, paper_trajectory
 from ..physics.current import OceanCurrent
 from ..physics.thrusters import FAULT_TYPES, N_THRUSTERS, fault_profile, fault_slot
@@ -56,6 +56,7 @@ class SamplerSpec:
     trajectories: tuple = TRAJECTORY_TYPES
     u_max: float = 60.0
     envelope: str = "table3"
+    delta: float = DELTA  # δ of (4): 0 (Table 3) keeps each e_i on its initial side; 1 asks |e_i| < ρ_i only
     duration: float = 100.0
     dt: float = DT
 
@@ -100,6 +101,8 @@ class SamplerSpec:
                  "must be resolved by the step)")
         if self.envelope not in ENVELOPE_PRESETS:
             fail("envelope", f"must be one of {sorted(ENVELOPE_PRESETS)}")
+        if not (_is_number(self.delta) and 0 <= self.delta <= 1):
+            fail("delta", "must lie in [0, 1]")
         if not (_is_number(self.u_max) and self.u_max > 0):
             fail("u_max", "must be > 0")
         n_steps_of(self.duration, self.dt)  # dt > 0, duration a whole number of steps
@@ -132,6 +135,8 @@ def _is_number(x):
 SPEC_PRESETS = {
     "fault_tolerance": SamplerSpec(),
     "wide": SamplerSpec(onset=(5.0, 80.0), current_amplitude=(0.0, 1.0), initial_error=(0.3, 0.95)),
+    # the envelope's magnitude only (δ = 1): the specification a law without (4)'s sign condition can meet
+    "symmetric": SamplerSpec(delta=1.0),
 }
 
 
@@ -220,7 +225,8 @@ def scenario_of_draw(p, spec: SamplerSpec, controller="tsppc", dtype=None):
     current = OceanCurrent(amplitude=p["current_amplitude"], omega=2 * math.pi / p["current_period"],
                            phase=p["current_phase"], heading=p["current_heading"])
     return build_scenario(
-        trajectory=paper_trajectory(p["trajectory"], dtype), envelope=paper_envelope(spec.envelope, dtype=dtype),
+        trajectory=paper_trajectory(p["trajectory"], dtype),
+        envelope=paper_envelope(spec.envelope, dtype=dtype, delta=spec.delta),
         current=current, fault=fault_profile(slot("fault_"), slot("second_fault_")),
         initial_error=p["initial_error"], n_steps=spec.n_steps, controller=controller, model_error=delta,
         u_max=spec.u_max, dt=spec.dt, dtype=dtype)
