@@ -38,6 +38,40 @@ def _gradient_fn(weights, checkpoint_every):
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
+SEARCH_SETS = 64  # gain sets of the start's random search
+SEARCH_DRAWS = 32  # training draws each is flown on
+SEARCH_SPAN = 10.0  # each parameter log-uniform in [default / span, default × span], one value for all axes
+
+
+def search_start(default, cfg: TuneConfig, sets=SEARCH_SETS, draws=SEARCH_DRAWS, span=SEARCH_SPAN, log=print):
+    """The start of a baseline's gradient tuning: the best of ``sets`` gain sets drawn log-uniformly
+    around ``default`` (one value per parameter, shared by the axes), by the share of ``draws`` training
+    draws kept, ties by the mean envelope ratio. A law that keeps no draw gives the objective no
+    gradient towards keeping one (its envelope barrier is saturated on every rollout), so the search
+    finds the basin and the gradient refines it. Returns (the start, a record of the search)."""
+    from uasnn_jax import Summary, run_rollouts
+
+    train_key, _ = keys(cfg)
+    scenarios, _ = cfg.draw(jax.random.fold_in(train_key, 2**31 - 2), draws)  # a key no training batch uses
+    leaves, treedef = jax.tree_util.tree_flatten(default)
+    rng = np.random.default_rng(cfg.seed)
+    factors = np.exp(rng.uniform(-np.log(span), np.log(span), (sets - 1, len(leaves))))
+    factors = np.concatenate([np.ones((1, len(leaves))), factors])  # the default is candidate 0
+    candidates = [jax.tree_util.tree_unflatten(treedef, [leaf * f for leaf, f in zip(leaves, row)]) for row in factors]
+    batch = jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * sets), scenarios)
+    gains = jax.tree_util.tree_map(lambda *g: jnp.repeat(jnp.stack(g), draws, axis=0), *candidates)
+    t0 = time.perf_counter()
+    s = Summary.of(run_rollouts(batch, gains))
+    kept = s.success.reshape(sets, draws).mean(axis=1)
+    ratio = np.asarray(s.metrics.max_ratio).reshape(sets, draws).mean(axis=1)
+    best = int(np.lexsort((ratio, -kept))[0])
+    record = {"sets": sets, "draws": draws, "span": span, "seconds": time.perf_counter() - t0,
+              "kept_default": float(kept[0]), "kept_best": float(kept[best]), "best_factors": factors[best].tolist()}
+    log(f"start search: {sets} sets × {draws} draws in {record['seconds']:.0f} s; kept {kept[0]:.2f} at the "
+        f"default, {kept[best]:.2f} at the best")
+    return candidates[best], record
+
+
 def train_baseline(initial, cfg: TuneConfig, weights=None, log=print):
     """Optimise a baseline law from ``initial`` on the training draws of ``cfg`` (the batches
     ``uasnn tune`` trains TSPPC on, with the same normalisers); returns (the tuned law, history).
@@ -68,8 +102,9 @@ def train_baseline(initial, cfg: TuneConfig, weights=None, log=print):
 
 
 def tune_baseline_study(law: str, cfg: TuneConfig, out, force=False, resolve=256, weights=None):
-    """``uasnn tune --controller pid|smc``: train the law from its untuned defaults, fly the untuned and
-    the tuned gains on the held-out draws ``uasnn tune`` evaluates TSPPC on (the same seed), and write
+    """``uasnn tune --controller pid|smc``: search a start around the law's defaults (``search_start``),
+    train from it, fly the default, searched and tuned gains on the held-out draws ``uasnn tune``
+    evaluates TSPPC on (the same seed), and write
     ``out``/ (tuned_gains.json, history.csv, report.md, summary.json, heldout_metrics.npz, config.json)."""
     from uasnn_jax.control import pid_gains, smc_gains
     from uasnn_jax.output import (flight_arrays, prepare_output, result_folder, run_metadata, save_gains,
@@ -86,15 +121,17 @@ def tune_baseline_study(law: str, cfg: TuneConfig, out, force=False, resolve=256
     out = prepare_output(out, force=force)
     started = run_metadata("uasnn tune", controller=law)
     t0 = time.perf_counter()
-    tuned, history = train_baseline(defaults[law](), cfg, weights)
+    start, search = search_start(defaults[law](), cfg)
+    tuned, history = train_baseline(start, cfg, weights)
     train_s = time.perf_counter() - t0
-    flights = [Flight(f"{law}_untuned", "tsppc", defaults[law]()), Flight(f"{law}_tuned", "tsppc", tuned)]
+    flights = [Flight(f"{law}_default", "tsppc", defaults[law]()), Flight(f"{law}_searched", "tsppc", start),
+               Flight(f"{law}_tuned", "tsppc", tuned)]
     print(f"held-out: {len(flights)} flights on {cfg.heldout} draws (seed {heldout_seed(cfg)})", flush=True)
     mc = run_montecarlo(cfg.heldout, heldout_seed(cfg), cfg.spec(), flights, within_budget=cfg.within_budget,
                         resolve=resolve)
     stats = study_statistics(mc)
     result = {"controller": law, "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
-              "train_wall_seconds": train_s, "train_seconds_after_first": history[-1]["seconds"] - history[0]["seconds"],
+              "start_search": search, "train_wall_seconds": train_s, "train_seconds_after_first": history[-1]["seconds"] - history[0]["seconds"],
               "iterations": len(history), "final_training_objective": history[-1]["loss"],
               "heldout": {"seed": heldout_seed(cfg), "n": cfg.heldout, "montecarlo": stats}}
     with result_folder(out) as tmp:
@@ -118,6 +155,11 @@ def _report(result, flights) -> str:
              f"`{cfg['objective']}` (the one `uasnn tune` trains TSPPC with, on the same training draws of seed "
              f"{cfg['seed']}): {result['train_wall_seconds']:.0f} s in all, "
              f"{result['train_seconds_after_first']:.0f} s after the first (compiling) iteration.", "",
+             f"Start: the best of {result['start_search']['sets']} gain sets (each parameter log-uniform within "
+             f"×/÷ {result['start_search']['span']:g} of the default, one value for all axes) on "
+             f"{result['start_search']['draws']} training draws: kept {result['start_search']['kept_best']:.2f} of them "
+             f"(the default {result['start_search']['kept_default']:.2f}), {result['start_search']['seconds']:.0f} s "
+             "(included in the time above).", "",
              f"Held-out: {result['heldout']['n']} draws (seed {result['heldout']['seed']}, the held-out set of "
              "`uasnn tune`).", "", "| flight | success (95 %) | lost after a fault's onset: caused by it |", "|---|---|---|"]
     for f in flights:
