@@ -154,3 +154,26 @@ def test_feasible_draws_are_the_first_feasible_candidates_with_their_feasibility
     sc2, p2 = u.analysis.sample_feasible(key, n, spec)  # the same draws without the record
     np.testing.assert_array_equal(np.asarray(sc2.eta0), np.asarray(scenarios.eta0))
     np.testing.assert_array_equal(p2["budget_margin"], params["budget_margin"])
+
+
+def test_the_jax_minimax_share_is_the_lp_and_differentiable():
+    """``minimax_share`` (jnp) equals the numpy LP on random allocations and demands, lost thrusters
+    included, and its gradient with respect to τ equals central differences (a unique optimal vertex)."""
+    from uasnn_jax.analysis.budget import minimax_share
+
+    rng = np.random.default_rng(4)
+    B0 = np.asarray(thruster_matrix())
+    k = np.where(rng.random((5, 8)) < 0.3, rng.random((5, 8)), 0.0)
+    k[0, 2] = 1.0  # a total loss
+    B = np.asarray(effective_allocation(B0, 60.0, k))
+    tau = rng.normal(0, 40.0, (5, 7, 6))
+    t_np, _ = minimax_thrust(B, tau)
+    t_jx = np.asarray(minimax_share(jnp.asarray(B), jnp.asarray(tau)))
+    np.testing.assert_allclose(t_jx, t_np, rtol=1e-12)
+    f = lambda v: minimax_share(jnp.asarray(B[1]), v[None])[0]
+    v = jnp.asarray(tau[1, 0])
+    g = np.asarray(jax.grad(f)(v))
+    h = 1e-6
+    fd = [(float(f(v.at[i].add(h))) - float(f(v.at[i].add(-h)))) / (2 * h) for i in range(6)]
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
+    assert np.abs(g).max() > 0

@@ -142,3 +142,26 @@ def thrust_budget(scenario, u_max_values=(60.0, 85.0), fault_k1=0.6):
                 "sustainable_speed": speed, "sustainable_amplitude": speed / 2,
             })
     return out
+
+
+def minimax_share(B, tau):
+    """t*(τ) of ``minimax_thrust`` in JAX (jnp, any batch, jit/vmap/grad): the same vertex enumeration,
+    the feasible vertex with the smallest |t| chosen with ``where``, so that t* is differentiable
+    wherever the optimal vertex is unique (almost everywhere), its gradient that of the optimal
+    vertex's linear solve. B (..., m, n), tau (..., T, m) → t (..., T) (∞ where no thrust delivers τ).
+    The numpy ``minimax_thrust`` stays the arbiter of a study's numbers."""
+    import jax.numpy as jnp
+
+    m, n = B.shape[-2:]
+    free, sat, sign = _candidates(n, m)
+    Bf = jnp.moveaxis(B[..., :, free], -3, -2)  # (..., K, m, m − 1)
+    t_col = jnp.einsum("...mKk,Kk->...Km", B[..., :, sat], jnp.asarray(sign, B.dtype))
+    A = jnp.concatenate([Bf, t_col[..., None]], axis=-1)  # (..., K, m, m)
+    bound = jnp.prod(jnp.linalg.norm(A, axis=-2), axis=-1)
+    regular = jnp.abs(jnp.linalg.det(A)) > SINGULAR * jnp.maximum(bound, jnp.finfo(B.dtype).tiny)
+    A = jnp.where(regular[..., None, None], A, jnp.eye(m, dtype=B.dtype))
+    x = jnp.linalg.solve(A[..., None, :, :, :], tau[..., :, None, :, None])[..., 0]  # (..., T, K, m)
+    w_free, t = x[..., :-1], x[..., -1]
+    size = jnp.abs(t)
+    ok = regular[..., None, :] & jnp.all(jnp.abs(w_free) <= size[..., None] * (1 + SLACK) + 1e-12, axis=-1)
+    return jnp.min(jnp.where(ok, size, jnp.inf), axis=-1)
