@@ -182,6 +182,7 @@ def test_a_gains_file_records_its_law(tmp_path):
             load_gains(path)
 
 
+@pytest.mark.slow
 def test_montecarlo_flies_the_baselines_beside_tsppc(tmp_path):
     """`uasnn montecarlo --controller tsppc,pid,smc --gains PID_FILE`: four flights on the same draws,
     every pair compared, the file's flight labelled by its law."""

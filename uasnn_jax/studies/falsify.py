@@ -1,0 +1,250 @@
+"""Falsification: search the sampler's space for a fault that breaks a controller within the thrust
+budget (docs/falsify.md).
+
+The requirement is the paper's specification as a signal-temporal-logic formula: always, from the
+first fault's onset on, |e_i(t)| < ρ_i(t) on every axis. Its robustness is
+    R = 1 − max_{t ≥ onset, i} |e_i|/ρ_i      (``Metrics.max_ratio_after_onset``),
+≤ 0 exactly where the rollout leaves the envelope after the onset (it ends at the band: the
+recorded R, taken at the steps' starts, is then small and positive, the step that left the band
+being the end event).
+
+A *counterexample* is a draw whose rollout leaves the envelope at or after the first fault's onset,
+whose budget margin (the numpy LP, docs/model.md §10) is at least the required margin, whose
+fault-free twin keeps the envelope (so the fault caused the loss), and whose verdict holds at dt / 5.
+
+``gradient_search``: many starts in one batch, each the discrete choices of a sampler draw (fault
+types, thrusters, trajectory, signs) with its continuous parameters in the spec's box, moved by Adam on
+    R + w · relu(m + slack − margin)²
+with the margin of the differentiable LP (``analysis.budget.minimax_share``); the box holds by
+construction (x = lo + (hi − lo) sigmoid(z)). ``random_search``: the Monte Carlo sampler's draws.
+Both are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward pass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._pytree import pytree_dataclass
+from ..analysis import Summary
+from ..analysis.budget import effective_allocation, minimax_share
+from ..analysis.feasibility import GRID_STEP, feasibility, tracking_demand, worst_effectiveness_loss
+from ..control.envelope import paper_envelope
+from ..physics.thrusters import FAULT_TYPES
+from ..sim.rollout import simulate_batch
+from ..sim.runner import run_rollouts
+from ..sim.sampling import SamplerSpec, draw_parameters, scenario_of_draw
+from .montecarlo import RESOLVE_FACTOR, fault_free, first_onset
+
+MARGIN_SLACK = 0.01  # the search aims this far inside the required margin (the LP arbitrates)
+MARGIN_WEIGHT = 100.0
+ONSET_WINDOW = 10.0  # s: counterexamples are distinct by fault type, thruster and onset window
+
+
+def _fault_keys(prefix):
+    return [f"{prefix}{k}" for k in ("onset", "severity", "ramp", "ripple", "on_time", "off_time")]
+
+
+def search_box(spec: SamplerSpec) -> dict:
+    """{draw key: (lo, hi)} of the continuous parameters the search moves (the spec's ranges)."""
+    ranges = {"onset": spec.onset, "severity": spec.severity, "ramp": spec.ramp, "ripple": spec.ripple,
+              "on_time": spec.on_time, "off_time": spec.off_time}
+    box = {f"{p}{k}": ranges[k] for p in ("fault_", "second_fault_") for k in ranges}
+    box.update({f"current_{k}": getattr(spec, f"current_{k}") for k in ("amplitude", "period", "phase", "heading")})
+    box["initial_fraction"] = spec.initial_error
+    for name in ("mass", "inertia", "added_mass", "damping_linear", "damping_quadratic", "bg"):
+        box[f"model_error_{name}"] = (-spec.model_error, spec.model_error)
+    return box
+
+
+def _used(params) -> dict:
+    """{key: mask}: which continuous parameters a start's discrete choices use (``fault_slot``'s rule)."""
+    kind = lambda p: np.asarray(params[f"{p}type"])
+    mask = {}
+    for p in ("fault_", "second_fault_"):
+        on = kind(p) != FAULT_TYPES.index("none")
+        inc, inter = kind(p) == FAULT_TYPES.index("incipient"), kind(p) == FAULT_TYPES.index("intermittent")
+        mask.update({f"{p}onset": on, f"{p}severity": on, f"{p}ramp": inc, f"{p}ripple": inc,
+                     f"{p}on_time": inter, f"{p}off_time": inter})
+    return mask
+
+
+@pytree_dataclass
+class Starts:
+    """The discrete part of the starts (a draw dict without the searched keys), the signs of e(0) and
+    which continuous parameters each start's choices use."""
+
+    fixed: dict
+    sign: jnp.ndarray  # (n, 6)
+    rho0: jnp.ndarray  # (6,)
+    max_pitch: jnp.ndarray
+    mask: dict
+
+
+def starts_of(params, spec: SamplerSpec):
+    """The starts and the initial unconstrained z (the draws' own continuous values) of sampler draws."""
+    box = search_box(spec)
+    rho0 = np.asarray(paper_envelope(spec.envelope).rho0)
+    e0 = np.asarray(params["initial_error"])
+    values = {k: np.asarray(params[k], float) for k in box if k != "initial_fraction"}
+    values["initial_fraction"] = np.clip(np.abs(e0) / rho0, *spec.initial_error)
+    mask = _used(params)
+    for k, m in mask.items():  # an unused parameter starts mid-box (it has no effect until its type uses it)
+        lo, hi = box[k]
+        values[k] = np.where(m, values[k], 0.5 * (lo + hi))
+    z = {k: _logit((np.clip(v, *box[k]) - box[k][0]) / max(box[k][1] - box[k][0], 1e-12)) for k, v in values.items()}
+    fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in box and k != "initial_error"}
+    starts = Starts(fixed, jnp.asarray(np.where(e0 >= 0, 1.0, -1.0)), jnp.asarray(rho0),
+                    jnp.asarray(spec.max_initial_pitch), {k: jnp.asarray(m) for k, m in mask.items()})
+    return starts, {k: jnp.asarray(v) for k, v in z.items()}
+
+
+def _logit(u):
+    u = np.clip(u, 1e-4, 1 - 1e-4)
+    return np.log(u) - np.log1p(-u)
+
+
+def draws_of(z, starts: Starts, spec: SamplerSpec):
+    """The draw dict (jnp) of unconstrained z: every searched value inside its box; an unused one is
+    recorded as the sampler records it (0, or 1 for an on-time)."""
+    box = search_box(spec)
+    x = {k: box[k][0] + (box[k][1] - box[k][0]) * jax.nn.sigmoid(v) for k, v in z.items()}
+    for k, m in starts.mask.items():
+        x[k] = jnp.where(m, x[k], 1.0 if k.endswith("on_time") else 0.0)
+    magnitude = x.pop("initial_fraction") * starts.rho0
+    magnitude = magnitude.at[..., 4].set(jnp.minimum(magnitude[..., 4], starts.max_pitch))
+    return {**starts.fixed, **x, "initial_error": starts.sign * magnitude}
+
+
+def budget_margin(sc, n_grid):
+    """1 − max_t t*(τ_d(t)) of one scenario in JAX (``analysis.feasibility``'s margin, differentiable)."""
+    grid = jnp.linspace(0.0, sc.n_steps * sc.dt, n_grid)
+    tau = jax.vmap(lambda t: tracking_demand(sc, t))(grid)
+    B = effective_allocation(sc.B0, sc.u_max, worst_effectiveness_loss(sc))
+    return 1.0 - jnp.max(minimax_share(B, tau))
+
+
+@functools.lru_cache(maxsize=4)
+def _objective(spec: SamplerSpec, margin: float, n_grid: int):
+    build = functools.partial(scenario_of_draw, spec=spec)
+
+    def loss(z, starts, controller):
+        draws = draws_of(z, starts, spec)
+        scenarios = jax.vmap(build)(draws)
+        r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="autodiff")
+        robustness = 1.0 - r.metrics.max_ratio_after_onset
+        budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
+        per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
+        onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
+        lost_after = r.status.violated & (r.status.t_end >= onset)
+        return jnp.sum(per_start), (robustness, budget, lost_after)
+
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+def _verify(params, controller, spec: SamplerSpec, margin: float, candidates):
+    """Which ``candidates`` (indices into the host draw dict ``params``) are counterexamples: robustness
+    below the threshold at dt, the numpy LP's margin ≥ ``margin``, the fault-free twin kept, the verdict
+    held at dt / 5. Returns a list of records."""
+    if not len(candidates):
+        return []
+    pick = lambda d, idx: {k: jnp.asarray(np.asarray(v)[idx]) for k, v in d.items()}
+    build = functools.partial(scenario_of_draw, spec=spec)
+    sc = jax.vmap(build)(pick(params, candidates))
+    lp = feasibility(sc)["budget_margin"]
+    twins = Summary.of(run_rollouts(jax.vmap(build)({k: jnp.asarray(v) for k, v in
+                                                     fault_free(params, candidates).items()}), controller))
+    fine_spec = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
+    fine = Summary.of(run_rollouts(jax.vmap(functools.partial(scenario_of_draw, spec=fine_spec))(
+        pick(params, candidates)), controller))
+    coarse = Summary.of(run_rollouts(sc, controller))
+    onset = first_onset({k: np.asarray(v)[candidates] for k, v in params.items()})
+    out = []
+    for j, i in enumerate(candidates):
+        after = lambda s: (not s.success[j]) and float(s.status.t_end[j]) >= onset[j]
+        if after(coarse) and after(fine) and lp[j] >= margin and twins.success[j]:
+            axes = np.flatnonzero(np.asarray(coarse.status.axis_out[j]))
+            out.append({"index": int(i), "budget_margin": float(lp[j]), "t_end": float(coarse.status.t_end[j]),
+                        "t_end_fine": float(fine.status.t_end[j]), "axes_out": axes.tolist(),
+                        "twin_max_ratio": float(twins.metrics.max_ratio[j]),
+                        "draw": {k: np.asarray(v)[i].tolist() for k, v in params.items()}})
+    return out
+
+
+def distinct(records) -> int:
+    """Counterexamples distinct by (fault type, thruster, onset window of ``ONSET_WINDOW`` s)."""
+    return len({(r["draw"]["fault_type"], r["draw"]["fault_thruster"], int(r["draw"]["fault_onset"] // ONSET_WINDOW))
+                for r in records})
+
+
+def gradient_search(controller, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.3,
+                    cost_ratio=None, log=print):
+    """The gradient method from ``starts`` within-budget sampler draws of ``key``; returns a record with
+    every candidate's verification, the cost in forward equivalents at each iteration, and the
+    counterexamples found (with the cost at which each was first seen)."""
+    from ..analysis.feasibility import sample_feasible
+
+    _, params = sample_feasible(key, starts, spec)
+    params = {k: v for k, v in params.items() if k != "budget_margin"}
+    start, z = starts_of(params, spec)
+    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
+    step = _objective(spec, float(margin), n_grid)
+    opt = optax.adam(learning_rate)
+    state = opt.init(z)
+    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, z, start, controller, spec)
+    history, found, seen, t0 = [], [], set(), time.perf_counter()
+    for it in range(iterations):
+        (value, (robustness, budget, lost_after)), g = step(z, start, controller)
+        draws = jax.device_get(draws_of(z, start, spec))
+        cost = (it + 1) * starts * ratio
+        hits = [i for i in np.flatnonzero(np.asarray(lost_after) & (np.asarray(budget) >= margin)) if i not in seen]
+        for record in _verify(draws, controller, spec, margin, hits):
+            seen.add(record["index"])
+            found.append({**record, "cost": cost, "iteration": it})
+        history.append({"iteration": it, "cost": cost, "min_robustness": float(np.min(robustness)),
+                        "counterexamples": len(found), "seconds": time.perf_counter() - t0})
+        log(f"  gradient [{it + 1}/{iterations}] min R {history[-1]['min_robustness']:.4f}, "
+            f"{len(found)} counterexamples, {cost:.0f} forward-equivalents")
+        updates, state = opt.update(g, state, z)
+        z = optax.apply_updates(z, updates)
+    return {"method": "gradient", "cost_ratio": ratio, "history": history, "counterexamples": found}
+
+
+def gradient_cost_ratio(step, z, start, controller, spec, repeats=2):
+    """The gradient's wall time over the forward pass's, on the same batch (compiled first)."""
+    build = functools.partial(scenario_of_draw, spec=spec)
+    forward = jax.jit(lambda z, s, c: simulate_batch(jax.vmap(build)(draws_of(z, s, spec)), c,
+                                                      metrics_only=True).metrics.max_ratio_after_onset)
+    jax.block_until_ready(forward(z, start, controller))
+    jax.block_until_ready(step(z, start, controller))
+    timed = lambda f: min(_seconds(f) for _ in range(repeats))
+    return timed(lambda: step(z, start, controller)) / timed(lambda: forward(z, start, controller))
+
+
+def _seconds(f):
+    t = time.perf_counter()
+    jax.block_until_ready(f())
+    return time.perf_counter() - t
+
+
+def random_search(controller, spec: SamplerSpec, key, budget, margin=0.0, chunk=512, log=print):
+    """Uniform random search: the sampler's draws of ``key``, ``budget`` forward rollouts in all (every
+    draw costs one, whether within the budget or not), each candidate verified as the gradient's are."""
+    found, done, part = [], 0, 0
+    while done < budget:
+        n = int(min(chunk, budget - done))
+        params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), n, spec))
+        sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
+        s = Summary.of(run_rollouts(sc, controller))
+        hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params)))
+        for record in _verify(params, controller, spec, margin, hits):
+            found.append({**record, "cost": done + record["index"] + 1})
+        done, part = done + n, part + 1
+        log(f"  random {done}/{budget}: {len(found)} counterexamples")
+    return {"method": "random", "cost_ratio": 1.0, "history": [], "counterexamples": found}
