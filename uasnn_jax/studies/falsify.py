@@ -137,7 +137,7 @@ def _objective(spec: SamplerSpec, margin: float, n_grid: int):
     def loss(z, starts, controller):
         draws = draws_of(z, starts, spec)
         scenarios = jax.vmap(build)(draws)
-        r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="autodiff")
+        r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete")
         robustness = 1.0 - r.metrics.max_ratio_after_onset
         budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
         per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
@@ -248,3 +248,32 @@ def random_search(controller, spec: SamplerSpec, key, budget, margin=0.0, chunk=
         done, part = done + n, part + 1
         log(f"  random {done}/{budget}: {len(found)} counterexamples")
     return {"method": "random", "cost_ratio": 1.0, "history": [], "counterexamples": found}
+
+
+def run_falsification(controller, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, log=print):
+    """Both methods for each seed at the same cost in forward equivalents (the gradient run's, its
+    measured ratio included); per method: the falsification rate over seeds, the median cost to the
+    first counterexample, and the distinct counterexamples."""
+    runs = {"gradient": [], "random": []}
+    ratio = None
+    for seed in range(seeds):
+        key = jax.random.PRNGKey(seed)
+        log(f"seed {seed}: gradient search, {starts} starts × {iterations} iterations")
+        g = gradient_search(controller, spec, jax.random.fold_in(key, 0), starts, iterations, margin,
+                            cost_ratio=ratio, log=log)
+        ratio = g["cost_ratio"]  # measured once, on the first seed's batch
+        budget = int(round(starts * iterations * ratio))
+        log(f"seed {seed}: random search, {budget} draws (the gradient run's cost)")
+        r = random_search(controller, spec, jax.random.fold_in(key, 1), budget, margin, log=log)
+        runs["gradient"].append(g)
+        runs["random"].append(r)
+    summary = {}
+    for method, results in runs.items():
+        firsts = [min(c["cost"] for c in r["counterexamples"]) for r in results if r["counterexamples"]]
+        every = [c for r in results for c in r["counterexamples"]]
+        summary[method] = {"seeds": len(results), "falsified": len(firsts), "median_cost_to_first":
+                           float(np.median(firsts)) if firsts else None, "counterexamples": len(every),
+                           "distinct": distinct(every)}
+    budget = starts * iterations * ratio
+    return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "iterations": iterations, "cost_ratio": ratio,
+            "budget_forward_equivalents": budget, "summary": summary, "runs": runs}
