@@ -283,6 +283,28 @@ def _refuse_for_baseline(args):
             raise ValueError(f"{flag}: applies to --controller tsppc only, not to {args.controller}")
 
 
+def cmd_falsify(args) -> int:
+    from .output.falsify import write_falsification
+    from .output.records import load_spec, prepare_output, run_metadata
+    from .studies.falsify import run_falsification
+
+    prepare_output(args.out, args.force)
+    spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
+    gains, record = _gains(args)
+    label = "tsppc" if args.gains is None else gains_flight_label(args.gains, None, record.get("controller", "tsppc"))
+    if record is not None and record.get("envelope"):
+        raise ValueError(f"--gains: {args.gains} carries a tuned envelope; falsify flies the spec's envelope")
+    metadata = run_metadata("uasnn falsify", label=label, gains_file=args.gains, margin=args.margin, seeds=args.seeds,
+                            starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
+    result = run_falsification(gains, spec, args.seeds, args.starts, args.iterations, args.margin)
+    write_falsification(result, args.out, label, metadata)
+    for method, m in result["summary"].items():
+        print(f"{method}: {m['falsified']}/{m['seeds']} seeds falsified, {m['counterexamples']} counterexamples "
+              f"({m['distinct']} distinct)")
+    print(f"wrote {args.out}/: report.md, summary.json, runs.json, counterexamples.json, config.json")
+    return 0
+
+
 def cmd_best_of_many(args) -> int:
     from tuning.best_of_many import run_best_of_many
 
@@ -321,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uasnn", description=__doc__.split("\n\n")[0],
                                 epilog="exit codes: 0 ok, 2 bad value or input file, 3 OS error, 130 interrupted")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_simulate_parser, _reproduce_parser, _montecarlo_parser, _tune_parser, _best_of_many_parser):
+    for add in (_simulate_parser, _reproduce_parser, _montecarlo_parser, _tune_parser, _falsify_parser,
+                _best_of_many_parser):
         add(sub)
     return p
 
@@ -422,6 +445,21 @@ def _tune_parser(sub):
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     _add_common(t, "results/tuning")
     t.set_defaults(func=cmd_tune)
+
+
+def _falsify_parser(sub):
+    f = sub.add_parser("falsify", help="search for the fault that breaks the controller within the thrust budget")
+    f.add_argument("--gains", help=GAINS_HELP + " (any law; default: TSPPC with Table 4's gains)")
+    f.add_argument("--allow-unstable-gains", action="store_true",
+                   help="accept a gains file that breaks the static conditions of (26)")
+    f.add_argument("--spec", default="fault_tolerance",
+                   help="sampler ranges searched: a preset or a JSON/TOML file of SamplerSpec fields")
+    f.add_argument("--margin", type=float, default=0.0, help="required thrust-budget margin (docs/model.md §10)")
+    f.add_argument("--seeds", type=_positive_int, default=3, help="independent searches per method (default 3)")
+    f.add_argument("--starts", type=_positive_int, default=32, help="gradient starts per seed, one batch (default 32)")
+    f.add_argument("--iterations", type=_positive_int, default=15, help="gradient iterations per seed (default 15)")
+    _add_common(f, "results/falsify")
+    f.set_defaults(func=cmd_falsify)
 
 
 def _best_of_many_parser(sub):
