@@ -84,7 +84,8 @@ class Starts:
     sign: jnp.ndarray  # (n, 6)
     rho0: jnp.ndarray  # (6,)
     max_pitch: jnp.ndarray
-    mask: dict
+    mask: dict  # {key: (n,) bool} the fault parameters the start's types use
+    recorded: dict  # {key: (n,)} what the sampler recorded for them (kept where unused)
 
 
 def starts_of(params, spec: SamplerSpec):
@@ -101,7 +102,8 @@ def starts_of(params, spec: SamplerSpec):
     z = {k: _logit((np.clip(v, *box[k]) - box[k][0]) / max(box[k][1] - box[k][0], 1e-12)) for k, v in values.items()}
     fixed = {k: jnp.asarray(v) for k, v in params.items() if k not in box and k != "initial_error"}
     starts = Starts(fixed, jnp.asarray(np.where(e0 >= 0, 1.0, -1.0)), jnp.asarray(rho0),
-                    jnp.asarray(spec.max_initial_pitch), {k: jnp.asarray(m) for k, m in mask.items()})
+                    jnp.asarray(spec.max_initial_pitch), {k: jnp.asarray(m) for k, m in mask.items()},
+                    {k: jnp.asarray(params[k]) for k in mask})
     return starts, {k: jnp.asarray(v) for k, v in z.items()}
 
 
@@ -111,12 +113,12 @@ def _logit(u):
 
 
 def draws_of(z, starts: Starts, spec: SamplerSpec):
-    """The draw dict (jnp) of unconstrained z: every searched value inside its box; an unused one is
-    recorded as the sampler records it (0, or 1 for an on-time)."""
+    """The draw dict (jnp) of unconstrained z: every searched value inside its box; a fault parameter
+    the start's type does not use keeps the value the sampler recorded."""
     box = search_box(spec)
     x = {k: box[k][0] + (box[k][1] - box[k][0]) * jax.nn.sigmoid(v) for k, v in z.items()}
     for k, m in starts.mask.items():
-        x[k] = jnp.where(m, x[k], 1.0 if k.endswith("on_time") else 0.0)
+        x[k] = jnp.where(m, x[k], starts.recorded[k])
     magnitude = x.pop("initial_fraction") * starts.rho0
     magnitude = magnitude.at[..., 4].set(jnp.minimum(magnitude[..., 4], starts.max_pitch))
     return {**starts.fixed, **x, "initial_error": starts.sign * magnitude}
