@@ -296,7 +296,7 @@ def cmd_falsify(args) -> int:
         raise ValueError(f"--gains: {args.gains} carries a tuned envelope; falsify flies the spec's envelope")
     metadata = run_metadata("uasnn falsify", label=label, gains_file=args.gains, margin=args.margin, seeds=args.seeds,
                             starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
-    result = run_falsification(gains, spec, args.seeds, args.starts, args.iterations, args.margin)
+    result = run_falsification(gains, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes)
     write_falsification(result, args.out, label, metadata)
     for method, m in result["summary"].items():
         print(f"{method}: {m['falsified']}/{m['seeds']} seeds falsified, {m['counterexamples']} counterexamples "
@@ -458,6 +458,8 @@ def _falsify_parser(sub):
     f.add_argument("--seeds", type=_positive_int, default=3, help="independent searches per method (default 3)")
     f.add_argument("--starts", type=_positive_int, default=32, help="gradient starts per seed, one batch (default 32)")
     f.add_argument("--iterations", type=_positive_int, default=15, help="gradient iterations per seed (default 15)")
+    f.add_argument("--cmaes", action="store_true",
+                   help="also run CMA-ES at the same cost (needs the falsify extra: pip install -e '.[falsify]')")
     _add_common(f, "results/falsify")
     f.set_defaults(func=cmd_falsify)
 

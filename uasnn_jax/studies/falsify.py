@@ -47,10 +47,6 @@ MARGIN_WEIGHT = 100.0
 ONSET_WINDOW = 10.0  # s: counterexamples are distinct by fault type, thruster and onset window
 
 
-def _fault_keys(prefix):
-    return [f"{prefix}{k}" for k in ("onset", "severity", "ramp", "ripple", "on_time", "off_time")]
-
-
 def search_box(spec: SamplerSpec) -> dict:
     """{draw key: (lo, hi)} of the continuous parameters the search moves (the spec's ranges)."""
     ranges = {"onset": spec.onset, "severity": spec.severity, "ramp": spec.ramp, "ripple": spec.ripple,
@@ -132,22 +128,30 @@ def budget_margin(sc, n_grid):
     return 1.0 - jnp.max(minimax_share(B, tau))
 
 
+def _losses(z, starts, controller, spec, margin, n_grid):
+    """Per start: R + w·relu(m + slack − margin)², with (R, the JAX margin, lost after the onset)."""
+    draws = draws_of(z, starts, spec)
+    scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws)
+    r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete")
+    robustness = 1.0 - r.metrics.max_ratio_after_onset
+    budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
+    per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
+    onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
+    return per_start, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
+
+
 @functools.lru_cache(maxsize=4)
 def _objective(spec: SamplerSpec, margin: float, n_grid: int):
-    build = functools.partial(scenario_of_draw, spec=spec)
-
+    """The gradient method's step: value and gradient of the summed per-start losses (``_losses``)."""
     def loss(z, starts, controller):
-        draws = draws_of(z, starts, spec)
-        scenarios = jax.vmap(build)(draws)
-        r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete")
-        robustness = 1.0 - r.metrics.max_ratio_after_onset
-        budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
-        per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
-        onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
-        lost_after = r.status.violated & (r.status.t_end >= onset)
-        return jnp.sum(per_start), (robustness, budget, lost_after)
-
+        per_start, aux = _losses(z, starts, controller, spec, margin, n_grid)
+        return jnp.sum(per_start), aux
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+@functools.lru_cache(maxsize=4)
+def _forward(spec: SamplerSpec, margin: float, n_grid: int):
+    return jax.jit(lambda z, starts, controller: _losses(z, starts, controller, spec, margin, n_grid))
 
 
 def _verify(params, controller, spec: SamplerSpec, margin: float, candidates):
@@ -199,7 +203,8 @@ def gradient_search(controller, spec: SamplerSpec, key, starts=32, iterations=15
     step = _objective(spec, float(margin), n_grid)
     opt = optax.adam(learning_rate)
     state = opt.init(z)
-    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, z, start, controller, spec)
+    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, _forward(spec, float(margin), n_grid),
+                                                                          z, start, controller)
     history, found, seen, t0 = [], [], set(), time.perf_counter()
     for it in range(iterations):
         (value, (robustness, budget, lost_after)), g = step(z, start, controller)
@@ -218,11 +223,9 @@ def gradient_search(controller, spec: SamplerSpec, key, starts=32, iterations=15
     return {"method": "gradient", "cost_ratio": ratio, "history": history, "counterexamples": found}
 
 
-def gradient_cost_ratio(step, z, start, controller, spec, repeats=2):
-    """The gradient's wall time over the forward pass's, on the same batch (compiled first)."""
-    build = functools.partial(scenario_of_draw, spec=spec)
-    forward = jax.jit(lambda z, s, c: simulate_batch(jax.vmap(build)(draws_of(z, s, spec)), c,
-                                                      metrics_only=True).metrics.max_ratio_after_onset)
+def gradient_cost_ratio(step, forward, z, start, controller, repeats=2):
+    """The gradient's wall time over the forward pass's (the same losses, ``_forward``), on the same
+    batch, both compiled first."""
     jax.block_until_ready(forward(z, start, controller))
     jax.block_until_ready(step(z, start, controller))
     timed = lambda f: min(_seconds(f) for _ in range(repeats))
@@ -252,7 +255,69 @@ def random_search(controller, spec: SamplerSpec, key, budget, margin=0.0, chunk=
     return {"method": "random", "cost_ratio": 1.0, "history": [], "counterexamples": found}
 
 
-def run_falsification(controller, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, log=print):
+def _flat(z):
+    keys = sorted(z)
+    shapes = {k: np.shape(z[k])[1:] for k in keys}
+    flat = np.concatenate([np.reshape(np.asarray(z[k]), (np.shape(z[k])[0], -1)) for k in keys], axis=1)
+
+    def unflat(x):
+        out, i = {}, 0
+        for k in keys:
+            size = int(np.prod(shapes[k]))
+            out[k] = jnp.asarray(x[:, i:i + size].reshape((len(x),) + shapes[k]))
+            i += size
+        return out
+    return flat, unflat
+
+
+def _repeat(starts: Starts, times) -> Starts:
+    """Every start ``times`` times in a row (the per-start fields; ρ₀ and the pitch cap are shared)."""
+    rep = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, times, axis=0), tree)
+    return dataclasses.replace(starts, fixed=rep(starts.fixed), sign=rep(starts.sign), mask=rep(starts.mask),
+                               recorded=rep(starts.recorded))
+
+
+def cmaes_search(controller, spec: SamplerSpec, key, budget, starts=32, population=8, sigma=1.0, margin=0.0,
+                 log=print):
+    """CMA-ES (the ``cmaes`` package) from the same kind of starts as the gradient method: one
+    independent CMA-ES per start on its unconstrained z, every generation's ``starts × population``
+    candidates flown in one batch, until ``budget`` forward rollouts are spent."""
+    from cmaes import CMA
+
+    from ..analysis.feasibility import sample_feasible
+
+    _, params = sample_feasible(key, starts, spec)
+    params = {k: v for k, v in params.items() if k != "budget_margin"}
+    start, z = starts_of(params, spec)
+    flat, unflat = _flat(z)
+    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
+    forward = _forward(spec, float(margin), n_grid)
+    many = _repeat(start, population)
+    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    es = [CMA(mean=flat[i], sigma=sigma, population_size=population, seed=seed + i) for i in range(starts)]
+    found, seen, cost, generation = [], set(), 0, 0
+    while cost + starts * population <= budget:
+        x = np.stack([np.stack([e.ask() for _ in range(population)]) for e in es])  # (starts, population, D)
+        per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, controller)
+        cost += starts * population
+        per = np.asarray(per).reshape(starts, population)
+        for i, e in enumerate(es):
+            e.tell([(x[i, j], float(per[i, j])) for j in range(population)])
+        hits = np.flatnonzero(np.asarray(lost_after) & (np.asarray(lp) >= margin))
+        hits = [h for h in hits if h // population not in seen]
+        if hits:
+            draws = jax.device_get(draws_of(unflat(x.reshape(starts * population, -1)), many, spec))
+            for record in _verify(draws, controller, spec, margin, hits):
+                seen.add(record["index"] // population)
+                found.append({**record, "cost": cost, "iteration": generation})
+        generation += 1
+        log(f"  cma-es generation {generation}: min R {float(np.min(robustness)):.4f}, {len(found)} counterexamples, "
+            f"{cost} forward rollouts")
+    return {"method": "cma-es", "cost_ratio": 1.0, "history": [], "counterexamples": found}
+
+
+def run_falsification(controller, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, cmaes=False,
+                      log=print):
     """Both methods for each seed at the same cost in forward equivalents (the gradient run's, its
     measured ratio included); per method: the falsification rate over seeds, the median cost to the
     first counterexample, and the distinct counterexamples."""
@@ -269,6 +334,10 @@ def run_falsification(controller, spec: SamplerSpec, seeds=3, starts=32, iterati
         r = random_search(controller, spec, jax.random.fold_in(key, 1), budget, margin, log=log)
         runs["gradient"].append(g)
         runs["random"].append(r)
+        if cmaes:
+            log(f"seed {seed}: CMA-ES, {budget} forward rollouts")
+            runs.setdefault("cma-es", []).append(cmaes_search(controller, spec, jax.random.fold_in(key, 2), budget,
+                                                              starts, margin=margin, log=log))
     summary = {}
     for method, results in runs.items():
         firsts = [min(c["cost"] for c in r["counterexamples"]) for r in results if r["counterexamples"]]
