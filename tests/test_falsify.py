@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import uasnn_jax as u
 from uasnn_jax.analysis import feasibility
@@ -51,3 +52,21 @@ def test_the_differentiable_margin_is_the_lp_margin():
 def _with_amplitude(batch, a):
     one = jax.tree_util.tree_map(lambda x: x[0], batch)
     return u.replace(one, current=u.replace(one.current, amplitude=a))
+
+
+@pytest.mark.slow
+def test_every_method_charges_its_budget_and_verifies_what_it_reports():
+    """On a short horizon with strong currents: each method spends at most its budget, and every
+    counterexample it reports is lost after its fault's onset within the budget with its twin kept."""
+    pytest.importorskip("cmaes")
+    spec = u.SamplerSpec(duration=20.0, onset=(5.0, 15.0), current_amplitude=(0.3, 0.7))
+    g = F.gradient_search(u.paper_gains(), spec, jax.random.PRNGKey(1), starts=8, iterations=2, log=lambda *_: None)
+    assert g["cost_ratio"] > 1 and g["history"][-1]["cost"] == pytest.approx(16 * g["cost_ratio"])
+    c = F.cmaes_search(u.paper_gains(), spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
+                       log=lambda *_: None)
+    r = F.random_search(u.paper_gains(), spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)
+    for found in (g, c, r):
+        for record in found["counterexamples"]:
+            onset = F.first_onset({k: np.asarray([v]) for k, v in record["draw"].items()})[0]
+            assert record["budget_margin"] >= 0 and record["t_end"] >= onset
+            assert record["twin_max_ratio"] < 1

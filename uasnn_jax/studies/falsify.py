@@ -132,7 +132,9 @@ def _losses(z, starts, controller, spec, margin, n_grid):
     """Per start: R + w·relu(m + slack − margin)², with (R, the JAX margin, lost after the onset)."""
     draws = draws_of(z, starts, spec)
     scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws)
-    r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete")
+    # on one device: the search's batch is one program (split over devices, a traced batch's shard_map
+    # under the discrete adjoint stalled on this 2-device CPU host)
+    r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete", devices=jax.devices()[:1])
     robustness = 1.0 - r.metrics.max_ratio_after_onset
     budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
     per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
