@@ -126,6 +126,14 @@ def test_wilson_interval():
     assert hi == 1.0 and lo == pytest.approx(0.963, abs=1e-3)
 
 
+def test_exact_mcnemar_with_more_than_a_thousand_discordant_pairs():
+    """Past 1023 discordant pairs 2ⁿ is beyond a float: p = 2·2⁻ⁿ for all on one side, 1 for a tie."""
+    import math
+
+    assert mcnemar_exact(0, 1030) == math.ldexp(1.0, -1029)
+    assert mcnemar_exact(3600, 0) == 0.0 and mcnemar_exact(700, 700) == 1.0
+
+
 def test_exact_mcnemar_against_the_binomial_tail():
     """p = 2 P(X ≤ min(b, c)), X ~ Bin(b + c, ½), written out from the binomial pmf."""
     from math import comb
