@@ -111,7 +111,9 @@ def test_pid_command_is_the_body_frame_law():
 
 
 def test_pid_anti_windup_moves_the_integral_with_the_saturation():
-    """ξ̇ = e_b exactly while no thruster saturates; ξ̇ − e_b = k_aw M₀⁻¹ B₀ (u_c − u)/K_i otherwise."""
+    """ξ̇ = e_b exactly while no thruster saturates; otherwise the integral term −K_i ξ moves towards
+    the acceleration the thrusters deliver, at k_aw times the gap (Åström & Hägglund's back-calculation):
+    −K_i (ξ̇ − e_b) = k_aw M₀⁻¹ B₀ (u_c − u)."""
     sc = u.paper_scenario("straight", "none", duration=1.0)
     law = pid_gains(Kp=50.0, Ki=2.0, k_aw=0.7)
     const = loop_constants(sc)
@@ -121,8 +123,8 @@ def test_pid_anti_windup_moves_the_integral_with_the_saturation():
         x = LoopState(eta, jnp.zeros(6), jnp.zeros(6))
         x_dot, out = closed_loop_rhs(jnp.asarray(0.0), x, None, sc, law, const)
         excess = np.asarray(sc.B0) @ (np.asarray(out.u_c) - np.asarray(out.u)) / np.asarray(const.m0)
-        np.testing.assert_allclose(np.asarray(x_dot.law) - np.asarray(out.law.e_body), 0.7 * excess / 2.0,
-                                   atol=1e-12)
+        integral_rate = -2.0 * (np.asarray(x_dot.law) - np.asarray(out.law.e_body))  # d/dt of −K_i ξ beyond e_b
+        np.testing.assert_allclose(integral_rate, 0.7 * excess, atol=1e-10)
         assert (np.abs(excess).max() > 1.0) == (scale == 3.0)
 
 

@@ -58,7 +58,7 @@ class PID(Controller):
             a = a + att.J_inv_apply(ref.eta_d_ddot - plant.J_dot_nu)
         u = matvec(model.B0_pinv, model.m0 * a)
         excess = matvec(model.B0, saturate(u, model.u_max) - u) / model.m0
-        xi_dot = e_body + self.k_aw * excess / self.Ki
+        xi_dot = e_body - self.k_aw * excess / self.Ki  # K_i ξ moves towards what the thrusters deliver
         return Command(u=u, flow_dot=xi_dot, record=PIDRecord(e_body=e_body, xi=xi))
 
 
