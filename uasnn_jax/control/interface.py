@@ -125,8 +125,10 @@ class Controller:
         """One step of the law's reductions from the step's ``Observation`` (its record in ``obs.law``)."""
         return metrics
 
-    def parameter_names(self) -> tuple:
-        return tuple(f.name for f in dataclasses.fields(self) if not f.metadata.get("static", False))
+    @classmethod
+    def parameter_names(cls) -> tuple:
+        """The law's parameters (its fields that are leaves, not static)."""
+        return tuple(f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False))
 
     def invalid(self):
         """Per scenario, inside the trace: a parameter non-finite, or outside its bound (> 0; ≥ 0 for
@@ -142,6 +144,6 @@ class Controller:
 def per_axis(cls, dtype=None, **values):
     """A controller of class ``cls`` from scalars or 6-vectors per parameter (each broadcast to (6,))."""
     dtype = dtype or jnp.result_type(float)
-    params = {f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)}
+    params = cls.parameter_names()
     return cls(**{k: (jnp.broadcast_to(jnp.asarray(v, dtype=dtype), (6,)) if k in params else v)
                   for k, v in values.items()})

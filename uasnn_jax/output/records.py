@@ -34,7 +34,7 @@ from ..sim.validation import check_gains
 
 GAINS_FORMAT = "uasnn_jax.gains"
 GAINS_VERSION = 1
-GAIN_NAMES = tuple(f.name for f in dataclasses.fields(Gains))  # TSPPC's: a file without "controller"
+GAIN_NAMES = Gains.parameter_names()  # TSPPC's: a file without "controller"
 
 
 def jsonable(x):
@@ -413,7 +413,7 @@ def load_gains(path, dtype=None, allow_unstable=False):
         raise ValueError(f"gains file {path}: unknown keys {unknown} (a gains file holds "
                          f"{sorted(RECORD_KEYS)})")
     cls, options = _law_of(path, data)
-    names = tuple(f.name for f in dataclasses.fields(cls) if not f.metadata.get("static"))
+    names = cls.parameter_names()
     if not isinstance(values, dict):
         raise ValueError(f"gains file {path}: gains must be an object of {list(names)}")
     missing, extra = [k for k in names if k not in values], sorted(set(values) - set(names))
