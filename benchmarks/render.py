@@ -53,43 +53,69 @@ def gradient_parts_section(b) -> list:
     return lines + [""]
 
 
+def _rate(x):
+    return f"{x:.3g}" if x == x else "—"
+
+
 def throughput_section(b) -> list:
-    rows = b["batched"]
-    by = {(r["variant"], r["dtype"], r["batch"]): r for r in rows}
-    batches = sorted({r["batch"] for r in rows})
-    rate = lambda v, d, n: by[(v, d, n)]["scenario_steps_per_s"] if (v, d, n) in by else float("nan")
-    lines = ["## Throughput against batch size: one scenario copied (a best case)", "",
-             f"`python benchmarks/throughput.py` at revision `{b.get('revision')}`, {b['machine']['cpus']} CPUs. "
-             f"**Every batch is one scenario (straight line, abrupt fault, {b['steps']} steps) copied**, so its "
-             "time signals are shared and tabulated once: an upper bound, not the Monte Carlo workload of "
-             "distinct draws (the revision comparison above flies those). Baseline: the package at "
-             f"`{b['baseline_commit']}` with XLA's defaults; one device: `simulate_batch`; all devices: "
-             "`run_rollouts`.", "",
-             "| dtype | batch | baseline | one device | all devices | best / baseline |", "|---|---|---|---|---|---|"]
-    for dtype in ("float64", "float32"):
-        for n in batches:
-            if ("baseline", dtype, n) in by:
-                base, one, alld = (rate(v, dtype, n) for v in ("baseline", "current", "current_all_devices"))
-                lines.append(f"| {dtype} | {n} | {base:.3g} | {one:.3g} | {alld:.3g} | {max(one, alld) / base:.2f}× |")
-    for batch, steps in sorted({(r["batch"], r["steps"]) for r in b["gradient"]}, key=lambda k: (-k[0], k[1])):
-        g = {r["mode"]: r for r in b["gradient"] if (r["batch"], r["steps"]) == (batch, steps)}
-        fwd = g["forward_rollout"]["run_s"]
-        lines += ["", f"Gradient of the tuning objective, batch {batch} × {steps} steps (each row its own process):", "",
-                  "| pass | run (s) | / forward | first call (s) | peak RSS (MB) |", "|---|---|---|---|---|"]
-        for mode, r in g.items():
-            lines.append(f"| {mode} | {r['run_s']:.3f} | {r['run_s'] / fwd:.1f} | {r['first_call_s']:.1f} | "
-                         f"{r['peak_rss_mb']:.0f} |")
-    s, n = b["single_100s_rollout"], b["numpy_loop"]
-    lines += ["", f"One 100 s rollout: run {s['run_s']:.3f} s, compile {s['compile_s']:.1f} s. A plain NumPy loop "
-              f"of the same model: {n['scenario_steps_per_s']:.0f} scenario-steps/s, trajectory equal to "
-              f"{n['max_abs_difference_to_jax_eta']:.1e}.", ""]
-    return lines
-
-
-def repeat_section(b) -> list:
-    lines = [f"## float32 against float64, repeated: batch {b['batch']} × {b['steps']} steps", "",
-             f"{_source(b)}. Alternating processes; best float32 / float64 rate per repetition: "
-             + ", ".join(f"{x:.2f}×" for x in b["float32_over_float64_best"]) + "."]
+    rows = b["rows"]
+    find = lambda **k: next((r for r in rows if all(r.get(n) == v for n, v in k.items())), None)
+    rate = lambda r: r["scenario_steps_per_s"] if r else float("nan")
+    lines = ["## Throughput on distinct scenarios, against a hand-written Numba loop", "",
+             f"`{b['command']}` at revision `{str(b['revision'])[:12]}`, {b['time_utc']}, {b['machine']['cpus']} CPUs, "
+             f"{b['seconds'] / 60:.0f} min. Scenario-steps per second (best of the timed calls after the first, "
+             "each measurement its own process with no compilation cache). **paper grid**: scenario i flies the "
+             "straight line with fault type i mod 4 on thruster i mod 8 and current 0.25–0.33 m/s (i mod 5), "
+             "1000 steps; **default spec**: draws of the Monte Carlo's default `SamplerSpec`, its full 100 s with "
+             "its stiff draws. Library paths after a plain `import uasnn_jax`; the Numba peer "
+             "(`benchmarks/numba_loop.py`: the same closed loop written by hand, float64, `prange` over scenarios) "
+             "on one and two threads.", "",
+             "| workload | batch | steps | `simulate_batch` f64 | `run_rollouts` f64 | `simulate_batch` f32 | "
+             "`run_rollouts` f32 | Numba, 1 thread | Numba, 2 threads | best f64 / Numba 2 | best f32 / Numba 2 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(r["workload"], r["batch"], r["steps"]) for r in rows if r["workload"] != "copied"},
+                  key=lambda k: (k[0] != "paper_grid", k[1]))
+    for workload, batch, steps in keys:
+        get = lambda path, dtype="float64": find(path=path, workload=workload, dtype=dtype, batch=batch, configured=True)
+        sb64, rr64, sb32, rr32 = (get("simulate_batch"), get("run_rollouts"), get("simulate_batch", "float32"),
+                                  get("run_rollouts", "float32"))
+        n1, n2 = get("numba_1"), get("numba_2")
+        if not any((sb64, rr64, n2)):
+            continue
+        best64, best32 = max(rate(sb64), rate(rr64)), max(rate(sb32), rate(rr32))
+        lines.append(f"| {workload.replace('_', ' ')} | {batch} | {steps} | {_rate(rate(sb64))} | {_rate(rate(rr64))} | "
+                     f"{_rate(rate(sb32))} | {_rate(rate(rr32))} | {_rate(rate(n1))} | {_rate(rate(n2))} | "
+                     f"{best64 / rate(n2):.2f}× | {best32 / rate(n2):.2f}× |")
+    lines += ["", "The same paths beside them, float64, batch 1024 × 1000 steps:", "",
+              "| variant | `simulate_batch` | `run_rollouts` |", "|---|---|---|"]
+    for label, k in (("paper grid, plain `import uasnn_jax`", dict(workload="paper_grid", configured=True)),
+                     ("paper grid, `UASNN_NO_XLA_FLAGS=1` (XLA's defaults)", dict(workload="paper_grid", configured=False)),
+                     ("one scenario copied (every time signal shared: a best case)", dict(workload="copied", configured=True))):
+        cells = [_rate(rate(find(path=p, dtype="float64", batch=1024, **k))) for p in ("simulate_batch", "run_rollouts")]
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+    for r in (r for r in rows if "peer_vs_library_max_rel" in r):
+        d = r["peer_vs_library_max_rel"]
+        worst = {k: v for k, v in d.items() if not k.endswith("_inf_pattern_equal")}
+        same = all(v for k, v in d.items() if k.endswith("_inf_pattern_equal"))
+        lines += ["", f"The peer against `run_rollouts` on the {r['workload'].replace('_', ' ')} batch of {r['batch']} "
+                  "(largest difference relative to max(1, |value|)): "
+                  + ", ".join(f"{k} {v:.1e}" for k, v in worst.items())
+                  + f"; end events and times {'identical' if same else 'DIFFERENT'}."]
+    lines += ["", "First calls (s, compiling included) on the paper grid, float64:", "",
+              "| batch | `simulate_batch` | `run_rollouts` | Numba (2 threads) |", "|---|---|---|---|"]
+    for batch in sorted({r["batch"] for r in rows if r["workload"] == "paper_grid"}):
+        cells = [find(path=p, workload="paper_grid", dtype="float64", batch=batch, configured=True)
+                 for p in ("simulate_batch", "run_rollouts", "numba_2")]
+        lines.append(f"| {batch} | " + " | ".join(f"{c['first_call_s']:.1f}" if c else "—" for c in cells) + " |")
+    for g in b.get("gradient", []):
+        lines += ["", f"Tuning gradient (discrete adjoint), batch {g['batch']} × {g['steps']} steps: "
+                  f"{g['run_s']:.3f} s, {g['ratio_to_forward']:.2f}× its forward pass ({g['forward_s']:.3f} s), "
+                  f"first call {g['first_call_s']:.1f} s."]
+    fc = b.get("first_command")
+    if fc:
+        lines += ["", f"A newcomer's first command, `uasnn simulate --case straight --fault incipient` (one 100 s "
+                  f"rollout) in a fresh process: {fc['empty_cache']['wall_s']:.1f} s with an empty compilation cache, "
+                  f"{fc['warm_cache']['wall_s']:.1f} s with a warm one."]
     return lines + [""]
 
 
@@ -106,14 +132,12 @@ def main():
              "is a shared 2-core virtual machine whose speed drifts by up to ±30 % between processes: compare "
              "numbers measured in one run (each table below is one), and read ratios rather than absolute rates.",
              ""]
+    if (b := _load("benchmarks.json")) is not None:
+        lines += throughput_section(b)
     if (b := _load("benchmarks_revisions.json")) is not None:
         lines += revisions_section(b)
     for path in sorted(R.glob("benchmarks_gradient_parts*.json")):
         lines += gradient_parts_section(json.loads(path.read_text()))
-    if (b := _load("benchmarks.json")) is not None:
-        lines += throughput_section(b)
-    for path in sorted(R.glob("benchmarks_repeat*.json")):
-        lines += repeat_section(json.loads(path.read_text()))
     if (b := _load("backend_measurements.json")) is not None:
         lines += backend_section(b)
     OUT.write_text("\n".join(lines))

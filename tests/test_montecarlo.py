@@ -89,19 +89,29 @@ def test_chunked_equals_simulate(sampled):
 
 
 def test_every_device_gives_the_same_bits(sampled):
-    """The runner sends chunks round-robin to the local devices (two here: conftest's
-    configure_cpu); a chunk's numbers do not depend on which device ran it or how many there are."""
+    """The runner splits each chunk over the local devices (two here: conftest's configure_cpu): a
+    scenario's numbers do not depend on which device ran it (bit for bit: every device runs the same
+    program), and on how many there are only to round-off (a mesh of another size is another program,
+    which XLA may fuse differently); one compiled program serves every chunk of a run."""
     assert len(jax.local_devices()) >= 2, jax.local_devices()
     sc, _ = sampled
     sub = mc.take(sc, 0, 8)
-    both = mc.run_rollouts(sub, GAINS, chunk_size=3)  # 3 + 3 + 2 (padded)
-    programs = rollout_batch_jit._cache_size()
+    before = rollout_batch_jit._cache_size()
+    both = mc.run_rollouts(sub, GAINS, chunk_size=3)  # chunks of 3 per device: 6 + 2 (padded)
+    assert rollout_batch_jit._cache_size() <= before + 1
     for device in jax.local_devices()[:2]:
-        alone = mc.run_rollouts(sub, GAINS, chunk_size=3, devices=[device])
-        for x, y in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(alone)):
+        programs = rollout_batch_jit._cache_size()
+        alone = mc.run_rollouts(sub, GAINS, chunk_size=3, devices=[device])  # 3 + 3 + 2 (padded)
+        assert_trees_close(alone.metrics, both.metrics, rtol=1e-12, atol=1e-14)
+        for x, y in zip(jax.tree_util.tree_leaves(both.status), jax.tree_util.tree_leaves(alone.status)):
             np.testing.assert_array_equal(x, y)
-    # one sharing pattern for the whole batch: the program each device compiled serves every chunk
-    assert rollout_batch_jit._cache_size() == programs
+        if device == jax.local_devices()[0]:
+            first = alone
+        else:  # the same program on another device: the same bits
+            for x, y in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(alone)):
+                np.testing.assert_array_equal(x, y)
+        # one sharing pattern for the whole batch: one program for every chunk on these devices
+        assert rollout_batch_jit._cache_size() <= programs + 1
 
 
 def test_simulate_batch_splits_the_batch_over_the_devices(sampled):

@@ -147,6 +147,36 @@ def test_structure_of_arrays_batch_equals_one_by_one(n=6):
     assert len({float(m) for m in soa.metrics.law.kappa3}) == n  # each scenario ran under its own gains
 
 
+
+def test_a_batch_in_blocks_equals_the_batch_in_one_block():
+    """rollout_batch cuts a batch into blocks of scenarios run one after the other (the last padded):
+    each scenario's trace, metrics and status are those of the whole batch flown as one block, with
+    per-scenario gains cut with their scenarios."""
+    from uasnn_jax.sim.batch import rollout_batch
+
+    n = 11  # three blocks of 4, the last padded by one
+    batch, _ = sample_scenarios(jax.random.PRNGKey(3), n, SamplerSpec(duration=SHORT))
+    cfg = metrics_config(batch)
+    sets = u.stack_gains([u.make_gains(K1=0.5 + 0.05 * i) for i in range(n)])
+    options = RolloutOptions(save_every=10)
+    whole = jax.jit(lambda s, g: rollout_batch(s, g, cfg, options, block=n))(batch, sets)
+    blocks = jax.jit(lambda s, g: rollout_batch(s, g, cfg, options, block=4))(batch, sets)
+    assert_trees_close(blocks, whole, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_gradient_of_a_batch_in_blocks_equals_that_of_one_block():
+    """Reverse mode through the blocks (``lax.map``): the gradient with respect to shared gains sums every
+    block's part (the padded rows contribute nothing)."""
+    from uasnn_jax.sim.batch import rollout_batch
+
+    n = 11
+    batch, _ = sample_scenarios(jax.random.PRNGKey(3), n, SamplerSpec(duration=SHORT))
+    cfg = metrics_config(batch)
+    loss = lambda g, block: jnp.sum(rollout_batch(batch, g, cfg, RolloutOptions(metrics_only=True),
+                                                  block=block).metrics.int_epsilon2)
+    assert_trees_close(jax.grad(loss)(GAINS, 4), jax.grad(loss)(GAINS, n), rtol=1e-10, atol=1e-12)
+
 @pytest.mark.slow  # the tuning tests cover step remat too: forward mode (no remat) = reverse with remat
 def test_checkpointed_gradient_equals_plain(monkeypatch):
     """No remat, every step rematerialised (the default under STEP_REMAT_BYTES), and steps and

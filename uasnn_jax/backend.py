@@ -7,9 +7,11 @@ whole loop into one kernel. Two kinds of thing follow, both named here and nowhe
 
 - ``DEVICE_COUNT``: one host device per core, so a batch split over ``jax.devices()`` uses every
   core (one CPU device runs the loop on one core).
-- ``LOOP_FUSION``: multi-output fusion, and every ``while`` loop whose buffers total under 10⁶ bytes
+- ``LOOP_FUSION``: multi-output fusion, and every ``while`` loop whose buffers total under 10⁷ bytes
   compiled as one kernel (XLA's default threshold of 1024 bytes takes none of the rollout's loops):
-  a step is about 90 small kernels whose calls cost more than their arithmetic.
+  a step is a few dozen small kernels per RK4 stage whose calls cost more than their arithmetic. The
+  bound takes a block of ``sim.batch.BLOCK_SCENARIOS`` distinct scenarios with its chunk of tabulated
+  time signals (a few MB); under 10⁶ bytes only a batch that shares its signals fitted.
 - ``NO_YNN_REDUCE``: the step's small component sums (``physics.linalg``) stay in XLA's own fused
   loops instead of each being handed to a YNNPACK kernel that costs more than the sum.
 - ``COLLECTIVE_WAIT``: a device waits at a collective for as long as the others need; XLA:CPU's
@@ -37,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 DEVICE_COUNT = "--xla_force_host_platform_device_count"
-SMALL_WHILE_LOOP = "xla_cpu_small_while_loop_byte_threshold=1000000"
+SMALL_WHILE_LOOP = "xla_cpu_small_while_loop_byte_threshold=10000000"
 LOOP_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true," + SMALL_WHILE_LOOP
 NO_YNN_REDUCE = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
 COLLECTIVE_WAIT = ("--xla_cpu_collective_call_warn_stuck_timeout_seconds=3600",

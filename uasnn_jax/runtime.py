@@ -45,6 +45,10 @@ def configure_compilation_cache(path=None):
                       "a persistent cache", stacklevel=2)
         return None
     jax.config.update("jax_compilation_cache_dir", path)
+    # every program, however small or quick to compile: a fresh process otherwise compiles again each of the
+    # few hundred small programs that building a scenario and checking its inputs run eagerly
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
 
 

@@ -26,9 +26,9 @@ from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
 from .._pytree import pytree_dataclass
 from ..physics.linalg import carries_batch
-from .integrator import axpy, rk4_tableau
+from .integrator import rk4_tableau
 from ..backend import outside_small_loop_kernels, select_column
-from .stepping import BLOCK, each_stiff, substeps
+from .stepping import BLOCK, each_stiff, rk4_stages, stage_table, substeps
 
 
 def _tree(fn, *trees, is_leaf=None):
@@ -54,44 +54,26 @@ def _dot(a, b, like):
     return sum(jnp.sum(x * y, axis=lead(x)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-def _table4(table):
-    """The table (sig(t), sig(t + dt/2), sig(t + dt)) as one row per RK4 stage."""
-    return _tree(lambda *xs: jnp.stack(xs), table[0], table[1], table[1], table[2])
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
 def rk4_step_adjoint(f, signals_at, count_of, t, x, dt, table, params):
     """``stepping.rk4_substepped`` — one RK4 step of ẋ = f(t, x, sig, params) from (t, x), taken as
     n = count_of(aux, params) sub-steps of dt/n where n > 1 — with the discrete adjoint as its reverse
     mode. Returns (x(t + dt), aux at (t, x)). Reverse mode only (a ``custom_vjp``: no jvp)."""
-    return _forward(f, signals_at, count_of, t, x, dt, _table4(table), params)[:2]
+    return _forward(f, signals_at, count_of, t, x, dt, stage_table(table), params)[:2]
 
 
-def _plain_step(f, t, x, dt, table4, params):
+def _plain_step(f, t, x, dt, rows, params):
     """One RK4 step for the whole batch on the table's rows, with its four stage states and the first
-    stage's aux: the stages in a loop, inside a while loop of one trip whose counter keeps the batch's
-    loops out of XLA:CPU's small-loop kernels (``backend.outside_small_loop_kernels``). The operations
-    and their order are ``integrator.rk4_step``'s."""
-    nodes, weights = rk4_tableau(dt)
-    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(table4, 0), params))
-    states0 = _tree(lambda a: jnp.zeros((4,) + a.shape, a.dtype), x)
+    stage's aux (``stepping.rk4_stages``), inside a while loop of one trip whose counter keeps the batch's
+    loops out of XLA:CPU's small-loop kernels (``backend.outside_small_loop_kernels``)."""
+    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(rows, 0), params))
 
     def body(carry):
-        j, _, aux0, states = carry
-        j = outside_small_loop_kernels(j)
+        j = outside_small_loop_kernels(carry[0])
+        x_new, aux, states = rk4_stages(f, t, x, dt, rows, params, first=j == 0, keep=True)
+        return j + 1, x_new, aux, states
 
-        def stage(i, c):
-            k, acc, aux0, states = c
-            x_i = axpy(x, nodes[i] * dt, k)
-            k, aux = f(t + nodes[i] * dt, x_i, _row(table4, i), params)
-            aux0 = _tree(lambda new, old: jnp.where((j == 0) & (i == 0), new, old), aux, aux0)
-            states = _tree(lambda s, v: s.at[i].set(v), states, x_i)
-            return k, axpy(acc, weights[i], k), aux0, states
-
-        zero = _zeros(x)
-        _, acc, aux0, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, aux0, states))
-        return j + 1, _tree(lambda a, b: a + (dt / 6.0) * b, x, acc), aux0, states
-
+    states0 = _tree(lambda a: jnp.zeros((4,) + a.shape, a.dtype), x)
     trips = jnp.minimum(jnp.max(jnp.ones(jnp.shape(dt), jnp.int32)), 1)  # one, as a traced bound
     carry = (jnp.asarray(0, jnp.int32), x, _zeros(aux_like), states0)
     _, x_new, aux, states = jax.lax.while_loop(lambda c: c[0] < trips, body, carry)
@@ -141,7 +123,7 @@ class _Residuals:
 def _fwd(f, signals_at, count_of, t, x, dt, table, params):
     on = _perturbed((t, x, dt, table, params))
     t, x, dt, table, params = _values((t, x, dt, table, params))
-    table4 = _table4(table)
+    table4 = stage_table(table)
     x_new, aux, n, plain_states = _forward(f, signals_at, count_of, t, x, dt, table4, params)
     t_on, _, dt_on, table_on, params_on = on
     table_on = _tree(lambda a, b, c: a or b or c, *table_on)

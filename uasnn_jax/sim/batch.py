@@ -21,6 +21,9 @@ from .signals import Sharing
 # it the split's extra compilation outweighs what it saves in the handful of calls a test or a short study
 # makes (docs/performance.md)
 SPREAD_MIN_WORK = 50_000
+# scenarios per structure-of-arrays block: a block's working set (state, metrics, a chunk of time signals)
+# fits a core's L2 cache, and larger batches run block after block (docs/performance.md)
+BLOCK_SCENARIOS = 64
 
 
 def batch_last(tree):
@@ -37,12 +40,40 @@ def per_scenario_gains(gains) -> bool:
     return jnp.ndim(getattr(gains, gains.parameter_names()[0])) == 2
 
 
-def rollout_batch(scenarios, gains, cfg, options: RolloutOptions, sharing=Sharing()):
-    """``scan.rollout`` over a batch with its leading axis moved last (shared gains, (6,), get a
-    trailing axis of 1; per-scenario gains, (B, 6), become (6, B)), and moved back in the result."""
+def _pad_rows(tree, size):
+    """The leading axis of every leaf padded to ``size`` by repeating its last row (shapes stay fixed; the
+    padded rows are computed and dropped)."""
+    def pad(a):
+        extra = size - a.shape[0]
+        return a if extra == 0 else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (extra,) + a.shape[1:])])
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def _rollout_block(scenarios, gains, cfg, options: RolloutOptions, sharing):
+    """One block of scenarios as one structure-of-arrays scan: the batch axis moved last (shared gains,
+    (6,), get a trailing axis of 1; per-scenario gains, (B, 6), become (6, B)), and moved back."""
     const = jax.vmap(loop_constants)(scenarios)
     gains = batch_last(gains) if per_scenario_gains(gains) else jax.tree_util.tree_map(lambda g: g[..., None], gains)
     return batch_first(rollout(batch_last(scenarios), gains, batch_last(const), cfg, options, sharing))
+
+
+def rollout_batch(scenarios, gains, cfg, options: RolloutOptions, sharing=Sharing(), block=BLOCK_SCENARIOS):
+    """``scan.rollout`` over a batch (leading axis): blocks of ``block`` scenarios, one after the other
+    (``lax.map``), each a structure-of-arrays scan over its whole horizon (``_rollout_block``; the last
+    block padded). A block's state, metrics and time signals stay in a core's cache for all its steps,
+    whatever the batch size; XLA:CPU runs a block's steps as one kernel (``backend.SMALL_WHILE_LOOP``).
+    Per-scenario gains are cut with the scenarios. A scenario's numbers do not depend on ``block``
+    beyond round-off (a test checks it)."""
+    n = int(np.shape(scenarios.dt)[0])
+    if n <= block:
+        return _rollout_block(scenarios, gains, cfg, options, sharing)
+    blocks = -(-n // block)
+    cut = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((blocks, block) + a.shape[1:]),
+                                              _pad_rows(tree, blocks * block))
+    per_scenario = per_scenario_gains(gains)
+    run = lambda part: _rollout_block(part[0], part[1] if per_scenario else gains, cfg, options, sharing)
+    out = jax.lax.map(run, (cut(scenarios), cut(gains) if per_scenario else None))
+    return jax.tree_util.tree_map(lambda a: a.reshape((blocks * block,) + a.shape[2:])[:n], out)
 
 
 def rollout_batch_on(scenarios, gains, cfg, options: RolloutOptions, sharing=Sharing(), mesh=None):

@@ -112,10 +112,10 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoin
                               mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
 
 
-def rollout_batch_unchecked(scenarios, gains, *, sharing=Sharing(), mu2=MU2, settle_tol=SETTLE_TOL,
+def rollout_batch_unchecked(scenarios, gains, *, sharing=Sharing(), mesh=None, mu2=MU2, settle_tol=SETTLE_TOL,
                             observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
-    """The metrics-only rollout of a batch without the eager checks, on the batch's device, for callers
-    that validated the whole batch once (the chunked runner): it only dispatches the compiled rollout,
-    so chunks sent to several devices run at the same time."""
+    """The metrics-only rollout of a batch without the eager checks, split evenly over the devices of
+    ``mesh`` (None: the batch's device), for callers that validated the whole batch once (the chunked
+    runner): it only dispatches the compiled rollout, so the caller can queue the next chunk meanwhile."""
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
-    return _rollout_batch_jit(scenarios, gains, cfg, RolloutOptions(metrics_only=True), sharing=sharing, mesh=None)
+    return _rollout_batch_jit(scenarios, gains, cfg, RolloutOptions(metrics_only=True), sharing=sharing, mesh=mesh)

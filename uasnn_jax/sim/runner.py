@@ -1,12 +1,15 @@
 """The chunked runner for large batches (Monte Carlo, held-out evaluation), on every local device.
 
-``run_rollouts(scenarios, gains)`` validates the batch once, cuts it into fixed-size chunks
-(the last one padded, so one compilation serves all; a batch of fewer than ``chunk_size`` per
-device is cut into one chunk per device), and sends the chunks round-robin to the
-local devices (``configure_cpu`` gives one per core): each device runs the same compiled
-single-device rollout on its chunk while the others run theirs, and the metrics come back to
-the host in order. A chunk's numbers are therefore the same, bit for bit, whichever device ran
-it and however many there are (a test checks it). Memory is flat in n (metrics only).
+``run_rollouts(scenarios, gains)`` validates the batch once and cuts it into fixed-size chunks of
+``chunk_size`` scenarios per device (the last chunk padded, so one compilation serves all; a batch
+of fewer than ``chunk_size`` per device is cut into one chunk split over the devices). Each chunk is
+one call of the batch program split evenly over the devices (``shard_map``, as ``simulate_batch``
+does): XLA:CPU runs one program's per-device parts at the same time, where separate programs sent to
+separate devices run one after the other (docs/performance.md). The next chunk is dispatched before
+the last one's metrics come back to the host, in order. Every device runs the same program on its
+share, so a scenario's numbers are the same, bit for bit, whichever device ran it; with another
+number of devices (another program) they agree to round-off (a test checks both). Memory is flat in
+n (metrics only).
 
 Under ``jax.distributed`` (several processes, ``jax.process_count() > 1``) every process builds
 the same batch from the same key, runs the chunks k with k mod P = its process index on its own
@@ -25,6 +28,8 @@ import time
 import jax
 import numpy as np
 
+from jax.sharding import Mesh
+
 from .batch import per_scenario_gains
 from .checks import check_gains_arrays
 from .rollout import rollout_batch_unchecked
@@ -32,7 +37,7 @@ from .scenario import Scenario
 from .signals import Sharing
 from .validation import check_gains, check_scenario
 
-CHUNK_SIZE = 128  # scenarios per chunk and device: the best measured rate on this CPU (benchmarks/)
+CHUNK_SIZE = 256  # scenarios per chunk and device (blocks of batch.BLOCK_SCENARIOS; docs/performance.md)
 CHUNK_ALIGN = 8  # a smaller chunk's size is a multiple of this
 
 
@@ -88,16 +93,17 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     host = jax.device_get(scenarios)
     per_scenario = per_scenario_gains(gains)
     gains_host = jax.device_get(gains) if per_scenario else None
-    # a batch smaller than a chunk per device is split across the devices (rounded up to a multiple of
-    # CHUNK_ALIGN, so that nearby sizes, e.g. two flights' dt/5 reruns, share one compiled program)
+    # a batch smaller than a chunk per device is split across the devices (each share rounded up to a
+    # multiple of CHUNK_ALIGN, so that nearby sizes, e.g. two flights' dt/5 reruns, share one compiled program)
     per_device = -(-n // (len(devices) * jax.process_count()))
-    chunk = min(chunk_size, n, -(-per_device // CHUNK_ALIGN) * CHUNK_ALIGN)
+    share = min(chunk_size, n, -(-per_device // CHUNK_ALIGN) * CHUNK_ALIGN)
+    chunk = share * len(devices)
+    mesh = Mesh(np.array(devices), ("batch",))
     n_chunks, n_proc, me = math.ceil(n / chunk), jax.process_count(), jax.process_index()
     mine = list(range(me, n_chunks, n_proc))
     total = sum(min((k + 1) * chunk, n) - k * chunk for k in mine)
-    gains_on = None if per_scenario else [jax.device_put(gains, d) for d in devices]
     # what the whole batch shares, every chunk shares (padding repeats a row): one sharing pattern,
-    # hence one compiled program per device for every chunk (a chunk's own pattern would vary by chance)
+    # hence one compiled program for every chunk (a chunk's own pattern would vary by chance)
     sharing = Sharing.detect(host)
     parts, in_flight = [], collections.deque()
     start, done = time.perf_counter(), 0
@@ -111,15 +117,12 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
             progress(done, total, time.perf_counter() - start)
 
     # a process without a chunk of its own runs chunk 0 as a shape template for the gather (discarded)
-    for i, k in enumerate(mine or [0]):
+    for k in mine or [0]:
         lo, hi = k * chunk, min((k + 1) * chunk, n)
-        part = _pad(take(host, lo, hi), chunk)
-        device = i % len(devices)
-        chunk_gains = (jax.device_put(_pad(take(gains_host, lo, hi), chunk), devices[device]) if per_scenario
-                       else gains_on[device])
-        rollout = rollout_batch_unchecked(jax.device_put(part, devices[device]), chunk_gains, sharing=sharing)
-        in_flight.append((lo, hi, rollout))
-        if len(in_flight) >= len(devices):
+        chunk_gains = _pad(take(gains_host, lo, hi), chunk) if per_scenario else gains
+        in_flight.append((lo, hi, rollout_batch_unchecked(_pad(take(host, lo, hi), chunk), chunk_gains,
+                                                          sharing=sharing, mesh=mesh)))
+        if len(in_flight) > 1:  # the next chunk is queued while this one's metrics come back
             collect()
     while in_flight:
         collect()

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from ..backend import select_column
 from ..physics.linalg import take_scenarios
-from .integrator import axpy, rk4_step, rk4_tableau
+from .integrator import axpy, rk4_tableau
 
 RK4_STABILITY_LIMIT = 2.785293563405282  # RK4's stability interval on the negative real axis (docs/model.md §4)
 # (threshold on the stiffness indicator, RK4 steps the step is taken as): the second level overrides the first
@@ -46,6 +46,41 @@ def _tree(fn, *trees):
 
 def _zeros(tree):
     return _tree(lambda a: jnp.zeros(a.shape, a.dtype), tree)
+
+
+def stage_table(table):
+    """The table (sig(t), sig(t + dt/2), sig(t + dt)) as one row per RK4 stage (leading axis 4)."""
+    return _tree(lambda *xs: jnp.stack(xs), table[0], table[1], table[1], table[2])
+
+
+def _row(tree, i):
+    return _tree(lambda a: a[i], tree)
+
+
+def rk4_stages(f, t, x, dt, rows, params, *, first=True, keep=False):
+    """One RK4 step of dt for the whole batch on ``rows`` (``stage_table``): its four stages in a
+    ``fori_loop`` over the tableau, so the vector field appears once in the compiled program (what
+    tracing, compiling and a first call cost grows with its copies). Returns (x(t + dt), the first stage's aux where
+    ``first`` (a traced flag; the previous aux elsewhere is never used), and with ``keep`` the four stage
+    states (leading axis 4), which the discrete adjoint walks back through). The operations and their
+    order are ``integrator.rk4_step``'s (stage 1 adds 0·k and 1·k to zeros, which is exact)."""
+    nodes, weights = rk4_tableau(dt)
+    _, aux_like = jax.eval_shape(lambda: f(t, x, _row(rows, 0), params))
+    states = _tree(lambda a: jnp.zeros((4,) + a.shape, a.dtype), x) if keep else None
+
+    def stage(i, carry):
+        k, acc, aux0, states = carry
+        x_i = axpy(x, nodes[i] * dt, k)
+        k, aux = f(t + nodes[i] * dt, x_i, _row(rows, i), params)
+        aux0 = _tree(lambda new, old: jnp.where(first & (i == 0), new, old), aux, aux0)
+        if keep:
+            states = _tree(lambda s, v: s.at[i].set(v), states, x_i)
+        return k, axpy(acc, weights[i], k), aux0, states
+
+    zero = _zeros(x)
+    _, acc, aux, states = jax.lax.fori_loop(0, 4, stage, (zero, zero, _zeros(aux_like), states))
+    x_new = _tree(lambda a, b: a + (dt / 6.0) * b, x, acc)
+    return (x_new, aux, states) if keep else (x_new, aux)
 
 
 def is_substepped(stiff):
@@ -133,10 +168,10 @@ def each_stiff(stiff, run, merge, init):
 
 def rk4_substepped(f, signals_at, count_of, t, x, dt, table, params):
     """The forward rollout's step: one RK4 step of dt for the whole batch on ``table`` = (sig(t),
-    sig(t + dt/2), sig(t + dt)), then each scenario with n = ``count_of(aux, params)`` > 1 taken again
-    from ``x`` as n sub-steps (``substeps``, rematerialised in reverse mode: a cond saves every
-    branch's residuals at every step). Returns (x(t + dt), the first stage's aux)."""
-    x_new, aux = rk4_step(lambda tt, xx, sg: f(tt, xx, sg, params), t, x, dt, table)
+    sig(t + dt/2), sig(t + dt)) (``rk4_stages``), then each scenario with n = ``count_of(aux, params)`` > 1
+    taken again from ``x`` as n sub-steps (``substeps``, rematerialised in reverse mode: a cond saves
+    every branch's residuals at every step). Returns (x(t + dt), the first stage's aux)."""
+    x_new, aux = rk4_stages(f, t, x, dt, stage_table(table), params)
     n = count_of(aux, params)
     sub = jax.checkpoint(lambda t_, x_, dt_, p_, n_: substeps(f, signals_at, t_, x_, dt_, p_, n_))
     return each_stiff(n > 1, lambda g: sub(g(t), g(x), g(dt), g(params), g(n)), select_column, x_new), aux
