@@ -19,3 +19,38 @@ def test_bad_value_exits_cleanly():
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "dt: must be > 0" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_simulate_replays_a_scenario_file(tmp_path, capsys):
+    """``simulate --scenario`` flies a file's draw (``sim.scenario_of_draw`` of its spec) and gives the
+    library's summary of that scenario bit for bit; a counterexamples file needs ``--index`` when it
+    holds several, and the paper-case options are refused beside a file."""
+    import jax
+    import jax.numpy as jnp
+
+    import uasnn_jax as u
+    from uasnn_jax.output.records import dumps
+    from uasnn_jax.sim.sampling import draw_parameters, scenario_of_draw
+
+    spec = u.SamplerSpec(duration=2.0)
+    draws = jax.device_get(draw_parameters(jax.random.PRNGKey(5), 2, spec))
+    one = lambda i: {k: v[i].tolist() for k, v in draws.items()}
+    single = tmp_path / "one.json"
+    single.write_text(json.dumps({"spec": spec.to_dict(), "draw": one(1)}))
+    assert main(["simulate", "--scenario", str(single), "--json"]) == 0
+    replayed = capsys.readouterr().out
+    sc = scenario_of_draw({k: jnp.asarray(v[1]) for k, v in draws.items()}, spec)
+    expected = u.Summary.of(u.simulate(sc, u.paper_gains(), metrics_only=True)).row(0)
+    assert replayed == dumps(expected)
+    several = tmp_path / "counterexamples.json"
+    several.write_text(json.dumps({"spec": spec.to_dict(), "counterexamples": [{"draw": one(0)}, {"draw": one(1)}]}))
+    assert main(["simulate", "--scenario", str(several), "--index", "1", "--json"]) == 0
+    assert capsys.readouterr().out == replayed
+    assert main(["simulate", "--scenario", str(several)]) == 2
+    assert "--index: " in capsys.readouterr().err
+    assert main(["simulate", "--scenario", str(single), "--case", "spiral"]) == 2
+    assert "drop --case" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"spec": spec.to_dict(), "draw": {**one(0), "fault_onset": "soon"}}))
+    assert main(["simulate", "--scenario", str(broken)]) == 2
+    assert "draw['fault_onset']" in capsys.readouterr().err

@@ -122,6 +122,24 @@ def _format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _replayed(args):
+    """The Scenario of ``--scenario FILE`` (``output.records.load_scenario_file``) and its description."""
+    import jax.numpy as jnp
+
+    from .output.records import load_scenario_file
+    from .sim.sampling import scenario_of_draw
+    from .sim.validation import check_scenario
+
+    given = [f"--{k.replace('_', '-')}" for k in PAPER_CASE if getattr(args, k) is not None]
+    if given:
+        raise ValueError(f"--scenario: the file fixes the scenario; drop {', '.join(given)}")
+    spec, draw, _ = load_scenario_file(args.scenario, args.index)
+    sc = scenario_of_draw({k: jnp.asarray(v) for k, v in draw.items()}, spec, controller=args.controller)
+    check_scenario(sc)
+    where = args.scenario if args.index is None else f"{args.scenario} [{args.index}]"
+    return sc, f"{where} / {args.controller}"
+
+
 def cmd_simulate(args) -> int:
     import jax
 
@@ -131,13 +149,24 @@ def cmd_simulate(args) -> int:
     from .sim.scenario import paper_scenario
 
     gains, record = _gains(args)
-    sc = paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
-                        u_max=args.u_max, current_amplitude=args.current, dt=args.dt, duration=args.duration)
-    if record is not None and record.get("envelope"):  # the file's tuned envelope is what flies
-        from .sim.scenario import with_envelope
+    if args.scenario is not None:
+        if record is not None and record.get("envelope"):
+            raise ValueError(f"--gains: {args.gains} carries a tuned envelope; a replayed scenario flies its file's")
+        sc, title = _replayed(args)
+    else:
+        if args.index is not None:
+            raise ValueError("--index: picks a counterexample of a --scenario file; there is none")
+        for key, value in PAPER_CASE.items():
+            setattr(args, key, value if getattr(args, key) is None else getattr(args, key))
+        sc = paper_scenario(args.case, args.fault, envelope=args.envelope, controller=args.controller,
+                            u_max=args.u_max, current_amplitude=args.current, dt=args.dt, duration=args.duration)
+        if record is not None and record.get("envelope"):  # the file's tuned envelope is what flies
+            from .sim.scenario import with_envelope
 
-        sc = with_envelope(sc, record["envelope"]["k"], record["envelope"]["tf"])
-        args.envelope = f"tuned ({args.gains})"
+            sc = with_envelope(sc, record["envelope"]["k"], record["envelope"]["tf"])
+            args.envelope = f"tuned ({args.gains})"
+        title = (f"{args.case} / {args.fault} / {args.controller} / envelope {args.envelope} / "
+                 f"A = {args.current} m/s / u_max = {args.u_max} N")
     t0 = time.perf_counter()
     ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))
     wall = time.perf_counter() - t0
@@ -145,8 +174,7 @@ def cmd_simulate(args) -> int:
     if args.json:
         print(dumps(summary), end="")
     else:
-        print(f"{args.case} / {args.fault} / {args.controller} / envelope {args.envelope} / "
-              f"A = {args.current} m/s / u_max = {args.u_max} N / {sc.n_steps} steps ({wall:.2f} s incl. compile)")
+        print(f"{title} / {sc.n_steps} steps ({wall:.2f} s incl. compile)")
         print(_format_summary(summary))
     return 0
 
@@ -349,20 +377,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# simulate's paper-case options and their defaults (None in the parser: a replayed --scenario refuses them)
+PAPER_CASE = {"case": "straight", "fault": "incipient", "envelope": "table3", "current": DEFAULT_CURRENT,
+              "u_max": U_MAX, "dt": DT, "duration": DURATION}
+
+
 def _simulate_parser(sub):
-    s = sub.add_parser("simulate", help="run one paper case and print its summary")
-    s.add_argument("--case", default="straight", choices=list(PAPER_TRAJECTORIES), help="desired trajectory (38)/(39)")
-    s.add_argument("--fault", default="incipient", choices=list(PAPER_FAULT_PARAMETERS),
-                   help="thruster-1 fault profile (35)–(37)")
-    s.add_argument("--envelope", default="table3", choices=list(ENVELOPE_PRESETS), help="envelope preset (t_f)")
+    s = sub.add_parser("simulate", help="run one paper case, or replay a scenario file, and print its summary")
+    s.add_argument("--case", choices=list(PAPER_TRAJECTORIES), help="desired trajectory (38)/(39) (default straight)")
+    s.add_argument("--fault", choices=list(PAPER_FAULT_PARAMETERS),
+                   help="thruster-1 fault profile (35)–(37) (default incipient)")
+    s.add_argument("--envelope", choices=list(ENVELOPE_PRESETS), help="envelope preset (t_f) (default table3)")
     s.add_argument("--controller", default="tsppc", choices=list(CONTROLLERS),
                    help="; ".join(f"{k}: {v.description}" for k, v in CONTROLLERS.items()))
-    s.add_argument("--current", type=float, default=DEFAULT_CURRENT,
+    s.add_argument("--current", type=float,
                    help=f"current amplitude A in m/s (default {DEFAULT_CURRENT}, within the thrust budget; "
                         "the paper's literal 2.0 is not)")
-    s.add_argument("--u-max", type=float, default=U_MAX, help=f"thrust limit per thruster in N (default {U_MAX:g})")
-    s.add_argument("--dt", type=float, default=DT, help=f"RK4 step in s (default {DT})")
-    s.add_argument("--duration", type=float, default=DURATION, help=f"horizon in s (default {DURATION:g})")
+    s.add_argument("--u-max", type=float, help=f"thrust limit per thruster in N (default {U_MAX:g})")
+    s.add_argument("--dt", type=float, help=f"RK4 step in s (default {DT})")
+    s.add_argument("--duration", type=float, help=f"horizon in s (default {DURATION:g})")
+    s.add_argument("--scenario", help="replay a scenario file instead of a paper case: a JSON object with 'spec' "
+                                      "and 'draw', or uasnn falsify's counterexamples.json")
+    s.add_argument("--index", type=_non_negative_int,
+                   help="which counterexample of a --scenario file with several")
     s.add_argument("--gains", help=GAINS_HELP + " (default: Table 4)")
     s.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")

@@ -1,4 +1,5 @@
-"""``uasnn falsify``'s result folder: report.md, summary.json and counterexamples.json."""
+"""``uasnn falsify``'s result folder: report.md, summary.json, runs.json and counterexamples.json (which
+``uasnn simulate --scenario`` replays)."""
 
 from __future__ import annotations
 
@@ -38,7 +39,10 @@ def write_falsification(result: dict, out, label: str, metadata: dict):
     with result_folder(out) as tmp:
         write_json(tmp / "summary.json", {k: v for k, v in result.items() if k != "runs"})
         write_json(tmp / "runs.json", result["runs"])
-        write_json(tmp / "counterexamples.json", [c for runs in result["runs"].values() for r in runs
-                                                  for c in r["counterexamples"]])
+        # replayable: uasnn simulate --scenario counterexamples.json --index k
+        write_json(tmp / "counterexamples.json", {
+            "spec": result["spec"], "controller": label, "margin": result["margin"],
+            "counterexamples": [{"method": method, **c} for method, runs in result["runs"].items() for r in runs
+                                for c in r["counterexamples"]]})
         write_text_atomic(tmp / "report.md", with_provenance(render_report(result, label), metadata))
         write_json(tmp / "config.json", metadata)

@@ -461,3 +461,60 @@ def load_spec(path) -> SamplerSpec:
         return SamplerSpec.from_dict(data, where=f"spec file {path}")
     except TypeError as exc:
         raise ValueError(f"spec file {path}: {exc}") from None
+
+
+def load_scenario_file(path, index=None):
+    """(SamplerSpec, draw, the record) of a scenario file: a JSON object with ``spec`` (SamplerSpec fields)
+    and either ``draw`` (one draw of ``sim.draw_parameters``: every key it makes, nothing else) or
+    ``counterexamples`` (a list of records with a ``draw`` each, as ``uasnn falsify`` writes; ``index``
+    picks one, required when there are several). Everything is checked before any compute."""
+    import jax
+    import numpy as np
+
+    from ..sim.sampling import draw_parameters
+
+    path = Path(path)
+    data = _read_json(path, "scenario file")
+    if not isinstance(data, dict) or "spec" not in data or not ({"draw", "counterexamples"} & set(data)):
+        raise ValueError(f"scenario file {path}: expected an object with 'spec' and 'draw' (one scenario) or "
+                         "'counterexamples' (uasnn falsify's counterexamples.json)")
+    if not isinstance(data["spec"], dict):
+        raise ValueError(f"scenario file {path}: 'spec' must be an object of SamplerSpec fields")
+    try:
+        spec = SamplerSpec.from_dict(data["spec"], where=f"scenario file {path}: spec")
+    except TypeError as exc:
+        raise ValueError(f"scenario file {path}: spec: {exc}") from None
+    if "draw" in data:
+        if index is not None:
+            raise ValueError(f"--index: {path} holds one scenario ('draw'); drop --index")
+        record = data
+    else:
+        found = data["counterexamples"]
+        if not isinstance(found, list) or not found:
+            raise ValueError(f"scenario file {path}: 'counterexamples' is empty: nothing to replay")
+        if index is None and len(found) > 1:
+            raise ValueError(f"--index: {path} holds {len(found)} counterexamples; pick one with --index 0 … "
+                             f"{len(found) - 1}")
+        index = 0 if index is None else index
+        if not 0 <= index < len(found):
+            raise ValueError(f"--index: must be in [0, {len(found)}) for {path}, got {index}")
+        record = found[index]
+        if not isinstance(record, dict) or "draw" not in record:
+            raise ValueError(f"scenario file {path}: counterexample {index} has no 'draw'")
+    draw = record["draw"]
+    shapes = jax.eval_shape(lambda: draw_parameters(jax.random.PRNGKey(0), 1, spec))
+    if not isinstance(draw, dict) or set(draw) != set(shapes):
+        got = set(draw) if isinstance(draw, dict) else set()
+        raise ValueError(f"scenario file {path}: the draw's keys differ from the sampler's: missing "
+                         f"{sorted(set(shapes) - got)}, unknown {sorted(got - set(shapes))}")
+    out = {}
+    for key, like in shapes.items():
+        try:
+            value = np.asarray(draw[key], dtype=like.dtype)
+        except (TypeError, ValueError):
+            value = None
+        if value is None or value.shape != like.shape[1:] or not np.all(np.isfinite(value)):
+            raise ValueError(f"scenario file {path}: draw['{key}'] must be finite numbers of shape "
+                             f"{like.shape[1:]}, got {draw[key]!r}")
+        out[key] = value
+    return spec, out, record
