@@ -18,9 +18,10 @@ through it. Two steps are built from these pieces:
   discrete adjoint of RK4, sub-steps included (``adjoint="discrete"``); it calls ``substeps`` to
   recompute the stage states it walks back through.
 
-Both take a vector field ``f(t, x, sig, params) -> (ẋ, aux)``, ``signals_at(t, params)`` (the time
-signals at per-scenario times) and ``count_of(aux, params)`` (n per scenario from the first stage's
-aux). Arrays are components first, batch last (``physics.linalg``).
+Both take the batch's RK4 step from ``rk4_stages`` (its stages in one loop, so the vector field is
+compiled once). They take a vector field ``f(t, x, sig, params) -> (ẋ, aux)``, ``signals_at(t,
+params)`` (the time signals at per-scenario times) and ``count_of(aux, params)`` (n per scenario from
+the first stage's aux). Arrays are components first, batch last (``physics.linalg``).
 """
 
 from __future__ import annotations
@@ -60,10 +61,10 @@ def _row(tree, i):
 def rk4_stages(f, t, x, dt, rows, params, *, first=True, keep=False):
     """One RK4 step of dt for the whole batch on ``rows`` (``stage_table``): its four stages in a
     ``fori_loop`` over the tableau, so the vector field appears once in the compiled program (what
-    tracing, compiling and a first call cost grows with its copies). Returns (x(t + dt), the first stage's aux where
-    ``first`` (a traced flag; the previous aux elsewhere is never used), and with ``keep`` the four stage
-    states (leading axis 4), which the discrete adjoint walks back through). The operations and their
-    order are ``integrator.rk4_step``'s (stage 1 adds 0·k and 1·k to zeros, which is exact)."""
+    tracing and compiling cost grows with its copies). Returns x(t + dt), the first stage's aux (taken
+    where the traced flag ``first`` holds) and, with ``keep``, the four stage states (leading axis 4)
+    that the discrete adjoint walks back through. The operations and their order are
+    ``integrator.rk4_step``'s (stage 1 adds 0·k and 1·k to zeros, which is exact)."""
     nodes, weights = rk4_tableau(dt)
     _, aux_like = jax.eval_shape(lambda: f(t, x, _row(rows, 0), params))
     states = _tree(lambda a: jnp.zeros((4,) + a.shape, a.dtype), x) if keep else None
