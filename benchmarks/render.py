@@ -71,8 +71,9 @@ def throughput_section(b) -> list:
              "(`benchmarks/numba_loop.py`: the same closed loop written by hand, float64, `prange` over scenarios) "
              "on one and two threads.", "",
              "| workload | batch | steps | `simulate_batch` f64 | `run_rollouts` f64 | `simulate_batch` f32 | "
-             "`run_rollouts` f32 | Numba, 1 thread | Numba, 2 threads | best f64 / Numba 2 | best f32 / Numba 2 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "`run_rollouts` f32 | Numba, 1 thread | Numba, 2 threads | best f64 / Numba 2 | best f32 / Numba 2 | "
+             "`simulate_batch` / `run_rollouts`, f64 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["workload"], r["batch"], r["steps"]) for r in rows if r["workload"] != "copied"},
                   key=lambda k: (k[0] != "paper_grid", k[1]))
     for workload, batch, steps in keys:
@@ -85,7 +86,7 @@ def throughput_section(b) -> list:
         best64, best32 = max(rate(sb64), rate(rr64)), max(rate(sb32), rate(rr32))
         lines.append(f"| {workload.replace('_', ' ')} | {batch} | {steps} | {_rate(rate(sb64))} | {_rate(rate(rr64))} | "
                      f"{_rate(rate(sb32))} | {_rate(rate(rr32))} | {_rate(rate(n1))} | {_rate(rate(n2))} | "
-                     f"{best64 / rate(n2):.2f}× | {best32 / rate(n2):.2f}× |")
+                     f"{best64 / rate(n2):.2f}× | {best32 / rate(n2):.2f}× | {rate(sb64) / rate(rr64):.2f} |")
     lines += ["", "The same paths beside them, float64, batch 1024 × 1000 steps:", "",
               "| variant | `simulate_batch` | `run_rollouts` |", "|---|---|---|"]
     for label, k in (("paper grid, plain `import uasnn_jax`", dict(workload="paper_grid", configured=True)),
