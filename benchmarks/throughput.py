@@ -181,6 +181,9 @@ def main():
     output_arguments(ap, "results/benchmarks.json")
     args = ap.parse_args()
     output_path(args)
+    from uasnn_jax.output.records import git_revision
+
+    revision = git_revision(ROOT)  # the code the children import, before any of them starts
     started = time.time()
     rows = [_child(WORKER, path, workload, dtype, batch, steps, repeats, env=env)
             for path, workload, dtype, batch, steps, repeats, env in plan(args.quick)]
@@ -190,10 +193,9 @@ def main():
     print(json.dumps(first_command), flush=True)
 
     from uasnn_jax.output import write_json
-    from uasnn_jax.output.records import git_revision
 
     result = {"command": "python benchmarks/throughput.py" + (" --quick" if args.quick else ""),
-              "revision": git_revision(ROOT), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+              "revision": revision, "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
               "seconds": time.time() - started, "rows": rows, "gradient": gradient, "first_command": first_command,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}}
     write_json(args.out, result)  # written to a temporary file and renamed
