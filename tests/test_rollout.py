@@ -155,7 +155,7 @@ def test_a_batch_in_blocks_equals_the_batch_in_one_block():
     from uasnn_jax.sim.batch import rollout_batch
 
     n = 11  # three blocks of 4, the last padded by one
-    batch, _ = sample_scenarios(jax.random.PRNGKey(3), n, SamplerSpec(duration=SHORT))
+    batch, _ = sample_scenarios(jax.random.PRNGKey(3), n, SamplerSpec(duration=2.0))
     cfg = metrics_config(batch)
     sets = u.stack_gains([u.make_gains(K1=0.5 + 0.05 * i) for i in range(n)])
     options = RolloutOptions(save_every=10)

@@ -2,8 +2,9 @@
 
 A batched Scenario has a leading batch axis (``stack_scenarios``, ``sample_scenarios``). The scan runs
 on the batch with that axis moved last (``rollout`` on a batch-last tree), which XLA:CPU vectorises
-along the contiguous batch, where ``vmap`` would put it first and leave 3- and 6-long minor axes.
-``rollout_batch_on`` can split the batch evenly over devices with ``shard_map``.
+along the contiguous batch, where ``vmap`` would put it first and leave 3- and 6-long minor axes. A
+large batch runs in blocks of ``BLOCK_SCENARIOS``, one after the other, so its working set stays in
+cache; ``rollout_batch_on`` can split the batch evenly over devices with ``shard_map``.
 """
 
 from __future__ import annotations
