@@ -195,9 +195,8 @@ def _passive(p, v, cphi, sphi, cth, sth, nu, nuc, nucd, nur, out):
 
 
 @njit(cache=True)
-def _rhs(p, gn, m0, lo, hi, sig, x, za, dx, u, uc, stage, wk):
-    """ẋ (24: η̇, ν̇, ż_D, s) into dx; u, u_c into u, uc; stage = (e, ρ, ε, r) (24); wk: workspace (96)."""
-    eta, nu = x[0:6], x[6:12]
+def _attitude(eta):
+    """cos φ, sin φ, cos θ, sin θ, R(Θ) and T(Θ) (Fossen 2021, eqs 2.18, 2.41) as tuples."""
     cphi, sphi = math.cos(eta[3]), math.sin(eta[3])
     cth, sth = math.cos(eta[4]), math.sin(eta[4])
     cpsi, spsi = math.cos(eta[5]), math.sin(eta[5])
@@ -206,6 +205,15 @@ def _rhs(p, gn, m0, lo, hi, sig, x, za, dx, u, uc, stage, wk):
          (-sth, cth * sphi, cth * cphi))
     tth = sth / cth
     T = ((1.0, sphi * tth, cphi * tth), (0.0, cphi, -sphi), (0.0, sphi / cth, cphi / cth))
+    return cphi, sphi, cth, sth, R, T
+
+
+@njit(cache=True)
+def _rhs(p, gn, m0, lo, hi, sig, x, za, dx, u, uc, stage, wk):
+    """ẋ (24: η̇, ν̇, ż_D, s) into dx; u, u_c into u, uc; stage = (e, ρ, ε, r) (24); wk: workspace (96)."""
+    eta, nu = x[0:6], x[6:12]
+    cphi, sphi, cth, sth, R, T = _attitude(eta)
+    tth = sth / cth
     Ti = ((1.0, 0.0, -sth), (0.0, cphi, cth * sphi), (0.0, -sphi, cth * cphi))
     eta_dot = wk[0:6]
     jdn = wk[6:12]
@@ -334,15 +342,7 @@ def _advance_aux(p, gn, m0, x, za, u, uc, dt):
             for i in range(6):
                 za[i] = za[i] / (1.0 + dt * gn[3, i])
         return
-    eta = x[0:6]
-    cphi, sphi = math.cos(eta[3]), math.sin(eta[3])
-    cth, sth = math.cos(eta[4]), math.sin(eta[4])
-    cpsi, spsi = math.cos(eta[5]), math.sin(eta[5])
-    R = ((cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth),
-         (spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi),
-         (-sth, cth * sphi, cth * cphi))
-    tth = sth / cth
-    T = ((1.0, sphi * tth, cphi * tth), (0.0, cphi, -sphi), (0.0, sphi / cth, cphi / cth))
+    _, _, _, _, R, T = _attitude(x[0:6])
     H = np.empty((6, 8))
     for j in range(8):
         c = np.empty(6)
