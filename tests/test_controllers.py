@@ -34,6 +34,7 @@ def _scenarios(n=4, duration=5.0):
                              initial_error=(0.3, -0.2, 0.1, 0.05, -0.05, 0.1)) for j in range(n)]
 
 
+@pytest.mark.slow  # five programs compiled for a new law: ≈ 2 min on 2 cores; the PID and SMC tests cover the interface by default
 def test_a_law_defined_here_flies_through_every_entry_point():
     """simulate, simulate_batch (shared and per-scenario gains), run_rollouts and jax.grad with respect
     to its gains; the batch equals the single rollouts, and the gradient equals central differences."""

@@ -249,6 +249,7 @@ def test_adjoint_gradient_in_float32():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5 * float(np.max(np.abs(a))))
 
 
+@pytest.mark.slow  # two programs of 2000 steps: ≈ 30 s; test_adjoint_gradient_in_float32 covers float32 by default
 def test_float32_close_to_float64():
     sc64 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0)
     sc32 = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=60.0, dtype=jnp.float32)

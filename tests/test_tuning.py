@@ -62,6 +62,7 @@ def test_best_of_many_gain_family_keeps_the_centres_and_the_static_conditions():
 TINY, _ = tiny_tuning()  # the notebook 03 and the gradient checks run the same program
 
 
+@pytest.mark.slow  # training iterations: ≈ 90 s on 2 cores; the gradient tests cover the objective by default
 def test_objective_decreases_on_a_tiny_batch(tmp_path):
     _, history = train(TINY, tmp_path, log=lambda *_: None)
     losses = [h["loss"] for h in history]

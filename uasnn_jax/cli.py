@@ -438,7 +438,7 @@ def _montecarlo_parser(sub):
     m.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
     m.add_argument("--chunk", type=_positive_int, default=CHUNK_SIZE,
-                   help=f"scenarios per compiled chunk, sent round-robin to the devices (default {CHUNK_SIZE})")
+                   help=f"scenarios per device in each compiled chunk, split over the devices (default {CHUNK_SIZE})")
     m.add_argument("--duration", type=float, help="override the spec's horizon in s")
     m.add_argument("--u-max", type=float, help="override the spec's thrust limit in N")
     m.add_argument("--coordinator", default=os.environ.get("UASNN_COORDINATOR"),
