@@ -134,9 +134,7 @@ def _signals(p, coef, t, sig):
         else:
             ex = (rho0 - rinf) * math.exp(-k * t)
             sig[18 + i], sig[24 + i], sig[30 + i] = ex + rinf, -k * ex, k * k * ex
-    for j in range(8):
-        sig[36 + j] = 0.0
-    keep0, keep1 = 1.0, 1.0  # Π (1 − k_j) per thruster, slot by slot, as the library composes them
+    keep0, keep1 = 1.0, 1.0  # each slot's k; composed per thruster as 1 − Π (1 − k_j), as the library does
     for slot in range(2):
         f = FAULT + slot
         thr, onset, sev, ramp = p[f], p[f + 2], p[f + 4], p[f + 6]

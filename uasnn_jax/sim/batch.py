@@ -41,12 +41,14 @@ def per_scenario_gains(gains) -> bool:
     return jnp.ndim(getattr(gains, gains.parameter_names()[0])) == 2
 
 
-def _pad_rows(tree, size):
-    """The leading axis of every leaf padded to ``size`` by repeating its last row (shapes stay fixed; the
-    padded rows are computed and dropped)."""
+def pad_rows(tree, size):
+    """The leading axis of every leaf padded to ``size`` by repeating its last row, so that shapes stay
+    fixed (the padded rows are computed and dropped); numpy leaves stay on the host, traced ones in the
+    trace."""
     def pad(a):
         extra = size - a.shape[0]
-        return a if extra == 0 else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (extra,) + a.shape[1:])])
+        xp = np if isinstance(a, np.ndarray) else jnp
+        return a if extra == 0 else xp.concatenate([a, xp.broadcast_to(a[-1:], (extra,) + a.shape[1:])])
     return jax.tree_util.tree_map(pad, tree)
 
 
@@ -70,7 +72,7 @@ def rollout_batch(scenarios, gains, cfg, options: RolloutOptions, sharing=Sharin
         return _rollout_block(scenarios, gains, cfg, options, sharing)
     blocks = -(-n // block)
     cut = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((blocks, block) + a.shape[1:]),
-                                              _pad_rows(tree, blocks * block))
+                                              pad_rows(tree, blocks * block))
     per_scenario = per_scenario_gains(gains)
     run = lambda part: _rollout_block(part[0], part[1] if per_scenario else gains, cfg, options, sharing)
     out = jax.lax.map(run, (cut(scenarios), cut(gains) if per_scenario else None))

@@ -30,7 +30,7 @@ import numpy as np
 
 from jax.sharding import Mesh
 
-from .batch import per_scenario_gains
+from .batch import pad_rows, per_scenario_gains
 from .checks import check_gains_arrays
 from .rollout import rollout_batch_unchecked
 from .scenario import Scenario
@@ -44,14 +44,6 @@ CHUNK_ALIGN = 8  # a smaller chunk's size is a multiple of this
 def take(tree, start, stop):
     """Rows [start, stop) of a batched pytree."""
     return jax.tree_util.tree_map(lambda x: x[start:stop], tree)
-
-
-def _pad(tree, size):
-    """Pad the leading axis to ``size`` by repeating the last row (shapes stay fixed)."""
-    def pad(x):
-        extra = size - x.shape[0]
-        return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
-    return jax.tree_util.tree_map(pad, tree)
 
 
 def is_writer() -> bool:
@@ -119,8 +111,8 @@ def run_rollouts(scenarios, gains, *, chunk_size=CHUNK_SIZE, devices=None, progr
     # a process without a chunk of its own runs chunk 0 as a shape template for the gather (discarded)
     for k in mine or [0]:
         lo, hi = k * chunk, min((k + 1) * chunk, n)
-        chunk_gains = _pad(take(gains_host, lo, hi), chunk) if per_scenario else gains
-        in_flight.append((lo, hi, rollout_batch_unchecked(_pad(take(host, lo, hi), chunk), chunk_gains,
+        chunk_gains = pad_rows(take(gains_host, lo, hi), chunk) if per_scenario else gains
+        in_flight.append((lo, hi, rollout_batch_unchecked(pad_rows(take(host, lo, hi), chunk), chunk_gains,
                                                           sharing=sharing, mesh=mesh)))
         if len(in_flight) > 1:  # the next chunk is queued while this one's metrics come back
             collect()
