@@ -71,6 +71,7 @@ def test_sampler_is_reproducible_and_common_across_controllers(sampled):
     assert not np.allclose(np.asarray(other.eta0), np.asarray(sc.eta0))
 
 
+@pytest.mark.slow
 def test_chunked_equals_simulate(sampled):
     """Each scenario of a chunked run equals simulate of it alone, whichever chunk it fell in (so
     any chunking gives the same numbers)."""
@@ -88,6 +89,7 @@ def test_chunked_equals_simulate(sampled):
         assert_trees_close(swept[j].metrics, own.metrics, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_every_device_gives_the_same_bits(sampled):
     """The runner splits each chunk over the local devices (two here: conftest's configure_cpu): a
     scenario's numbers do not depend on which device ran it (bit for bit: every device runs the same
@@ -114,6 +116,7 @@ def test_every_device_gives_the_same_bits(sampled):
         assert rollout_batch_jit._cache_size() <= programs + 1
 
 
+@pytest.mark.slow
 def test_simulate_batch_splits_the_batch_over_the_devices(sampled):
     """``simulate_batch`` runs an evenly splitting batch on every local device (``shard_map``) and
     gives the one-device numbers to round-off (each device's program is compiled on its own, so

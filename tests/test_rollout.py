@@ -72,6 +72,7 @@ def test_literal_current_fails_cleanly():
     assert not np.asarray(ro.alive)[held].any()
 
 
+@pytest.mark.slow
 def test_save_every_and_metrics_only_agree(straight_incipient):
     sc = short_scenario("straight", "abrupt")
     full = u.simulate(sc, GAINS)
@@ -148,6 +149,7 @@ def test_structure_of_arrays_batch_equals_one_by_one(n=6):
 
 
 
+@pytest.mark.slow
 def test_a_batch_in_blocks_equals_the_batch_in_one_block():
     """rollout_batch cuts a batch into blocks of scenarios run one after the other (the last padded):
     each scenario's trace, metrics and status are those of the whole batch flown as one block, with
@@ -322,6 +324,7 @@ def _equals_singles(rollout, scenarios, sets):
                            (one.metrics, one.status), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     """The stiff batch (``_stiff_batch``) is sub-stepped over several rounds and groups; each
     scenario equals simulate of it alone under its gains (the compiled rollout of the test above)."""
@@ -335,6 +338,7 @@ def test_substepping_in_a_batch_with_more_stiff_scenarios_than_slots():
     _equals_singles(batch, scenarios, sets)
 
 
+@pytest.mark.slow
 def test_substepping_in_the_gradients_rollout_equals_single_rollouts():
     """With adjoint="discrete" the rollout takes the reverse-mode step (``sim.adjoint``), which
     sub-steps its stiff scenarios gathered, as the forward step does: each scenario of the stiff

@@ -70,6 +70,7 @@ def test_objective_decreases_on_a_tiny_batch(tmp_path):
     assert all(np.isfinite(losses))
 
 
+@pytest.mark.slow
 def test_checkpoint_resume_equals_uninterrupted(tmp_path):
     _, full = train(TINY, tmp_path / "a", log=lambda *_: None)
     train(TINY, tmp_path / "b", stop_after=2, log=lambda *_: None)
