@@ -9,6 +9,7 @@ import uasnn_jax as u
 from uasnn_jax.analysis import feasibility
 from uasnn_jax.sim.sampling import draw_parameters, scenario_of_draw
 from uasnn_jax.studies import falsify as F
+from uasnn_jax.studies.montecarlo import Flight
 
 
 def _draws(n=6, spec=u.SamplerSpec()):
@@ -60,13 +61,96 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
     counterexample it reports is lost after its fault's onset within the budget with its twin kept."""
     pytest.importorskip("cmaes")
     spec = u.SamplerSpec(duration=20.0, onset=(5.0, 15.0), current_amplitude=(0.3, 0.7))
-    g = F.gradient_search(u.paper_gains(), spec, jax.random.PRNGKey(1), starts=8, iterations=2, log=lambda *_: None)
+    tsppc = Flight("tsppc", "tsppc", u.paper_gains())
+    g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, iterations=2, log=lambda *_: None)
     assert g["cost_ratio"] > 1 and g["history"][-1]["cost"] == pytest.approx(16 * g["cost_ratio"])
-    c = F.cmaes_search(u.paper_gains(), spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
+    c = F.cmaes_search(tsppc, spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
                        log=lambda *_: None)
-    r = F.random_search(u.paper_gains(), spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)
+    r = F.random_search(tsppc, spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)
     for found in (g, c, r):
         for record in found["counterexamples"]:
             onset = F.first_onset({k: np.asarray([v]) for k, v in record["draw"].items()})[0]
             assert record["budget_margin"] >= 0 and record["t_end"] >= onset
             assert record["twin_max_ratio"] < 1
+
+
+def test_the_frontier_brackets_the_margin_where_counterexamples_stop(monkeypatch):
+    """With an oracle search that finds a counterexample exactly when the required margin is at most
+    0.13 (at margin 0.13 + (0.13 − m) / 2, halfway back to the edge), the bisection's bracket holds
+    0.13, is no wider than the tolerance, and every probe's margin is inside [low, high]."""
+    edge = 0.13
+
+    def oracle(flight, spec, seeds, starts, iterations, margin, cost_ratio=None, first_seed=0, log=print):
+        found = [{"budget_margin": margin + 0.5 * (edge - margin)}] if margin <= edge else []
+        return {"cost_ratio": 2.0, "budget_forward_equivalents": 10.0, "summary": {},
+                "runs": {"gradient": [{"counterexamples": found}]}}
+
+    monkeypatch.setattr(F, "run_falsification", oracle)
+    r = F.frontier(Flight("tsppc", "tsppc", u.paper_gains()), u.SamplerSpec(), "abrupt", low=-0.4, high=0.5,
+                   probes=12, tolerance=0.01, log=lambda *_: None)
+    assert r["found"] <= edge < r["none_found_above"] and r["none_found_above"] - r["found"] <= 0.01
+    assert all(-0.4 <= p["margin"] <= 0.5 for p in r["probes"])
+    nothing = F.frontier(Flight("tsppc", "tsppc", u.paper_gains()), u.SamplerSpec(), "abrupt", low=0.2, high=0.5,
+                         log=lambda *_: None)
+    assert nothing["found"] is None and nothing["none_found_above"] == 0.2 and len(nothing["probes"]) == 1
+    with pytest.raises(ValueError, match="fault_type"):
+        F.fault_type_spec(u.SamplerSpec(), "none")
+
+
+@pytest.mark.slow
+def test_a_planted_counterexample_is_found_from_a_distant_start():
+    """Planted: abrupt losses of thrusters 1 and 3 at 12 s on a 40 s straight line, lost after the onset
+    once both severities pass about 0.85 (beyond the thrust budget: the margin floor is lowered to −3).
+    From both severities at 0.5 (margin +0.5, R ≈ 0.42), the gradient method must reach a verified
+    counterexample — lost after the onset at dt and dt/5, its fault-free twin kept — within 8
+    iterations; the verdict is then replayed from the record alone."""
+    spec = u.SamplerSpec(duration=40.0, onset=(10.0, 15.0), fault_types=("abrupt",), second_fault_probability=1.0,
+                         current_amplitude=(0.0, 0.7), trajectories=("straight",))
+    initial = jax.device_get(draw_parameters(jax.random.PRNGKey(5), 2, spec))
+    initial.update(fault_type=np.full(2, 3, np.int32), second_fault_type=np.full(2, 3, np.int32),
+                   fault_thruster=np.zeros(2, np.int32), second_fault_thruster=np.full(2, 2, np.int32),
+                   fault_severity=np.full(2, 0.5), second_fault_severity=np.full(2, 0.5),
+                   fault_onset=np.full(2, 12.0), second_fault_onset=np.full(2, 12.0), current_amplitude=np.full(2, 0.3))
+    tsppc = Flight("tsppc", "tsppc", u.paper_gains())
+    g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(0), starts=2, iterations=8, margin=-3.0, initial=initial,
+                          learning_rate=0.5, cost_ratio=3.0, log=lambda *_: None)
+    assert g["counterexamples"], [h["min_robustness"] for h in g["history"]]
+    c = g["counterexamples"][0]
+    assert min(c["draw"]["fault_severity"], c["draw"]["second_fault_severity"]) > 0.5
+    assert c["t_end"] >= 12.0 and c["t_end_fine"] >= 12.0 and c["twin_max_ratio"] < 1
+    replay = scenario_of_draw({k: jnp.asarray(v) for k, v in c["draw"].items()}, spec)
+    status = u.simulate(replay, u.paper_gains(), metrics_only=True).status
+    assert bool(status.violated) and float(status.t_end) == c["t_end"]
+
+
+def test_the_frontier_folder_reports_plots_and_replays(tmp_path):
+    """write_frontier on a frontier record with one counterexample (a real sampler draw, its errors from
+    ``counterexample_trace``): the report states the bracket, the figures exist, and the draw in
+    counterexamples.json replays through ``load_scenario_file`` to the same scenario."""
+    from uasnn_jax.output.falsify import write_frontier
+    from uasnn_jax.output.records import load_scenario_file
+
+    spec = u.SamplerSpec(duration=5.0, onset=(1.0, 2.0))
+    _, params = _draws(1, spec)
+    draw = {k: np.asarray(v)[0].tolist() for k, v in params.items()}
+    flight = Flight("tsppc", "tsppc", u.paper_gains())
+    trace = F.counterexample_trace(flight, spec, draw)
+    assert trace["e"].shape == (50, 6) and trace["rho"].shape == (50, 6)
+    ce = {"method": "gradient", "probe_margin": -0.2, "budget_margin": -0.05, "draw": draw}
+    record = {"label": "tsppc", "fault_type": "abrupt", "found": -0.05, "none_found_above": 0.0, "seeds": 1,
+              "starts": 2, "iterations": 1, "cost_ratio": 2.5, "budget_forward_equivalents": 5.0,
+              "probes": [{"margin": -0.2, "largest_margin_found": -0.05,
+                          "summary": {"gradient": {"counterexamples": 1}, "random": {"counterexamples": 0}}}],
+              "counterexamples": [ce]}
+    result = {"spec": spec.to_dict(), "low": -0.2, "high": 0.0, "probes": 2, "tolerance": 0.02, "cost_ratio": 2.5,
+              "frontiers": [record], "cross": F.cross_flights([record], [flight], spec),
+              "traces": {("tsppc", "abrupt"): trace}}
+    write_frontier(result, tmp_path / "fr", {"command": "test"})
+    report = (tmp_path / "fr" / "report.md").read_text()
+    assert "| tsppc | abrupt | -0.0500 | +0.000 | 1 | 1 / 0 |" in report
+    assert (tmp_path / "fr" / "frontier.png").stat().st_size > 0
+    assert (tmp_path / "fr" / "counterexample_tsppc_abrupt.png").stat().st_size > 0
+    replay_spec, replay_draw, _ = load_scenario_file(tmp_path / "fr" / "counterexamples.json", index=0)
+    assert replay_spec == spec
+    for k, v in draw.items():
+        np.testing.assert_array_equal(np.asarray(replay_draw[k]), np.asarray(v))

@@ -311,6 +311,21 @@ def _refuse_for_baseline(args):
             raise ValueError(f"{flag}: applies to --controller tsppc only, not to {args.controller}")
 
 
+def _falsify_flight(args):
+    """The flight a search attacks: ``--controller`` at its default gains, or a ``--gains`` file's law
+    (never both: a file names its own law)."""
+    if args.gains is None:
+        if args.allow_unstable_gains:
+            raise ValueError("--allow-unstable-gains: applies to a --gains file; the Table 4 gains satisfy (26)")
+        return _default_flight(args.controller)
+    if args.controller != "tsppc":
+        raise ValueError(f"--controller {args.controller}: a --gains file names its own law; give one or the other")
+    flight, record = _gains_flight(args.gains, args.allow_unstable_gains)
+    if flight.envelope is not None:
+        raise ValueError(f"--gains: {args.gains} carries a tuned envelope; falsify flies the spec's envelope")
+    return flight
+
+
 def cmd_falsify(args) -> int:
     from .output.falsify import write_falsification
     from .output.records import load_spec, prepare_output, run_metadata
@@ -318,18 +333,77 @@ def cmd_falsify(args) -> int:
 
     prepare_output(args.out, args.force)
     spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
-    gains, record = _gains(args)
-    label = "tsppc" if args.gains is None else gains_flight_label(args.gains, None, record.get("controller", "tsppc"))
-    if record is not None and record.get("envelope"):
-        raise ValueError(f"--gains: {args.gains} carries a tuned envelope; falsify flies the spec's envelope")
-    metadata = run_metadata("uasnn falsify", label=label, gains_file=args.gains, margin=args.margin, seeds=args.seeds,
-                            starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
-    result = run_falsification(gains, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes)
-    write_falsification(result, args.out, label, metadata)
+    flight = _falsify_flight(args)
+    metadata = run_metadata("uasnn falsify", label=flight.label, gains_file=args.gains, margin=args.margin,
+                            seeds=args.seeds, starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
+    result = run_falsification(flight, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes)
+    write_falsification(result, args.out, flight.label, metadata)
     for method, m in result["summary"].items():
         print(f"{method}: {m['falsified']}/{m['seeds']} seeds falsified, {m['counterexamples']} counterexamples "
               f"({m['distinct']} distinct)")
     print(f"wrote {args.out}/: report.md, summary.json, runs.json, counterexamples.json, config.json")
+    return 0
+
+
+def cmd_frontier(args) -> int:
+    from .output.falsify import write_frontier
+    from .output.records import load_spec, prepare_output, run_metadata
+    from .studies.falsify import run_frontier
+
+    prepare_output(args.out, args.force)
+    spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
+    if not args.low < args.high:
+        raise ValueError(f"--low {args.low:g}: must be below --high {args.high:g}")
+    if not args.tolerance > 0:
+        raise ValueError(f"--tolerance: must be > 0, got {args.tolerance:g}")
+    flights = [_default_flight(c) for c in args.controller]
+    for path in args.gains or ():
+        flight, _ = _gains_flight(path, args.allow_unstable_gains)
+        if flight.envelope is not None:
+            raise ValueError(f"--gains: {path} carries a tuned envelope; the frontier flies the spec's envelope")
+        flights.append(flight)
+    if args.allow_unstable_gains and not args.gains:
+        raise ValueError("--allow-unstable-gains: applies to a --gains file; the Table 4 gains satisfy (26)")
+    from .studies.montecarlo import check_flight_labels
+
+    check_flight_labels(flights)
+    metadata = run_metadata("uasnn frontier", flights=[f.label for f in flights], gains_files=args.gains,
+                            fault_types=list(args.fault_types), low=args.low, high=args.high, probes=args.probes,
+                            tolerance=args.tolerance, seeds=args.seeds, starts=args.starts,
+                            iterations=args.iterations, spec=spec.to_dict())
+    result = run_frontier(flights, spec, tuple(args.fault_types), args.low, args.high, args.probes, args.tolerance,
+                          args.seeds, args.starts, args.iterations, log=lambda text: print(text, flush=True))
+    write_frontier(result, args.out, metadata)
+    for r in result["frontiers"]:
+        found = "none found" if r["found"] is None else f"found at margin {r['found']:+.4f}"
+        above = "" if r["none_found_above"] is None else f", none found above {r['none_found_above']:+.4f}"
+        print(f"{r['label']} / {r['fault_type']}: {found}{above}")
+    print(f"wrote {args.out}/: report.md, frontier.json, counterexamples.json, frontier.png, config.json")
+    return 0
+
+
+def _fault_types(text):
+    """--fault-types: comma-separated fault types other than none."""
+    from .physics.thrusters import FAULT_TYPES
+
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in names if t not in FAULT_TYPES[1:]]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"must be one or more of {', '.join(FAULT_TYPES[1:])}, got {text!r}")
+    return tuple(dict.fromkeys(names))
+
+
+def cmd_minimax(args) -> int:
+    from tuning.minimax import MinimaxConfig, minimax_study
+    from tuning.train import TuneConfig
+
+    cfg = TuneConfig(batch=args.batch, heldout=args.heldout, seed=args.seed, spec_preset=args.spec,
+                     duration=args.duration)
+    given = {k: getattr(args, k) for k in ("rounds", "steps", "margin", "starts", "iterations")}
+    mm = MinimaxConfig(**{k: v for k, v in given.items() if v is not None})
+    minimax_study(cfg, mm, args.out, args.start, eval_seeds=args.eval_seeds, force=args.force,
+                  log=lambda text: print(text, flush=True))
+    print(f"wrote {args.out}/: minimax_gains.json, report.md, minimax.json, history.csv, config.json")
     return 0
 
 
@@ -372,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 epilog="exit codes: 0 ok, 2 bad value or input file, 3 OS error, 130 interrupted")
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_simulate_parser, _reproduce_parser, _montecarlo_parser, _tune_parser, _falsify_parser,
-                _best_of_many_parser):
+                _minimax_parser, _best_of_many_parser):
         add(sub)
     return p
 
@@ -486,7 +560,9 @@ def _tune_parser(sub):
 
 def _falsify_parser(sub):
     f = sub.add_parser("falsify", help="search for the fault that breaks the controller within the thrust budget")
-    f.add_argument("--gains", help=GAINS_HELP + " (any law; default: TSPPC with Table 4's gains)")
+    f.add_argument("--controller", default="tsppc", choices=[*CONTROLLERS, *BASELINES],
+                   help="the controller attacked at its default gains (Table 4's for the TSPPC/PPC variants)")
+    f.add_argument("--gains", help=GAINS_HELP + " (any law, in place of --controller)")
     f.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
     f.add_argument("--spec", default="fault_tolerance",
@@ -499,6 +575,48 @@ def _falsify_parser(sub):
                    help="also run CMA-ES at the same cost (needs the falsify extra: pip install -e '.[falsify]')")
     _add_common(f, "results/falsify")
     f.set_defaults(func=cmd_falsify)
+
+    fr = sub.add_parser("frontier", help="the largest budget margin at which a search breaks each controller, "
+                                         "per fault type (bisection over falsify's --margin)")
+    fr.add_argument("--controller", default=("tsppc", "ppc"), type=_controllers,
+                    help="controllers at their default gains, comma-separated (default tsppc,ppc)")
+    fr.add_argument("--gains", action="append", help=GAINS_HELP + "; repeat for several")
+    fr.add_argument("--allow-unstable-gains", action="store_true",
+                    help="accept a gains file that breaks the static conditions of (26)")
+    fr.add_argument("--spec", default="fault_tolerance",
+                    help="sampler ranges searched: a preset or a JSON/TOML file of SamplerSpec fields")
+    fr.add_argument("--fault-types", type=_fault_types, default=("incipient", "intermittent", "abrupt"),
+                    help="comma-separated (default incipient,intermittent,abrupt)")
+    fr.add_argument("--low", type=float, default=-0.4, help="lowest margin probed (default -0.4)")
+    fr.add_argument("--high", type=float, default=0.1, help="highest margin probed (default 0.1)")
+    fr.add_argument("--probes", type=_positive_int, default=5, help="searches per flight and fault type (default 5)")
+    fr.add_argument("--tolerance", type=float, default=0.02, help="stop when the bracket is this narrow (default 0.02)")
+    fr.add_argument("--seeds", type=_positive_int, default=1, help="seeds per probe and method (default 1)")
+    fr.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per probe (default 16)")
+    fr.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per probe (default 8)")
+    _add_common(fr, "results/frontier")
+    fr.set_defaults(func=cmd_frontier)
+
+
+def _minimax_parser(sub):
+    # defaults None: ``tuning.minimax.MinimaxConfig``'s own (the parser does not import tuning/)
+    x = sub.add_parser("minimax", help="tune TSPPC's gains against the falsifier (rounds of search and tuning)")
+    x.add_argument("--start", default="results/tuning/tuned_gains.json",
+                   help="the TSPPC gains file to start from (default results/tuning/tuned_gains.json)")
+    x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 4)")
+    x.add_argument("--steps", type=_positive_int, help="tuner steps per round (default 10)")
+    x.add_argument("--margin", type=float, help="the adversary's required budget margin (default -0.1)")
+    x.add_argument("--starts", type=_positive_int, help="adversary starts per round (default 16)")
+    x.add_argument("--iterations", type=_positive_int, help="adversary iterations per round (default 6)")
+    x.add_argument("--batch", type=_positive_int, default=8, help="fresh training draws per step (default 8)")
+    x.add_argument("--eval-seeds", type=_positive_int, default=5,
+                   help="adversary seeds against each gain set afterwards (default 5)")
+    x.add_argument("--heldout", type=_positive_int, default=4096, help="held-out within-budget draws (default 4096)")
+    x.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the training draws (default 0)")
+    x.add_argument("--spec", default="fault_tolerance", choices=list(SPEC_PRESETS), help="sampler preset")
+    x.add_argument("--duration", type=float, default=100.0, help="horizon in s (default 100)")
+    _add_common(x, "results/minimax")
+    x.set_defaults(func=cmd_minimax)
 
 
 def _best_of_many_parser(sub):

@@ -46,3 +46,77 @@ def write_falsification(result: dict, out, label: str, metadata: dict):
                                 for c in r["counterexamples"]]})
         write_text_atomic(tmp / "report.md", with_provenance(render_report(result, label), metadata))
         write_json(tmp / "config.json", metadata)
+
+
+def _bracket(r) -> str:
+    if r["found"] is None:
+        return f"none found above {r['none_found_above']:+.3f}"
+    top = "—" if r["none_found_above"] is None else f"{r['none_found_above']:+.3f}"
+    return f"{r['found']:+.4f} | {top}"
+
+
+def render_frontier(result: dict) -> str:
+    """report.md of ``uasnn frontier``: the bracket per flight and fault type, the probes, the paired
+    comparison on the counterexamples."""
+    fr = result["frontiers"]
+    first = fr[0]
+    budget = first.get("budget_forward_equivalents") or 0.0
+    lines = ["# The fault-tolerance frontier", "",
+             f"Per flight and fault type (one fault, no second): bisection over the required budget margin in "
+             f"[{result['low']:+g}, {result['high']:+g}], at most {result['probes']} probes, tolerance "
+             f"{result['tolerance']:g}. A probe is the gradient method ({first['starts']} starts × "
+             f"{first['iterations']} iterations, a gradient costing {result['cost_ratio']:.1f} forward rollouts) and "
+             f"random search at its cost: {budget:.0f} forward-equivalents × {first['seeds']} seed(s) per method.", "",
+             "*found*: the largest budget margin of a verified counterexample (numpy LP margin, fault-free twin kept, "
+             "verdict at dt/5); *none found above*: the lowest probed margin above it where no method found one, "
+             "a search result, not a bound.", "",
+             "| flight | fault | found at margin | none found above | probes | counterexamples (gradient / random) |",
+             "|---|---|---|---|---|---|"]
+    for r in fr:
+        by = {m: sum(1 for c in r["counterexamples"] if c["method"] == m) for m in ("gradient", "random")}
+        cells = _bracket(r) if r["found"] is not None else f"— | {_bracket(r)}"
+        lines.append(f"| {r['label']} | {r['fault_type']} | {cells} | {len(r['probes'])} | "
+                     f"{by['gradient']} / {by['random']} |")
+    lines += ["", "## Probes", "", "| flight | fault | margin probed | gradient | random | largest margin found |",
+              "|---|---|---|---|---|---|"]
+    for r in fr:
+        for p in r["probes"]:
+            s = p["summary"]
+            found = "—" if p["largest_margin_found"] is None else f"{p['largest_margin_found']:+.4f}"
+            lines.append(f"| {r['label']} | {r['fault_type']} | {p['margin']:+.4f} | "
+                         f"{s['gradient']['counterexamples']} | {s['random']['counterexamples']} | {found} |")
+    cross = result["cross"]
+    lines += ["", f"## The flights on the same counterexamples ({cross['n']} draws, every flight's)", ""]
+    if cross["n"]:
+        lines += ["| flight | kept |", "|---|---|"]
+        lines += [f"| {k} | {sum(v)}/{len(v)} |" for k, v in cross["kept"].items()]
+        lines += ["", "| pair | both kept | only the first | only the second | neither | McNemar p |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {k} | {p['both']} | {p['only_first']} | {p['only_second']} | {p['neither']} | "
+                  f"{p['mcnemar_p']:.3g} |" for k, p in cross["pairs"].items()]
+    else:
+        lines.append("No counterexample was found, so there is nothing to compare.")
+    return "\n".join(lines) + "\n"
+
+
+def write_frontier(result: dict, out, metadata: dict):
+    """results of ``uasnn frontier``: report.md, frontier.json, counterexamples.json (replayable with
+    ``uasnn simulate --scenario``), config.json, frontier.png and one figure of each (flight, fault
+    type)'s highest-margin counterexample's errors against the envelope."""
+    from . import plots
+
+    traces = result.get("traces", {})
+    result = {k: v for k, v in result.items() if k != "traces"}
+    with result_folder(out) as tmp:
+        write_json(tmp / "frontier.json", result)
+        plots.frontier(tmp / "frontier.png", result["frontiers"], "The fault-tolerance frontier")
+        for (label, fault_type), tr in traces.items():
+            plots.tracking_errors(tmp / f"counterexample_{label}_{fault_type}.png", tr["t"], tr["e"], tr["rho"],
+                                  tr["lo"], tr["hi"], tr["alive"],
+                                  f"{label}, {fault_type} fault: the highest-margin counterexample")
+        write_json(tmp / "counterexamples.json", {
+            "spec": result["spec"], "counterexamples": [
+                {"controller": r["label"], "fault_type": r["fault_type"], **c}
+                for r in result["frontiers"] for c in r["counterexamples"]]})
+        write_text_atomic(tmp / "report.md", with_provenance(render_frontier(result), metadata))
+        write_json(tmp / "config.json", metadata)

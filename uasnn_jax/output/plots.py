@@ -259,3 +259,54 @@ def mc_success_curve(path, x, ok_by_controller, xlabel, title, limits=None, bins
     ax.legend(fontsize=8)
     ax.set_title(title)
     _save(fig, path)
+
+
+def frontier(path, records, title):
+    """The fault-tolerance frontier: per fault type and flight, the largest budget margin of a verified
+    counterexample (a dot) and the lowest probed margin above it where none was found (the bar's top)."""
+    types = list(dict.fromkeys(r["fault_type"] for r in records))
+    labels = list(dict.fromkeys(r["label"] for r in records))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    width = 0.8 / max(len(labels), 1)
+    for j, label in enumerate(labels):
+        for i, ft in enumerate(types):
+            r = next((r for r in records if r["label"] == label and r["fault_type"] == ft), None)
+            if r is None:
+                continue
+            x = i + (j - (len(labels) - 1) / 2) * width
+            top = r["none_found_above"]
+            name = label if i == 0 else None
+            if r["found"] is None:  # none found at the lowest margin probed
+                ax.plot([x], [top], "v", color=f"C{j}", ms=7, label=name)
+            else:
+                ax.plot([x], [r["found"]], "o", color=f"C{j}", label=name)
+                if top is not None:
+                    ax.plot([x, x], [r["found"], top], color=f"C{j}", lw=2, alpha=0.5)
+    ax.axhline(0.0, color="k", lw=0.8, ls="--")
+    ax.set_xticks(range(len(types)), types)
+    ax.set_ylabel("budget margin (docs/model.md §10)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    _save(fig, path)
+
+
+def search_progress(path, runs, title):
+    """The smallest robustness a method has reached against the forward-equivalents it has spent (one
+    line per seed), with the cost of every counterexample marked."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j, (method, records) in enumerate(runs.items()):
+        for k, r in enumerate(records):
+            if r.get("history"):
+                cost = [h["cost"] for h in r["history"]]
+                ax.plot(cost, [max(h["min_robustness"], 1e-6) for h in r["history"]], color=f"C{j}", alpha=0.6,
+                        label=method if k == 0 else None)
+            for c in r["counterexamples"]:
+                ax.axvline(c["cost"], color=f"C{j}", lw=0.6, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("forward-rollout equivalents")
+    ax.set_ylabel("smallest robustness R in the batch")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    _save(fig, path)

@@ -18,6 +18,10 @@ from .stepping import RK4_STABILITY_LIMIT, is_substepped
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
 SETTLE_BY = 20.0  # s: the paper's convergence requirement, every axis settled within 20 s
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
+# β of the soft maximum ``soft_max_ratio_after_onset``: samples and axes within about 1/β of the largest
+# ratio carry its gradient, so every moment after the onset steers a falsifier, not the arg-max alone
+SOFT_MAX_SHARPNESS = 20.0
+SOFT_MAX_CAP = 2.0  # ratios are clipped here inside the soft maximum (past the band: the rollout has ended)
 
 
 @pytree_dataclass
@@ -39,6 +43,7 @@ class Metrics:
     t_last: jnp.ndarray  # last valid time
     max_ratio: jnp.ndarray  # max_t,i |e_i|/ρ_i on the bound's side
     max_ratio_after_onset: jnp.ndarray  # the same from the first fault's onset on (0: no fault, or never reached)
+    soft_max_ratio_after_onset: jnp.ndarray  # (1/β) log Σ_{t ≥ onset, i} exp(β |e_i|/ρ_i) (−inf: no sample)
     min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
     last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
     int_unsettled2: jnp.ndarray  # ∫_{t ≥ settle_by} Σ_i (|e_i| − tol)₊² dt: 0 iff settled by settle_by (smooth in the gains)
@@ -86,6 +91,7 @@ def initial_metrics(like, controller):
     vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
         n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
+        soft_max_ratio_after_onset=jnp.full(like.shape, -jnp.inf, like.dtype),
         min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), int_unsettled2=zero, final_abs_error=vec(0.0),
         saturated_steps=zero, disturbance_sq=vec(0.0), observer_n=zero,
         stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
@@ -104,15 +110,20 @@ def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff, con
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
     past_t0 = obs.t >= cfg.observer_t0
     first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
+    after_onset = valid & (obs.t >= const.first_onset)
+    beta = jnp.asarray(SOFT_MAX_SHARPNESS, dt.dtype)
+    soft_step = jax.nn.logsumexp(beta * jnp.minimum(ratio, SOFT_MAX_CAP), axis=0)
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
     keep = lambda new, old: jnp.where(valid, new, old)
     return Metrics(
         n_valid=m.n_valid + w,
         t_last=keep(obs.t, m.t_last),
         max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio, axis=0)), m.max_ratio),
-        max_ratio_after_onset=jnp.where(valid & (obs.t >= const.first_onset),
-                                        jnp.maximum(m.max_ratio_after_onset, jnp.max(ratio, axis=0)),
+        max_ratio_after_onset=jnp.where(after_onset, jnp.maximum(m.max_ratio_after_onset, jnp.max(ratio, axis=0)),
                                         m.max_ratio_after_onset),
+        soft_max_ratio_after_onset=jnp.where(after_onset,
+                                             jnp.logaddexp(beta * m.soft_max_ratio_after_onset, soft_step) / beta,
+                                             m.soft_max_ratio_after_onset),
         min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
         int_unsettled2=m.int_unsettled2 + w * dt * (obs.t >= cfg.settle_by)

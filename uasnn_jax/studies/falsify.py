@@ -38,9 +38,10 @@ from ..analysis.feasibility import GRID_STEP, feasibility, tracking_demand, wors
 from ..control.envelope import paper_envelope
 from ..physics.thrusters import FAULT_TYPES
 from ..sim.rollout import simulate_batch
+from ..sim.metrics import SOFT_MAX_SHARPNESS
 from ..sim.runner import run_rollouts
 from ..sim.sampling import SamplerSpec, draw_parameters, scenario_of_draw
-from .montecarlo import RESOLVE_FACTOR, fault_free, first_onset
+from .montecarlo import RESOLVE_FACTOR, Flight, fault_free, first_onset
 
 MARGIN_SLACK = 0.01  # the search aims this far inside the required margin (the LP arbitrates)
 MARGIN_WEIGHT = 100.0
@@ -128,50 +129,81 @@ def budget_margin(sc, n_grid):
     return 1.0 - jnp.max(minimax_share(B, tau))
 
 
-def _losses(z, starts, controller, spec, margin, n_grid):
-    """Per start: R + w·relu(m + slack − margin)², with (R, the JAX margin, lost after the onset)."""
+def soft_robustness(metrics, onset, dt):
+    """The search's smooth surrogate of R: 1 − the log-mean-exp of the envelope ratios after the onset,
+        R̃ = 1 − (1/β) log( (1 / 6N) Σ_{t ≥ onset, i} exp(β |e_i|/ρ_i) ),   N the samples after the onset,
+    from ``Metrics.soft_max_ratio_after_onset`` (β = ``SOFT_MAX_SHARPNESS``). R̃ ≥ R, and R̃ → R as β grows;
+    its gradient is a softmax-weighted sum over every sample after the onset, so the fault's severity
+    steers it even when the hard maximum is taken at the onset itself (where R does not depend on it).
+    1 for a draw without a fault (nothing to falsify)."""
+    soft = metrics.soft_max_ratio_after_onset
+    after = jnp.isfinite(soft)
+    samples = 6.0 * jnp.maximum((metrics.t_last - jnp.where(after, onset, 0.0)) / dt + 1.0, 1.0)
+    mean_max = jnp.where(after, soft, 0.0) - jnp.log(samples) / SOFT_MAX_SHARPNESS
+    return jnp.where(after, 1.0 - mean_max, 1.0)
+
+
+def _losses(z, starts, gains, margin, spec, kind, n_grid):
+    """Per start: R̃ + w·relu(m + slack − margin)² (``soft_robustness``), with (R, the JAX margin, lost
+    after the onset)."""
     draws = draws_of(z, starts, spec)
-    scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws)
+    scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec, controller=kind))(draws)
     # on one device: the search's batch is one program (split over devices, a traced batch's shard_map
     # under the discrete adjoint stalled on this 2-device CPU host)
-    r = simulate_batch(scenarios, controller, metrics_only=True, adjoint="discrete", devices=jax.devices()[:1])
+    r = simulate_batch(scenarios, gains, metrics_only=True, adjoint="discrete", devices=jax.devices()[:1])
+    onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
     robustness = 1.0 - r.metrics.max_ratio_after_onset
     budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
-    per_start = robustness + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
-    onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
+    surrogate = soft_robustness(r.metrics, onset, scenarios.dt)
+    per_start = surrogate + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
     return per_start, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
 
 
-@functools.lru_cache(maxsize=4)
-def _objective(spec: SamplerSpec, margin: float, n_grid: int):
-    """The gradient method's step: value and gradient of the summed per-start losses (``_losses``)."""
-    def loss(z, starts, controller):
-        per_start, aux = _losses(z, starts, controller, spec, margin, n_grid)
+def _program_spec(spec: SamplerSpec) -> SamplerSpec:
+    """The spec with its discrete choices (fault types, the second fault's probability, trajectories) at
+    their defaults: those enter a search through its starts, never its program, so the frontier's
+    per-fault-type specs share one compiled search."""
+    default = SamplerSpec()
+    return dataclasses.replace(spec, fault_types=default.fault_types, trajectories=default.trajectories,
+                               second_fault_probability=default.second_fault_probability)
+
+
+@functools.lru_cache(maxsize=8)
+def _objective(spec: SamplerSpec, kind: str, n_grid: int):
+    """The gradient method's step ``f(z, starts, gains, margin)``: value and gradient of the summed
+    per-start losses (``_losses``); the required margin is an argument, so a bisection over it
+    compiles once."""
+    def loss(z, starts, gains, margin):
+        per_start, aux = _losses(z, starts, gains, margin, spec, kind, n_grid)
         return jnp.sum(per_start), aux
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
-@functools.lru_cache(maxsize=4)
-def _forward(spec: SamplerSpec, margin: float, n_grid: int):
-    return jax.jit(lambda z, starts, controller: _losses(z, starts, controller, spec, margin, n_grid))
+@functools.lru_cache(maxsize=8)
+def _forward(spec: SamplerSpec, kind: str, n_grid: int):
+    """The losses alone (``_losses``), the forward pass the gradient's cost is measured against."""
+    return jax.jit(lambda z, starts, gains, margin: _losses(z, starts, gains, margin, spec, kind, n_grid))
 
 
-def _verify(params, controller, spec: SamplerSpec, margin: float, candidates):
-    """Which ``candidates`` (indices into the host draw dict ``params``) are counterexamples: robustness
-    below the threshold at dt, the numpy LP's margin ≥ ``margin``, the fault-free twin kept, the verdict
-    held at dt / 5. Returns a list of records."""
+def _programs(spec: SamplerSpec, kind: str):
+    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
+    return _objective(_program_spec(spec), kind, n_grid), _forward(_program_spec(spec), kind, n_grid)
+
+
+def _verify(params, flight: Flight, spec: SamplerSpec, margin: float, candidates):
+    """Which ``candidates`` (indices into the host draw dict ``params``) are counterexamples for
+    ``flight``: lost after the first onset at dt, the numpy LP's margin ≥ ``margin``, the fault-free
+    twin kept, the verdict held at dt / 5. Returns a list of records."""
     if not len(candidates):
         return []
     pick = lambda d, idx: {k: jnp.asarray(np.asarray(v)[idx]) for k, v in d.items()}
-    build = functools.partial(scenario_of_draw, spec=spec)
-    sc = jax.vmap(build)(pick(params, candidates))
+    fly = lambda s, draws: Summary.of(run_rollouts(flight.scenarios(jax.vmap(functools.partial(
+        scenario_of_draw, spec=s, controller=flight.controller))(draws)), flight.gains))
+    sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(pick(params, candidates))
     lp = feasibility(sc)["budget_margin"]
-    twins = Summary.of(run_rollouts(jax.vmap(build)({k: jnp.asarray(v) for k, v in
-                                                     fault_free(params, candidates).items()}), controller))
-    fine_spec = dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR)
-    fine = Summary.of(run_rollouts(jax.vmap(functools.partial(scenario_of_draw, spec=fine_spec))(
-        pick(params, candidates)), controller))
-    coarse = Summary.of(run_rollouts(sc, controller))
+    twins = fly(spec, {k: jnp.asarray(v) for k, v in fault_free(params, candidates).items()})
+    fine = fly(dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR), pick(params, candidates))
+    coarse = fly(spec, pick(params, candidates))
     onset = first_onset({k: np.asarray(v)[candidates] for k, v in params.items()})
     out = []
     for j, i in enumerate(candidates):
@@ -191,29 +223,40 @@ def distinct(records) -> int:
                 for r in records})
 
 
-def gradient_search(controller, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.3,
-                    cost_ratio=None, log=print):
-    """The gradient method from ``starts`` within-budget sampler draws of ``key``; returns a record with
-    every candidate's verification, the cost in forward equivalents at each iteration, and the
-    counterexamples found (with the cost at which each was first seen)."""
+def _within_budget_starts(key, n, spec):
     from ..analysis.feasibility import sample_feasible
 
-    _, params = sample_feasible(key, starts, spec)
-    params = {k: v for k, v in params.items() if k != "budget_margin"}
+    _, params = sample_feasible(key, n, spec)
+    return {k: v for k, v in params.items() if k != "budget_margin"}
+
+
+def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.3,
+                    cost_ratio=None, initial=None, log=print):
+    """The gradient method from ``starts`` within-budget sampler draws of ``key`` (or from the host draw
+    dict ``initial``, ``starts`` of them, in place of the sampler's); returns a record with every
+    candidate's verification, the cost in forward equivalents at each iteration, and the
+    counterexamples found (with the cost at which each was first seen)."""
+    if initial is None:
+        params = _within_budget_starts(key, starts, spec)
+    else:
+        params = {k: np.asarray(v) for k, v in initial.items() if k != "budget_margin"}
+        if len(params["fault_type"]) != starts:
+            raise ValueError(f"initial: holds {len(params['fault_type'])} draws, starts is {starts}")
     start, z = starts_of(params, spec)
-    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
-    step = _objective(spec, float(margin), n_grid)
+    step, forward = _programs(spec, flight.controller)
+    gains, m = flight.gains, jnp.asarray(float(margin))
+    if flight.envelope is not None:
+        raise ValueError(f"flight {flight.label}: the search flies the spec's envelope, not a tuned one")
     opt = optax.adam(learning_rate)
     state = opt.init(z)
-    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, _forward(spec, float(margin), n_grid),
-                                                                          z, start, controller)
+    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, forward, z, start, gains, m)
     history, found, seen, t0 = [], [], set(), time.perf_counter()
     for it in range(iterations):
-        (value, (robustness, budget, lost_after)), g = step(z, start, controller)
+        (value, (robustness, budget, lost_after)), g = step(z, start, gains, m)
         draws = jax.device_get(draws_of(z, start, spec))
         cost = (it + 1) * starts * ratio
         hits = [i for i in np.flatnonzero(np.asarray(lost_after) & (np.asarray(budget) >= margin)) if i not in seen]
-        for record in _verify(draws, controller, spec, margin, hits):
+        for record in _verify(draws, flight, spec, margin, hits):
             seen.add(record["index"])
             found.append({**record, "cost": cost, "iteration": it})
         history.append({"iteration": it, "cost": cost, "min_robustness": float(np.min(robustness)),
@@ -222,16 +265,19 @@ def gradient_search(controller, spec: SamplerSpec, key, starts=32, iterations=15
             f"{len(found)} counterexamples, {cost:.0f} forward-equivalents")
         updates, state = opt.update(g, state, z)
         z = optax.apply_updates(z, updates)
-    return {"method": "gradient", "cost_ratio": ratio, "history": history, "counterexamples": found}
+    final = jax.device_get(draws_of(z, start, spec))
+    return {"method": "gradient", "cost_ratio": ratio, "history": history, "counterexamples": found,
+            "final_draws": {k: np.asarray(v).tolist() for k, v in final.items()},
+            "final_robustness": np.asarray(robustness).tolist()}
 
 
-def gradient_cost_ratio(step, forward, z, start, controller, repeats=2):
+def gradient_cost_ratio(step, forward, z, start, gains, margin, repeats=2):
     """The gradient's wall time over the forward pass's (the same losses, ``_forward``), on the same
     batch, both compiled first."""
-    jax.block_until_ready(forward(z, start, controller))
-    jax.block_until_ready(step(z, start, controller))
+    jax.block_until_ready(forward(z, start, gains, margin))
+    jax.block_until_ready(step(z, start, gains, margin))
     timed = lambda f: min(_seconds(f) for _ in range(repeats))
-    return timed(lambda: step(z, start, controller)) / timed(lambda: forward(z, start, controller))
+    return timed(lambda: step(z, start, gains, margin)) / timed(lambda: forward(z, start, gains, margin))
 
 
 def _seconds(f):
@@ -240,17 +286,18 @@ def _seconds(f):
     return time.perf_counter() - t
 
 
-def random_search(controller, spec: SamplerSpec, key, budget, margin=0.0, chunk=512, log=print):
+def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, chunk=512, log=print):
     """Uniform random search: the sampler's draws of ``key``, ``budget`` forward rollouts in all (every
     draw costs one, whether within the budget or not), each candidate verified as the gradient's are."""
     found, done, part = [], 0, 0
+    build = functools.partial(scenario_of_draw, spec=spec, controller=flight.controller)
     while done < budget:
         n = int(min(chunk, budget - done))
         params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), n, spec))
-        sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
-        s = Summary.of(run_rollouts(sc, controller))
+        sc = flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in params.items()}))
+        s = Summary.of(run_rollouts(sc, flight.gains))
         hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params)))
-        for record in _verify(params, controller, spec, margin, hits):
+        for record in _verify(params, flight, spec, margin, hits):
             found.append({**record, "cost": done + record["index"] + 1})
         done, part = done + n, part + 1
         log(f"  random {done}/{budget}: {len(found)} counterexamples")
@@ -279,28 +326,24 @@ def _repeat(starts: Starts, times) -> Starts:
                                recorded=rep(starts.recorded))
 
 
-def cmaes_search(controller, spec: SamplerSpec, key, budget, starts=32, population=8, sigma=1.0, margin=0.0,
+def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, population=8, sigma=1.0, margin=0.0,
                  log=print):
     """CMA-ES (the ``cmaes`` package) from the same kind of starts as the gradient method: one
     independent CMA-ES per start on its unconstrained z, every generation's ``starts × population``
     candidates flown in one batch, until ``budget`` forward rollouts are spent."""
     from cmaes import CMA
 
-    from ..analysis.feasibility import sample_feasible
-
-    _, params = sample_feasible(key, starts, spec)
-    params = {k: v for k, v in params.items() if k != "budget_margin"}
+    params = _within_budget_starts(key, starts, spec)
     start, z = starts_of(params, spec)
     flat, unflat = _flat(z)
-    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
-    forward = _forward(spec, float(margin), n_grid)
-    many = _repeat(start, population)
+    _, forward = _programs(spec, flight.controller)
+    many, m = _repeat(start, population), jnp.asarray(float(margin))
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
     es = [CMA(mean=flat[i], sigma=sigma, population_size=population, seed=seed + i) for i in range(starts)]
     found, seen, cost, generation = [], set(), 0, 0
     while cost + starts * population <= budget:
         x = np.stack([np.stack([e.ask() for _ in range(population)]) for e in es])  # (starts, population, D)
-        per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, controller)
+        per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, flight.gains, m)
         cost += starts * population
         per = np.asarray(per).reshape(starts, population)
         for i, e in enumerate(es):
@@ -309,7 +352,7 @@ def cmaes_search(controller, spec: SamplerSpec, key, budget, starts=32, populati
         hits = [h for h in hits if h // population not in seen]
         if hits:
             draws = jax.device_get(draws_of(unflat(x.reshape(starts * population, -1)), many, spec))
-            for record in _verify(draws, controller, spec, margin, hits):
+            for record in _verify(draws, flight, spec, margin, hits):
                 seen.add(record["index"] // population)
                 found.append({**record, "cost": cost, "iteration": generation})
         generation += 1
@@ -318,35 +361,157 @@ def cmaes_search(controller, spec: SamplerSpec, key, budget, starts=32, populati
     return {"method": "cma-es", "cost_ratio": 1.0, "history": [], "counterexamples": found}
 
 
-def run_falsification(controller, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, cmaes=False,
-                      log=print):
-    """Both methods for each seed at the same cost in forward equivalents (the gradient run's, its
-    measured ratio included); per method: the falsification rate over seeds, the median cost to the
-    first counterexample, and the distinct counterexamples."""
-    runs = {"gradient": [], "random": []}
-    ratio = None
-    for seed in range(seeds):
-        key = jax.random.PRNGKey(seed)
-        log(f"seed {seed}: gradient search, {starts} starts × {iterations} iterations")
-        g = gradient_search(controller, spec, jax.random.fold_in(key, 0), starts, iterations, margin,
-                            cost_ratio=ratio, log=log)
-        ratio = g["cost_ratio"]  # measured once, on the first seed's batch
-        budget = int(round(starts * iterations * ratio))
-        log(f"seed {seed}: random search, {budget} draws (the gradient run's cost)")
-        r = random_search(controller, spec, jax.random.fold_in(key, 1), budget, margin, log=log)
-        runs["gradient"].append(g)
-        runs["random"].append(r)
-        if cmaes:
-            log(f"seed {seed}: CMA-ES, {budget} forward rollouts")
-            runs.setdefault("cma-es", []).append(cmaes_search(controller, spec, jax.random.fold_in(key, 2), budget,
-                                                              starts, margin=margin, log=log))
+def summarise(runs: dict) -> dict:
+    """Per method (``runs``: {method: [one search record per seed]}): the falsification rate over seeds
+    with its Wilson interval, the median cost to the first counterexample, the counterexamples and the
+    distinct ones."""
+    from ..analysis.statistics import wilson_interval
+
     summary = {}
     for method, results in runs.items():
         firsts = [min(c["cost"] for c in r["counterexamples"]) for r in results if r["counterexamples"]]
         every = [c for r in results for c in r["counterexamples"]]
-        summary[method] = {"seeds": len(results), "falsified": len(firsts), "median_cost_to_first":
-                           float(np.median(firsts)) if firsts else None, "counterexamples": len(every),
-                           "distinct": distinct(every)}
+        summary[method] = {"seeds": len(results), "falsified": len(firsts),
+                           "falsified_interval_95": list(wilson_interval(len(firsts), len(results))),
+                           "median_cost_to_first": float(np.median(firsts)) if firsts else None,
+                           "counterexamples": len(every), "distinct": distinct(every)}
+    return summary
+
+
+def run_falsification(flight: Flight, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, cmaes=False,
+                      cost_ratio=None, first_seed=0, log=print):
+    """Every method for each seed at the same cost in forward equivalents (the gradient run's, its
+    measured ratio included; ``cost_ratio`` fixes it instead): per method, ``summarise``'s numbers."""
+    runs = {"gradient": [], "random": []}
+    ratio = cost_ratio
+    for seed in range(first_seed, first_seed + seeds):
+        key = jax.random.PRNGKey(seed)
+        log(f"seed {seed}: gradient search, {starts} starts × {iterations} iterations")
+        g = gradient_search(flight, spec, jax.random.fold_in(key, 0), starts, iterations, margin,
+                            cost_ratio=ratio, log=log)
+        ratio = g["cost_ratio"]  # measured once, on the first seed's batch
+        budget = int(round(starts * iterations * ratio))
+        log(f"seed {seed}: random search, {budget} draws (the gradient run's cost)")
+        r = random_search(flight, spec, jax.random.fold_in(key, 1), budget, margin, log=log)
+        runs["gradient"].append(g)
+        runs["random"].append(r)
+        if cmaes:
+            log(f"seed {seed}: CMA-ES, {budget} forward rollouts")
+            runs.setdefault("cma-es", []).append(cmaes_search(flight, spec, jax.random.fold_in(key, 2), budget,
+                                                              starts, margin=margin, log=log))
     budget = starts * iterations * ratio
     return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "iterations": iterations, "cost_ratio": ratio,
-            "budget_forward_equivalents": budget, "summary": summary, "runs": runs}
+            "budget_forward_equivalents": budget, "summary": summarise(runs), "runs": runs}
+
+
+def fault_type_spec(spec: SamplerSpec, fault_type: str) -> SamplerSpec:
+    """``spec`` with every draw's fault of ``fault_type`` and no second fault: the frontier's search space
+    for one fault type."""
+    if fault_type not in FAULT_TYPES[1:]:
+        raise ValueError(f"fault_type: must be one of {FAULT_TYPES[1:]}, got {fault_type!r}")
+    return dataclasses.replace(spec, fault_types=(fault_type,), second_fault_probability=0.0)
+
+
+def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=0.1, probes=5, tolerance=0.02,
+             seeds=1, starts=16, iterations=8, cost_ratio=None, log=print):
+    """The fault-tolerance frontier of ``flight`` for one fault type: the largest budget margin at which a
+    search (gradient and random at the same cost, ``run_falsification``) finds a counterexample, by
+    bisection over the required margin in [``low``, ``high``].
+
+    A probe at margin m that finds counterexamples raises the lower end to the largest LP margin among
+    them (each is ≥ m); one that finds none lowers the upper end to m. The answer is a bracket: a
+    verified counterexample at ``found`` and none found at ``none_found_above`` (the lowest empty probe
+    above it) in ``budget_forward_equivalents`` × ``seeds`` per method, a search result and not a bound.
+    Returns the bracket, every probe's summary and every counterexample (with the margin probed)."""
+    if not low < high:
+        raise ValueError(f"frontier: low must be below high, got [{low}, {high}]")
+    typed = fault_type_spec(spec, fault_type)
+    record = {"label": flight.label, "fault_type": fault_type, "probes": [], "counterexamples": []}
+
+    def probe(margin):
+        log(f"{flight.label} / {fault_type}: probe at margin ≥ {margin:+.4f}")
+        r = run_falsification(flight, typed, seeds, starts, iterations, margin, cost_ratio=record.get("cost_ratio"),
+                              first_seed=len(record["probes"]) * seeds, log=lambda *_: None)
+        record["cost_ratio"], record["budget_forward_equivalents"] = r["cost_ratio"], r["budget_forward_equivalents"]
+        found = [{"method": method, "probe_margin": margin, **c} for method, runs in r["runs"].items()
+                 for run in runs for c in run["counterexamples"]]
+        record["counterexamples"] += found
+        best = max((c["budget_margin"] for c in found), default=None)
+        record["probes"].append({"margin": margin, "summary": r["summary"], "largest_margin_found": best})
+        log(f"  {len(found)} counterexamples" + ("" if best is None else f", the largest margin {best:+.4f}"))
+        return best
+
+    record["cost_ratio"] = cost_ratio
+    lo = probe(low)
+    hi = None
+    if lo is not None:
+        found_high = probe(high) if high > lo else lo
+        if found_high is None:
+            hi = high
+            while len(record["probes"]) < probes and hi - lo > tolerance:
+                margin = 0.5 * (lo + hi)
+                best = probe(margin)
+                if best is None:
+                    hi = margin
+                else:
+                    lo = max(lo, best)
+            hi = hi if hi > lo else None  # a later probe found one above an earlier empty probe
+        else:
+            lo = max(lo, found_high)
+    record.update({"found": lo, "none_found_above": hi if lo is not None else low, "seeds": seeds,
+                   "starts": starts, "iterations": iterations})
+    return record
+
+
+def cross_flights(records, flights, spec: SamplerSpec):
+    """Every counterexample of ``records`` (frontier records of any flight) flown by every flight on the
+    same draw: {label: (n,) kept} and the pairs' McNemar tables (``analysis.statistics.paired``)."""
+    from ..analysis.statistics import paired
+
+    draws = [c["draw"] for r in records for c in r["counterexamples"]]
+    if not draws:
+        return {"n": 0, "kept": {}, "pairs": {}}
+    params = {k: jnp.asarray(np.asarray([d[k] for d in draws])) for k in draws[0]}
+    kept = {}
+    for f in flights:
+        sc = f.scenarios(jax.vmap(functools.partial(scenario_of_draw, spec=spec, controller=f.controller))(params))
+        kept[f.label] = np.asarray(Summary.of(run_rollouts(sc, f.gains)).success)
+    labels = [f.label for f in flights]
+    pairs = {f"{a} vs {b}": paired(kept[a], kept[b]) for i, a in enumerate(labels) for b in labels[i + 1:]}
+    return {"n": len(draws), "kept": {k: v.tolist() for k, v in kept.items()}, "pairs": pairs}
+
+
+def run_frontier(flights, spec: SamplerSpec, fault_types=FAULT_TYPES[1:], low=-0.4, high=0.1, probes=5,
+                 tolerance=0.02, seeds=1, starts=16, iterations=8, log=print):
+    """``frontier`` for every flight and fault type (one cost ratio, measured on the first search, for
+    all), then every counterexample flown by every flight (``cross_flights``)."""
+    records, ratio = [], None
+    for flight in flights:
+        for fault_type in fault_types:
+            r = frontier(flight, spec, fault_type, low, high, probes, tolerance, seeds, starts, iterations,
+                         cost_ratio=ratio, log=log)
+            ratio = r["cost_ratio"]
+            records.append(r)
+    traces = {}
+    for flight in flights:
+        for r in records:
+            if r["label"] == flight.label and r["counterexamples"]:
+                best = max(r["counterexamples"], key=lambda c: c["budget_margin"])
+                traces[(flight.label, r["fault_type"])] = counterexample_trace(flight, spec, best["draw"])
+    return {"spec": spec.to_dict(), "low": low, "high": high, "probes": probes, "tolerance": tolerance,
+            "cost_ratio": ratio, "frontiers": records, "cross": cross_flights(records, flights, spec),
+            "traces": traces}
+
+
+def counterexample_trace(flight: Flight, spec: SamplerSpec, draw: dict, save_every=10) -> dict:
+    """The recorded errors of one counterexample's rollout (host arrays: t, e, rho, the band's lo and hi
+    of (4), alive), for its figure."""
+    from ..control.envelope import band
+    from ..sim.rollout import simulate
+
+    params = {k: jnp.asarray(v) for k, v in draw.items()}
+    sc = flight.scenarios(scenario_of_draw(params, spec, controller=flight.controller))
+    trace = jax.device_get(simulate(sc, flight.gains, save_every=save_every).trace)
+    lo, hi = (np.asarray(v) for v in band(sc.envelope, trace.e[0]))
+    return {"t": np.asarray(trace.t), "e": np.asarray(trace.e), "rho": np.asarray(trace.rho), "lo": lo, "hi": hi,
+            "alive": np.asarray(trace.alive)}
