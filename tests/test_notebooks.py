@@ -9,8 +9,11 @@ from nbclient import NotebookClient
 from helpers import SHORT
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-# the tuning notebook compiles its own gradient program in the kernel (≈ 1–2 min on 2 cores): slow
-EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if "tuning" in p.name else p for p in NOTEBOOKS]
+# the tuning and falsification notebooks compile their own gradient programs in the kernel (≈ 1–2 min
+# each on 2 cores): slow
+COMPILE_BOUND = ("tuning", "falsification")
+EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if any(k in p.name for k in COMPILE_BOUND) else p
+            for p in NOTEBOOKS]
 
 
 @pytest.mark.parametrize("path", EXECUTED, ids=lambda p: p.name)
