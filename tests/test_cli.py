@@ -54,3 +54,22 @@ def test_simulate_replays_a_scenario_file(tmp_path, capsys):
     broken.write_text(json.dumps({"spec": spec.to_dict(), "draw": {**one(0), "fault_onset": "soon"}}))
     assert main(["simulate", "--scenario", str(broken)]) == 2
     assert "draw['fault_onset']" in capsys.readouterr().err
+
+
+def test_the_search_commands_state_their_defaults_and_refuse_what_does_nothing(capsys):
+    """``minimax``'s help states MinimaxConfig's own defaults (the parser leaves them to it); ``falsify``
+    refuses a --controller beside a --gains file, and ``frontier`` an empty bracket — before any compute."""
+    import argparse
+
+    from tuning.minimax import MinimaxConfig
+    from uasnn_jax.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {a.dest: a.help for a in sub.choices["minimax"]._actions}
+    for name in ("rounds", "steps", "margin", "starts", "iterations"):
+        assert f"(default {getattr(MinimaxConfig(), name):g})" in helps[name], name
+    assert main(["falsify", "--controller", "ppc", "--gains", "results/tuning/tuned_gains.json", "--out",
+                 "/nonexistent/never"]) == 2
+    assert "a --gains file names its own law" in capsys.readouterr().err
+    assert main(["frontier", "--low", "0.1", "--high", "0.0", "--out", "/nonexistent/never"]) == 2
+    assert "--low 0.1: must be below --high 0" in capsys.readouterr().err

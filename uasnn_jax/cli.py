@@ -331,9 +331,9 @@ def cmd_falsify(args) -> int:
     from .output.records import load_spec, prepare_output, run_metadata
     from .studies.falsify import run_falsification
 
-    prepare_output(args.out, args.force)
     spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
     flight = _falsify_flight(args)
+    prepare_output(args.out, args.force)
     metadata = run_metadata("uasnn falsify", label=flight.label, gains_file=args.gains, margin=args.margin,
                             seeds=args.seeds, starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
     result = run_falsification(flight, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes)
@@ -350,7 +350,6 @@ def cmd_frontier(args) -> int:
     from .output.records import load_spec, prepare_output, run_metadata
     from .studies.falsify import run_frontier
 
-    prepare_output(args.out, args.force)
     spec = SPEC_PRESETS[args.spec] if args.spec in SPEC_PRESETS else load_spec(args.spec)
     if not args.low < args.high:
         raise ValueError(f"--low {args.low:g}: must be below --high {args.high:g}")
@@ -367,6 +366,7 @@ def cmd_frontier(args) -> int:
     from .studies.montecarlo import check_flight_labels
 
     check_flight_labels(flights)
+    prepare_output(args.out, args.force)
     metadata = run_metadata("uasnn frontier", flights=[f.label for f in flights], gains_files=args.gains,
                             fault_types=list(args.fault_types), low=args.low, high=args.high, probes=args.probes,
                             tolerance=args.tolerance, seeds=args.seeds, starts=args.starts,
