@@ -67,7 +67,12 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
     c = F.cmaes_search(tsppc, spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
                        log=lambda *_: None)
     r = F.random_search(tsppc, spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)
+    assert c["history"][-1]["cost"] <= 64 and r["history"][-1]["cost"] == 64
     for found in (g, c, r):
+        costs = [h["cost"] for h in found["history"]]
+        assert costs == sorted(costs)
+        best = [h["min_robustness"] for h in found["history"]]
+        assert best == sorted(best, reverse=True)  # the smallest so far: never rises
         for record in found["counterexamples"]:
             onset = F.first_onset({k: np.asarray([v]) for k, v in record["draw"].items()})[0]
             assert record["budget_margin"] >= 0 and record["t_end"] >= onset

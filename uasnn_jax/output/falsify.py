@@ -36,7 +36,13 @@ def render_report(result: dict, label: str) -> str:
 
 
 def write_falsification(result: dict, out, label: str, metadata: dict):
+    """results of ``uasnn falsify``: report.md, summary.json, runs.json, counterexamples.json (replayable
+    with ``uasnn simulate --scenario``), config.json and progress.png (robustness against cost)."""
+    from . import plots
+
     with result_folder(out) as tmp:
+        plots.search_progress(tmp / "progress.png", result["runs"],
+                              f"{label}, margin ≥ {result['margin']:g}: the smallest robustness reached")
         write_json(tmp / "summary.json", {k: v for k, v in result.items() if k != "runs"})
         write_json(tmp / "runs.json", result["runs"])
         # replayable: uasnn simulate --scenario counterexamples.json --index k

@@ -234,8 +234,9 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iteration
                     cost_ratio=None, initial=None, log=print):
     """The gradient method from ``starts`` within-budget sampler draws of ``key`` (or from the host draw
     dict ``initial``, ``starts`` of them, in place of the sampler's); returns a record with every
-    candidate's verification, the cost in forward equivalents at each iteration, and the
-    counterexamples found (with the cost at which each was first seen)."""
+    candidate's verification, the history (per iteration: the cost in forward equivalents and the
+    smallest R so far among the steps whose JAX margin is ≥ ``margin``), the counterexamples found (with
+    the cost at which each was first seen) and the final draws with their R."""
     if initial is None:
         params = _within_budget_starts(key, starts, spec)
     else:
@@ -250,17 +251,19 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iteration
     opt = optax.adam(learning_rate)
     state = opt.init(z)
     ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, forward, z, start, gains, m)
-    history, found, seen, t0 = [], [], set(), time.perf_counter()
+    history, found, seen, best, t0 = [], [], set(), np.inf, time.perf_counter()
     for it in range(iterations):
         (value, (robustness, budget, lost_after)), g = step(z, start, gains, m)
         draws = jax.device_get(draws_of(z, start, spec))
         cost = (it + 1) * starts * ratio
-        hits = [i for i in np.flatnonzero(np.asarray(lost_after) & (np.asarray(budget) >= margin)) if i not in seen]
+        within = np.asarray(budget) >= margin
+        hits = [i for i in np.flatnonzero(np.asarray(lost_after) & within) if i not in seen]
         for record in _verify(draws, flight, spec, margin, hits):
             seen.add(record["index"])
             found.append({**record, "cost": cost, "iteration": it})
-        history.append({"iteration": it, "cost": cost, "min_robustness": float(np.min(robustness)),
-                        "counterexamples": len(found), "seconds": time.perf_counter() - t0})
+        best = min(best, float(np.min(np.asarray(robustness)[within], initial=np.inf)))
+        history.append({"iteration": it, "cost": cost, "min_robustness": best, "counterexamples": len(found),
+                        "seconds": time.perf_counter() - t0})
         log(f"  gradient [{it + 1}/{iterations}] min R {history[-1]['min_robustness']:.4f}, "
             f"{len(found)} counterexamples, {cost:.0f} forward-equivalents")
         updates, state = opt.update(g, state, z)
@@ -286,22 +289,35 @@ def _seconds(f):
     return time.perf_counter() - t
 
 
+@functools.lru_cache(maxsize=4)
+def _budget_margins(n_grid: int):
+    return jax.jit(jax.vmap(lambda sc: budget_margin(sc, n_grid)))
+
+
 def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, chunk=512, log=print):
     """Uniform random search: the sampler's draws of ``key``, ``budget`` forward rollouts in all (every
-    draw costs one, whether within the budget or not), each candidate verified as the gradient's are."""
-    found, done, part = [], 0, 0
+    draw costs one, whether within the budget or not), each candidate verified as the gradient's are.
+    Its history: after each chunk, the smallest R so far among the draws whose fault began and whose
+    JAX margin is ≥ ``margin`` (what the gradient's history reports for its batch)."""
+    found, done, part, history, best = [], 0, 0, [], np.inf
     build = functools.partial(scenario_of_draw, spec=spec, controller=flight.controller)
+    margins = _budget_margins(int(np.ceil(spec.duration / GRID_STEP)) + 1)
     while done < budget:
         n = int(min(chunk, budget - done))
         params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), n, spec))
         sc = flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in params.items()}))
         s = Summary.of(run_rollouts(sc, flight.gains))
-        hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params)))
+        onset = first_onset(params)
+        hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= onset))
         for record in _verify(params, flight, spec, margin, hits):
             found.append({**record, "cost": done + record["index"] + 1})
+        began = (onset <= spec.duration) & (np.asarray(margins(sc)) >= margin)
+        robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
+        best = min(best, float(np.min(robustness[began], initial=np.inf)))
         done, part = done + n, part + 1
+        history.append({"cost": done, "min_robustness": best, "counterexamples": len(found)})
         log(f"  random {done}/{budget}: {len(found)} counterexamples")
-    return {"method": "random", "cost_ratio": 1.0, "history": [], "counterexamples": found}
+    return {"method": "random", "cost_ratio": 1.0, "history": history, "counterexamples": found}
 
 
 def _flat(z):
@@ -340,7 +356,7 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
     many, m = _repeat(start, population), jnp.asarray(float(margin))
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
     es = [CMA(mean=flat[i], sigma=sigma, population_size=population, seed=seed + i) for i in range(starts)]
-    found, seen, cost, generation = [], set(), 0, 0
+    found, seen, cost, generation, history, best = [], set(), 0, 0, [], np.inf
     while cost + starts * population <= budget:
         x = np.stack([np.stack([e.ask() for _ in range(population)]) for e in es])  # (starts, population, D)
         per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, flight.gains, m)
@@ -356,9 +372,12 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
                 seen.add(record["index"] // population)
                 found.append({**record, "cost": cost, "iteration": generation})
         generation += 1
-        log(f"  cma-es generation {generation}: min R {float(np.min(robustness)):.4f}, {len(found)} counterexamples, "
-            f"{cost} forward rollouts")
-    return {"method": "cma-es", "cost_ratio": 1.0, "history": [], "counterexamples": found}
+        within = np.asarray(lp) >= margin
+        best = min(best, float(np.min(np.asarray(robustness)[within], initial=np.inf)))
+        history.append({"iteration": generation - 1, "cost": cost, "min_robustness": best,
+                        "counterexamples": len(found)})
+        log(f"  cma-es generation {generation}: min R {best:.4f}, {len(found)} counterexamples, {cost} forward rollouts")
+    return {"method": "cma-es", "cost_ratio": 1.0, "history": history, "counterexamples": found}
 
 
 def summarise(runs: dict) -> dict:
