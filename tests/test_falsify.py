@@ -159,3 +159,39 @@ def test_the_frontier_folder_reports_plots_and_replays(tmp_path):
     assert replay_spec == spec
     for k, v in draw.items():
         np.testing.assert_array_equal(np.asarray(replay_draw[k]), np.asarray(v))
+
+
+def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definition():
+    """On a 3 s rollout with an abrupt fault at 1 s: R̃ from the running metric equals the log-mean-exp
+    of the recorded ratios after the onset computed from the trace (an independent reduction), lies
+    above R, and its derivative in the fault's severity is non-zero and matches central finite
+    differences."""
+    from uasnn_jax.control.envelope import band
+    from uasnn_jax.sim.metrics import SOFT_MAX_SHARPNESS, envelope_ratio
+
+    spec = u.SamplerSpec(duration=3.0, onset=(1.0, 1.0 + 1e-9), fault_types=("abrupt",), second_fault_probability=0.0,
+                         current_amplitude=(0.5, 0.5 + 1e-9), trajectories=("straight",))
+    _, params = _draws(1, spec)
+    draw = {k: jnp.asarray(v[0]) for k, v in params.items()}
+
+    def soft(severity, save_every=None):
+        sc = scenario_of_draw({**draw, "fault_severity": severity}, spec)
+        ro = u.simulate(sc, u.paper_gains(), **({"metrics_only": True} if save_every is None else {"save_every": 1}))
+        onset = jnp.asarray(draw["fault_onset"])
+        return F.soft_robustness(jax.tree_util.tree_map(lambda x: x[None], ro.metrics), onset[None], sc.dt[None])[0], ro
+
+    value, ro = soft(jnp.asarray(0.7), save_every=1)
+    tr = jax.device_get(ro.trace)
+    lo, hi = band(scenario_of_draw(draw, spec).envelope, tr.e[0])
+    ratio = np.asarray(envelope_ratio(tr.e / tr.rho, lo, hi))
+    after = (np.asarray(tr.t) >= float(draw["fault_onset"])) & np.asarray(tr.alive, bool)
+    b = SOFT_MAX_SHARPNESS
+    x = b * ratio[after].ravel()
+    expected = 1.0 - (np.log(np.mean(np.exp(x - x.max()))) + x.max()) / b
+    # the metric counts the samples after the onset from t_last: equal up to one sample of the count
+    assert abs(float(value) - expected) < np.log(1 + 1 / after.sum()) / b + 1e-9
+    assert float(value) > 1.0 - ratio[after].max()
+    g = float(jax.grad(lambda s: soft(s)[0])(jnp.asarray(0.7)))
+    h = 1e-5
+    fd = (float(soft(jnp.asarray(0.7 + h))[0]) - float(soft(jnp.asarray(0.7 - h))[0])) / (2 * h)
+    assert g != 0.0 and abs(g - fd) <= 1e-5 * max(1.0, abs(fd)), (g, fd)
