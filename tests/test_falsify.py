@@ -128,6 +128,7 @@ def test_a_planted_counterexample_is_found_from_a_distant_start():
     assert bool(status.violated) and float(status.t_end) == c["t_end"]
 
 
+@pytest.mark.slow
 def test_the_frontier_folder_reports_plots_and_replays(tmp_path):
     """write_frontier on a frontier record with one counterexample (a real sampler draw, its errors from
     ``counterexample_trace``): the report states the bracket, the figures exist, and the draw in
@@ -174,13 +175,13 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     _, params = _draws(1, spec)
     draw = {k: jnp.asarray(v[0]) for k, v in params.items()}
 
-    def soft(severity, save_every=None):
+    def soft(severity):
         sc = scenario_of_draw({**draw, "fault_severity": severity}, spec)
-        ro = u.simulate(sc, u.paper_gains(), **({"metrics_only": True} if save_every is None else {"save_every": 1}))
+        ro = u.simulate(sc, u.paper_gains())  # one program (with its trace) for the value, the trace and the FD
         onset = jnp.asarray(draw["fault_onset"])
         return F.soft_robustness(jax.tree_util.tree_map(lambda x: x[None], ro.metrics), onset[None], sc.dt[None])[0], ro
 
-    value, ro = soft(jnp.asarray(0.7), save_every=1)
+    value, ro = soft(jnp.asarray(0.7))
     tr = jax.device_get(ro.trace)
     lo, hi = band(scenario_of_draw(draw, spec).envelope, tr.e[0])
     ratio = np.asarray(envelope_ratio(tr.e / tr.rho, lo, hi))
@@ -191,7 +192,9 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     # the metric counts the samples after the onset from t_last: equal up to one sample of the count
     assert abs(float(value) - expected) < np.log(1 + 1 / after.sum()) / b + 1e-9
     assert float(value) > 1.0 - ratio[after].max()
-    g = float(jax.grad(lambda s: soft(s)[0])(jnp.asarray(0.7)))
+    # forward mode: one tangent, the cheaper program to compile
+    _, g = jax.jvp(lambda s: soft(s)[0], (jnp.asarray(0.7),), (jnp.asarray(1.0),))
+    g = float(g)
     h = 1e-5
     fd = (float(soft(jnp.asarray(0.7 + h))[0]) - float(soft(jnp.asarray(0.7 - h))[0])) / (2 * h)
     assert g != 0.0 and abs(g - fd) <= 1e-5 * max(1.0, abs(fd)), (g, fd)
