@@ -38,6 +38,7 @@ def test_the_starts_reproduce_their_draws_and_the_box_holds():
     np.testing.assert_array_equal(out["fault_ramp"][unused], params["fault_ramp"][unused])
 
 
+@pytest.mark.slow  # test_feasibility checks the same vertex enumeration against the LP in the default run
 def test_the_differentiable_margin_is_the_lp_margin():
     spec, params = _draws(8)
     sc = jax.vmap(lambda p: scenario_of_draw(p, spec))({k: jnp.asarray(v) for k, v in params.items()})
