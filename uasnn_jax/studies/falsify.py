@@ -14,10 +14,13 @@ fault-free twin keeps the envelope (so the fault caused the loss), and whose ver
 
 ``gradient_search``: many starts in one batch, each the discrete choices of a sampler draw (fault
 types, thrusters, trajectory, signs) with its continuous parameters in the spec's box, moved by Adam on
-    R + w · relu(m + slack − margin)²
-with the margin of the differentiable LP (``analysis.budget.minimax_share``); the box holds by
-construction (x = lo + (hi − lo) sigmoid(z)). ``random_search``: the Monte Carlo sampler's draws.
-Both are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward pass.
+    R̃ + w · relu(m + slack − margin)²
+(R̃ the smooth surrogate of R, ``soft_robustness``) with the margin of the differentiable LP
+(``analysis.budget.minimax_share``); the box holds by construction (x = lo + (hi − lo) sigmoid(z)).
+``random_search``: the Monte Carlo sampler's draws; ``cmaes_search``: CMA-ES around the same starts.
+All are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward pass.
+``frontier`` bisects over the required margin m for one fault type; ``cross_flights`` flies every
+counterexample by every controller.
 """
 
 from __future__ import annotations
