@@ -188,9 +188,19 @@ def _forward(spec: SamplerSpec, kind: str, n_grid: int):
     return jax.jit(lambda z, starts, gains, margin: _losses(z, starts, gains, margin, spec, kind, n_grid))
 
 
+def _n_grid(spec: SamplerSpec) -> int:
+    """Samples of the budget margin's time grid (``analysis.feasibility``'s step)."""
+    return int(np.ceil(spec.duration / GRID_STEP)) + 1
+
+
+def _flight_scenarios(flight: Flight, spec: SamplerSpec, draws):
+    """The batched scenarios ``flight`` flies for a dict of draws (its kind and envelope)."""
+    build = functools.partial(scenario_of_draw, spec=spec, controller=flight.controller)
+    return flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in draws.items()}))
+
+
 def _programs(spec: SamplerSpec, kind: str):
-    n_grid = int(np.ceil(spec.duration / GRID_STEP)) + 1
-    return _objective(_program_spec(spec), kind, n_grid), _forward(_program_spec(spec), kind, n_grid)
+    return _objective(_program_spec(spec), kind, _n_grid(spec)), _forward(_program_spec(spec), kind, _n_grid(spec))
 
 
 def _verify(params, flight: Flight, spec: SamplerSpec, margin: float, candidates):
@@ -200,11 +210,10 @@ def _verify(params, flight: Flight, spec: SamplerSpec, margin: float, candidates
     if not len(candidates):
         return []
     pick = lambda d, idx: {k: jnp.asarray(np.asarray(v)[idx]) for k, v in d.items()}
-    fly = lambda s, draws: Summary.of(run_rollouts(flight.scenarios(jax.vmap(functools.partial(
-        scenario_of_draw, spec=s, controller=flight.controller))(draws)), flight.gains))
+    fly = lambda s, draws: Summary.of(run_rollouts(_flight_scenarios(flight, s, draws), flight.gains))
     sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(pick(params, candidates))
     lp = feasibility(sc)["budget_margin"]
-    twins = fly(spec, {k: jnp.asarray(v) for k, v in fault_free(params, candidates).items()})
+    twins = fly(spec, fault_free(params, candidates))
     fine = fly(dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR), pick(params, candidates))
     coarse = fly(spec, pick(params, candidates))
     onset = first_onset({k: np.asarray(v)[candidates] for k, v in params.items()})
@@ -303,12 +312,11 @@ def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, ch
     Its history: after each chunk, the smallest R so far among the draws whose fault began and whose
     JAX margin is ≥ ``margin`` (what the gradient's history reports for its batch)."""
     found, done, part, history, best = [], 0, 0, [], np.inf
-    build = functools.partial(scenario_of_draw, spec=spec, controller=flight.controller)
-    margins = _budget_margins(int(np.ceil(spec.duration / GRID_STEP)) + 1)
+    margins = _budget_margins(_n_grid(spec))
     while done < budget:
         n = int(min(chunk, budget - done))
         params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), n, spec))
-        sc = flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in params.items()}))
+        sc = _flight_scenarios(flight, spec, params)
         s = Summary.of(run_rollouts(sc, flight.gains))
         onset = first_onset(params)
         hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= onset))
@@ -493,11 +501,9 @@ def cross_flights(records, flights, spec: SamplerSpec):
     draws = [c["draw"] for r in records for c in r["counterexamples"]]
     if not draws:
         return {"n": 0, "kept": {}, "pairs": {}}
-    params = {k: jnp.asarray(np.asarray([d[k] for d in draws])) for k in draws[0]}
-    kept = {}
-    for f in flights:
-        sc = f.scenarios(jax.vmap(functools.partial(scenario_of_draw, spec=spec, controller=f.controller))(params))
-        kept[f.label] = np.asarray(Summary.of(run_rollouts(sc, f.gains)).success)
+    params = {k: np.asarray([d[k] for d in draws]) for k in draws[0]}
+    kept = {f.label: np.asarray(Summary.of(run_rollouts(_flight_scenarios(f, spec, params), f.gains)).success)
+            for f in flights}
     labels = [f.label for f in flights]
     pairs = {f"{a} vs {b}": paired(kept[a], kept[b]) for i, a in enumerate(labels) for b in labels[i + 1:]}
     return {"n": len(draws), "kept": {k: v.tolist() for k, v in kept.items()}, "pairs": pairs}
