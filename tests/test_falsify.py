@@ -178,11 +178,14 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
 
     def soft(severity):
         sc = scenario_of_draw({**draw, "fault_severity": severity}, spec)
-        ro = u.simulate(sc, u.paper_gains())  # one program (with its trace) for the value, the trace and the FD
+        ro = u.simulate(sc, u.paper_gains())
         onset = jnp.asarray(draw["fault_onset"])
         return F.soft_robustness(jax.tree_util.tree_map(lambda x: x[None], ro.metrics), onset[None], sc.dt[None])[0], ro
 
-    value, ro = soft(jnp.asarray(0.7))
+    # forward mode, one tangent: one compiled program gives the value, its trace, the derivative and the
+    # finite differences
+    at = lambda s: jax.jvp(soft, (jnp.asarray(s),), (jnp.asarray(1.0),))
+    (value, ro), (g, _) = at(0.7)
     tr = jax.device_get(ro.trace)
     lo, hi = band(scenario_of_draw(draw, spec).envelope, tr.e[0])
     ratio = np.asarray(envelope_ratio(tr.e / tr.rho, lo, hi))
@@ -193,9 +196,7 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     # the metric counts the samples after the onset from t_last: equal up to one sample of the count
     assert abs(float(value) - expected) < np.log(1 + 1 / after.sum()) / b + 1e-9
     assert float(value) > 1.0 - ratio[after].max()
-    # forward mode: one tangent, the cheaper program to compile
-    _, g = jax.jvp(lambda s: soft(s)[0], (jnp.asarray(0.7),), (jnp.asarray(1.0),))
     g = float(g)
     h = 1e-5
-    fd = (float(soft(jnp.asarray(0.7 + h))[0]) - float(soft(jnp.asarray(0.7 - h))[0])) / (2 * h)
+    fd = (float(at(0.7 + h)[0][0]) - float(at(0.7 - h)[0][0])) / (2 * h)
     assert g != 0.0 and abs(g - fd) <= 1e-5 * max(1.0, abs(fd)), (g, fd)

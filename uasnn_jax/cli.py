@@ -335,8 +335,10 @@ def cmd_falsify(args) -> int:
     flight = _falsify_flight(args)
     prepare_output(args.out, args.force)
     metadata = run_metadata("uasnn falsify", label=flight.label, gains_file=args.gains, margin=args.margin,
-                            seeds=args.seeds, starts=args.starts, iterations=args.iterations, spec=spec.to_dict())
-    result = run_falsification(flight, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes)
+                            seeds=args.seeds, starts=args.starts, iterations=args.iterations, pool=args.pool,
+                            spec=spec.to_dict())
+    result = run_falsification(flight, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes,
+                               pool=args.pool)
     write_falsification(result, args.out, flight.label, metadata)
     for method, m in result["summary"].items():
         print(f"{method}: {m['falsified']}/{m['seeds']} seeds falsified, {m['counterexamples']} counterexamples "
@@ -571,6 +573,9 @@ def _falsify_parser(sub):
     f.add_argument("--seeds", type=_positive_int, default=3, help="independent searches per method (default 3)")
     f.add_argument("--starts", type=_positive_int, default=32, help="gradient starts per seed, one batch (default 32)")
     f.add_argument("--iterations", type=_positive_int, default=15, help="gradient iterations per seed (default 15)")
+    f.add_argument("--pool", type=_positive_int, default=1,
+                   help="screen the starts from this many times as many draws for the smallest margin, and add "
+                        "random search over the same screening (default 1: no screening)")
     f.add_argument("--cmaes", action="store_true",
                    help="also run CMA-ES at the same cost (needs the falsify extra: pip install -e '.[falsify]')")
     _add_common(f, "results/falsify")

@@ -8,15 +8,25 @@ from .records import result_folder, with_provenance, write_json, write_text_atom
 
 def render_report(result: dict, label: str) -> str:
     s, budget = result["summary"], result["budget_forward_equivalents"]
+    pool = result.get("pool", 1)
+    starts = (f"{result['starts']} starts, the lowest-margin faulty draws ≥ the margin among {pool}× as many "
+              "sampler draws" if pool > 1 else f"{result['starts']} sampler draws with a fault and a margin ≥ the margin")
     lines = [f"# Falsification of {label}: margin ≥ {result['margin']:g}", "",
-             f"Per seed: the gradient method from {result['starts']} within-budget starts × {result['iterations']} "
-             f"iterations, its gradient costing {result['cost_ratio']:.1f} forward rollouts (measured), "
-             f"{budget:.0f} forward-equivalents in all; random search with as many sampler draws.", "",
-             "| method | seeds falsified | median cost to the first | counterexamples | distinct |",
-             "|---|---|---|---|---|"]
+             f"Per seed: the gradient method from {starts}, × {result['iterations']} iterations (every iterate "
+             f"within the margin), its gradient costing {result['cost_ratio']:.1f} forward rollouts (measured), "
+             f"{budget:.0f} forward-equivalents in all; random search with as many draws with a fault and a margin "
+             "≥ the margin" + (f"; random-floor: as many draws screened as the gradient's starts (pool {pool})"
+                               if pool > 1 else "") + "; CMA-ES (when run) from the gradient's kind of starts. "
+             "Screening by the margin flies no rollout and is not charged.", "",
+             "| method | seeds falsified (95 % interval) | median cost to the first | counterexamples | distinct | "
+             "forward-equivalents per counterexample |",
+             "|---|---|---|---|---|---|"]
     for method, m in s.items():
         first = "—" if m["median_cost_to_first"] is None else f"{m['median_cost_to_first']:.0f}"
-        lines.append(f"| {method} | {m['falsified']}/{m['seeds']} | {first} | {m['counterexamples']} | {m['distinct']} |")
+        lo, hi = m["falsified_interval_95"]
+        per = "—" if not m["counterexamples"] else f"{budget * m['seeds'] / m['counterexamples']:.0f}"
+        lines.append(f"| {method} | {m['falsified']}/{m['seeds']} ({lo:.2f}–{hi:.2f}) | {first} | {m['counterexamples']} | "
+                     f"{m['distinct']} | {per} |")
     found = [c for runs in result["runs"].values() for r in runs for c in r["counterexamples"]]
     if not found:
         lines += ["", f"None found at margin ≥ {result['margin']:g} in {budget:.0f} forward-equivalents × "

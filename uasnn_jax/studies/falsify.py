@@ -14,11 +14,16 @@ fault-free twin keeps the envelope (so the fault caused the loss), and whose ver
 
 ``gradient_search``: many starts in one batch, each the discrete choices of a sampler draw (fault
 types, thrusters, trajectory, signs) with its continuous parameters in the spec's box, moved by Adam on
-    R̃ + w · relu(m + slack − margin)²
-(R̃ the smooth surrogate of R, ``soft_robustness``) with the margin of the differentiable LP
-(``analysis.budget.minimax_share``); the box holds by construction (x = lo + (hi − lo) sigmoid(z)).
-``random_search``: the Monte Carlo sampler's draws; ``cmaes_search``: CMA-ES around the same starts.
-All are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward pass.
+R̃ (the smooth surrogate of R, ``soft_robustness``). The box holds by construction
+(x = lo + (hi − lo) sigmoid(z)); the budget by projection: each step is cut back along its own line
+(``BACKTRACK``) to the longest one whose margin, the differentiable LP of
+``analysis.budget.minimax_share`` in JAX, is still ≥ m, so every iterate is a candidate.
+``random_search``: the Monte Carlo sampler's draws with a fault and a margin ≥ m; ``cmaes_search``:
+CMA-ES around the same starts as the gradient's. Starts (and, for the ``random-floor`` ablation,
+random draws) may be screened from a ``pool`` of draws for the smallest margin ≥ m (``floor_draws``):
+counterexamples live near the floor, where the envelope has the least thrust to spare.
+All are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward
+pass; screening by the margin computes no rollout and is reported in seconds.
 ``frontier`` bisects over the required margin m for one fault type; ``cross_flights`` flies every
 counterexample by every controller.
 """
@@ -46,8 +51,10 @@ from ..sim.runner import run_rollouts
 from ..sim.sampling import SamplerSpec, draw_parameters, scenario_of_draw
 from .montecarlo import RESOLVE_FACTOR, Flight, fault_free, first_onset
 
-MARGIN_SLACK = 0.01  # the search aims this far inside the required margin (the LP arbitrates)
-MARGIN_WEIGHT = 100.0
+# a step that would leave the budget is cut to the longest of these fractions of it that stays within
+# (0: the iterate stays where it is)
+BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.0)
+INFEASIBLE_RANK = 10.0  # CMA-ES ranks a candidate below the margin at this + its shortfall (R̃ ≤ 1 within)
 ONSET_WINDOW = 10.0  # s: counterexamples are distinct by fault type, thruster and onset window
 
 
@@ -146,9 +153,8 @@ def soft_robustness(metrics, onset, dt):
     return jnp.where(after, 1.0 - mean_max, 1.0)
 
 
-def _losses(z, starts, gains, margin, spec, kind, n_grid):
-    """Per start: R̃ + w·relu(m + slack − margin)² (``soft_robustness``), with (R, the JAX margin, lost
-    after the onset)."""
+def _losses(z, starts, gains, spec, kind, n_grid):
+    """Per start: R̃ (``soft_robustness``), with (R, the JAX margin, lost after the onset)."""
     draws = draws_of(z, starts, spec)
     scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec, controller=kind))(draws)
     # on one device: the search's batch is one program (split over devices, a traced batch's shard_map
@@ -158,8 +164,14 @@ def _losses(z, starts, gains, margin, spec, kind, n_grid):
     robustness = 1.0 - r.metrics.max_ratio_after_onset
     budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
     surrogate = soft_robustness(r.metrics, onset, scenarios.dt)
-    per_start = surrogate + MARGIN_WEIGHT * jax.nn.relu(margin + MARGIN_SLACK - budget) ** 2
-    return per_start, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
+    return surrogate, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
+
+
+def _margins_of(z, starts, spec, n_grid):
+    """The JAX budget margin of every start's draw (no rollout)."""
+    draws = draws_of(z, starts, spec)
+    scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws)
+    return jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
 
 
 def _program_spec(spec: SamplerSpec) -> SamplerSpec:
@@ -173,11 +185,10 @@ def _program_spec(spec: SamplerSpec) -> SamplerSpec:
 
 @functools.lru_cache(maxsize=8)
 def _objective(spec: SamplerSpec, kind: str, n_grid: int):
-    """The gradient method's step ``f(z, starts, gains, margin)``: value and gradient of the summed
-    per-start losses (``_losses``); the required margin is an argument, so a bisection over it
-    compiles once."""
-    def loss(z, starts, gains, margin):
-        per_start, aux = _losses(z, starts, gains, margin, spec, kind, n_grid)
+    """The gradient method's step ``f(z, starts, gains)``: value and gradient of the summed per-start
+    surrogates (``_losses``; the starts are independent, so each start's gradient is its own)."""
+    def loss(z, starts, gains):
+        per_start, aux = _losses(z, starts, gains, spec, kind, n_grid)
         return jnp.sum(per_start), aux
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
@@ -185,7 +196,23 @@ def _objective(spec: SamplerSpec, kind: str, n_grid: int):
 @functools.lru_cache(maxsize=8)
 def _forward(spec: SamplerSpec, kind: str, n_grid: int):
     """The losses alone (``_losses``), the forward pass the gradient's cost is measured against."""
-    return jax.jit(lambda z, starts, gains, margin: _losses(z, starts, gains, margin, spec, kind, n_grid))
+    return jax.jit(lambda z, starts, gains: _losses(z, starts, gains, spec, kind, n_grid))
+
+
+@functools.lru_cache(maxsize=8)
+def _projection(spec: SamplerSpec, n_grid: int):
+    """``f(z, update, starts, margin)``: per start, z + α·update for the largest α of ``BACKTRACK`` whose
+    JAX margin is ≥ ``margin`` (α = 0 keeps z). The required margin is an argument, so a bisection over
+    it compiles once."""
+    def project(z, update, starts, margin):
+        alphas = jnp.asarray(BACKTRACK)
+        moved = lambda a: jax.tree_util.tree_map(lambda x, d: x + a * d, z, update)
+        margins = jax.vmap(lambda a: _margins_of(moved(a), starts, spec, n_grid))(alphas)  # (A, n)
+        ok = (margins >= margin) | (alphas == 0.0)[:, None]
+        alpha = alphas[jnp.argmax(ok, axis=0)]  # the first (longest) step that stays within
+        along = lambda x, d: x + jnp.reshape(alpha, alpha.shape + (1,) * (d.ndim - 1)) * d
+        return jax.tree_util.tree_map(along, z, update), alpha
+    return jax.jit(project)
 
 
 def _n_grid(spec: SamplerSpec) -> int:
@@ -200,7 +227,8 @@ def _flight_scenarios(flight: Flight, spec: SamplerSpec, draws):
 
 
 def _programs(spec: SamplerSpec, kind: str):
-    return _objective(_program_spec(spec), kind, _n_grid(spec)), _forward(_program_spec(spec), kind, _n_grid(spec))
+    shared, n_grid = _program_spec(spec), _n_grid(spec)
+    return _objective(shared, kind, n_grid), _forward(shared, kind, n_grid), _projection(shared, n_grid)
 
 
 def _verify(params, flight: Flight, spec: SamplerSpec, margin: float, candidates):
@@ -235,37 +263,58 @@ def distinct(records) -> int:
                 for r in records})
 
 
-def _within_budget_starts(key, n, spec):
-    from ..analysis.feasibility import sample_feasible
+def floor_draws(key, n, spec: SamplerSpec, margin=0.0, pool=1, chunk=4096):
+    """``n`` host sampler draws of ``key`` with a fault and a budget margin ≥ ``margin``: among the first
+    ``pool · n`` such draws, the ``n`` of the smallest margin (``pool`` = 1: the first ``n``, in margin
+    order). Screened by the JAX margin (equal to the numpy LP, docs/model.md §10), no rollout flown.
+    Returns (draws, their margins, the seconds the screening took)."""
+    if pool < 1:
+        raise ValueError(f"pool: must be ≥ 1, got {pool}")
+    margins_of = _budget_margins(_n_grid(spec))
+    t0, kept, margins, part = time.perf_counter(), [], [], 0
+    while sum(len(m) for m in margins) < pool * n:
+        params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), chunk, spec))
+        sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
+        m = np.asarray(margins_of(sc), float)
+        ok = np.flatnonzero((m >= margin) & (np.asarray(params["fault_type"]) != FAULT_TYPES.index("none")))
+        kept.append({k: np.asarray(v)[ok] for k, v in params.items()})
+        margins.append(m[ok])
+        part += 1
+        if part > 64:
+            raise ValueError(f"margin: fewer than {pool * n} draws with a fault and a margin ≥ {margin} in "
+                             f"{part * chunk} draws of the spec")
+    m = np.concatenate(margins)[:pool * n]
+    order = np.argsort(m, kind="stable")[:n]
+    draws = {k: np.concatenate([d[k] for d in kept])[:pool * n][order] for k in kept[0]}
+    return draws, m[order], time.perf_counter() - t0
 
-    _, params = sample_feasible(key, n, spec)
-    return {k: v for k, v in params.items() if k != "budget_margin"}
 
-
-def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.3,
-                    cost_ratio=None, initial=None, log=print):
-    """The gradient method from ``starts`` within-budget sampler draws of ``key`` (or from the host draw
-    dict ``initial``, ``starts`` of them, in place of the sampler's); returns a record with every
-    candidate's verification, the history (per iteration: the cost in forward equivalents and the
-    smallest R so far among the steps whose JAX margin is ≥ ``margin``), the counterexamples found (with
-    the cost at which each was first seen) and the final draws with their R."""
+def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.1,
+                    pool=1, cost_ratio=None, initial=None, log=print):
+    """The gradient method from ``starts`` draws of ``floor_draws(key, starts, spec, margin, pool)`` (or
+    from the host draw dict ``initial``, ``starts`` of them, each within the margin); returns a record with
+    every candidate's verification, the history (per iteration: the cost in forward equivalents and the
+    smallest R so far, every iterate being within the margin), the counterexamples found (with the cost
+    at which each was first seen) and the final draws with their R."""
     if initial is None:
-        params = _within_budget_starts(key, starts, spec)
+        params, _, screening = floor_draws(key, starts, spec, margin, pool)
     else:
-        params = {k: np.asarray(v) for k, v in initial.items() if k != "budget_margin"}
+        params, screening = {k: np.asarray(v) for k, v in initial.items() if k != "budget_margin"}, 0.0
         if len(params["fault_type"]) != starts:
             raise ValueError(f"initial: holds {len(params['fault_type'])} draws, starts is {starts}")
-    start, z = starts_of(params, spec)
-    step, forward = _programs(spec, flight.controller)
-    gains, m = flight.gains, jnp.asarray(float(margin))
     if flight.envelope is not None:
         raise ValueError(f"flight {flight.label}: the search flies the spec's envelope, not a tuned one")
+    start, z = starts_of(params, spec)
+    step, forward, project = _programs(spec, flight.controller)
+    gains, m = flight.gains, jnp.asarray(float(margin))
     opt = optax.adam(learning_rate)
     state = opt.init(z)
-    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, forward, z, start, gains, m)
+    ratio = cost_ratio if cost_ratio is not None else gradient_cost_ratio(step, forward, z, start, gains)
     history, found, seen, best, t0 = [], [], set(), np.inf, time.perf_counter()
     for it in range(iterations):
-        (value, (robustness, budget, lost_after)), g = step(z, start, gains, m)
+        (value, (robustness, budget, lost_after)), g = step(z, start, gains)
+        # a start whose surrogate has no finite gradient (a rollout held at an event) stays where it is
+        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
         draws = jax.device_get(draws_of(z, start, spec))
         cost = (it + 1) * starts * ratio
         within = np.asarray(budget) >= margin
@@ -279,20 +328,20 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iteration
         log(f"  gradient [{it + 1}/{iterations}] min R {history[-1]['min_robustness']:.4f}, "
             f"{len(found)} counterexamples, {cost:.0f} forward-equivalents")
         updates, state = opt.update(g, state, z)
-        z = optax.apply_updates(z, updates)
+        z, _ = project(z, updates, start, m)
     final = jax.device_get(draws_of(z, start, spec))
-    return {"method": "gradient", "cost_ratio": ratio, "history": history, "counterexamples": found,
-            "final_draws": {k: np.asarray(v).tolist() for k, v in final.items()},
+    return {"method": "gradient", "cost_ratio": ratio, "screening_seconds": screening, "history": history,
+            "counterexamples": found, "final_draws": {k: np.asarray(v).tolist() for k, v in final.items()},
             "final_robustness": np.asarray(robustness).tolist()}
 
 
-def gradient_cost_ratio(step, forward, z, start, gains, margin, repeats=2):
+def gradient_cost_ratio(step, forward, z, start, gains, repeats=2):
     """The gradient's wall time over the forward pass's (the same losses, ``_forward``), on the same
     batch, both compiled first."""
-    jax.block_until_ready(forward(z, start, gains, margin))
-    jax.block_until_ready(step(z, start, gains, margin))
+    jax.block_until_ready(forward(z, start, gains))
+    jax.block_until_ready(step(z, start, gains))
     timed = lambda f: min(_seconds(f) for _ in range(repeats))
-    return timed(lambda: step(z, start, gains, margin)) / timed(lambda: forward(z, start, gains, margin))
+    return timed(lambda: step(z, start, gains)) / timed(lambda: forward(z, start, gains))
 
 
 def _seconds(f):
@@ -306,29 +355,31 @@ def _budget_margins(n_grid: int):
     return jax.jit(jax.vmap(lambda sc: budget_margin(sc, n_grid)))
 
 
-def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, chunk=512, log=print):
-    """Uniform random search: the sampler's draws of ``key``, ``budget`` forward rollouts in all (every
-    draw costs one, whether within the budget or not), each candidate verified as the gradient's are.
-    Its history: after each chunk, the smallest R so far among the draws whose fault began and whose
-    JAX margin is ≥ ``margin`` (what the gradient's history reports for its batch)."""
-    found, done, part, history, best = [], 0, 0, [], np.inf
-    margins = _budget_margins(_n_grid(spec))
+def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, pool=1, chunk=512, log=print):
+    """Random search: ``budget`` forward rollouts of ``floor_draws`` (chunks of ``chunk`` from
+    ``fold_in(key, chunk index)``): ``pool`` = 1, the sampler's draws with a fault and a margin ≥
+    ``margin`` (uniform random search under the constraint); ``pool`` > 1, the lowest-margin share of
+    them (the ``random-floor`` ablation: the gradient's start screening without the gradient). Each
+    candidate is verified as the gradient's are. Its history: after each chunk, the smallest R so far
+    among the draws whose fault began."""
+    found, done, part, history, best, screening = [], 0, 0, [], np.inf, 0.0
     while done < budget:
         n = int(min(chunk, budget - done))
-        params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), n, spec))
-        sc = _flight_scenarios(flight, spec, params)
-        s = Summary.of(run_rollouts(sc, flight.gains))
+        params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
+        screening += seconds
+        s = Summary.of(run_rollouts(_flight_scenarios(flight, spec, params), flight.gains))
         onset = first_onset(params)
         hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= onset))
         for record in _verify(params, flight, spec, margin, hits):
             found.append({**record, "cost": done + record["index"] + 1})
-        began = (onset <= spec.duration) & (np.asarray(margins(sc)) >= margin)
+        began = onset <= spec.duration
         robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
         best = min(best, float(np.min(robustness[began], initial=np.inf)))
         done, part = done + n, part + 1
         history.append({"cost": done, "min_robustness": best, "counterexamples": len(found)})
         log(f"  random {done}/{budget}: {len(found)} counterexamples")
-    return {"method": "random", "cost_ratio": 1.0, "history": history, "counterexamples": found}
+    return {"method": "random" if pool == 1 else "random-floor", "cost_ratio": 1.0, "pool": pool,
+            "screening_seconds": screening, "history": history, "counterexamples": found}
 
 
 def _flat(z):
@@ -354,25 +405,28 @@ def _repeat(starts: Starts, times) -> Starts:
 
 
 def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, population=8, sigma=1.0, margin=0.0,
-                 log=print):
-    """CMA-ES (the ``cmaes`` package) from the same kind of starts as the gradient method: one
-    independent CMA-ES per start on its unconstrained z, every generation's ``starts × population``
-    candidates flown in one batch, until ``budget`` forward rollouts are spent."""
+                 pool=1, log=print):
+    """CMA-ES (the ``cmaes`` package) from the same kind of starts as the gradient method
+    (``floor_draws``): one independent CMA-ES per start on its unconstrained z, every generation's
+    ``starts × population`` candidates flown in one batch, until ``budget`` forward rollouts are spent.
+    Candidates are ranked by R̃, every one below the margin after every one within it
+    (``INFEASIBLE_RANK`` + its shortfall)."""
     from cmaes import CMA
 
-    params = _within_budget_starts(key, starts, spec)
+    params, _, screening = floor_draws(key, starts, spec, margin, pool)
     start, z = starts_of(params, spec)
     flat, unflat = _flat(z)
-    _, forward = _programs(spec, flight.controller)
+    _, forward, _ = _programs(spec, flight.controller)
     many, m = _repeat(start, population), jnp.asarray(float(margin))
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
     es = [CMA(mean=flat[i], sigma=sigma, population_size=population, seed=seed + i) for i in range(starts)]
     found, seen, cost, generation, history, best = [], set(), 0, 0, [], np.inf
     while cost + starts * population <= budget:
         x = np.stack([np.stack([e.ask() for _ in range(population)]) for e in es])  # (starts, population, D)
-        per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, flight.gains, m)
+        per, (robustness, lp, lost_after) = forward(unflat(x.reshape(starts * population, -1)), many, flight.gains)
         cost += starts * population
-        per = np.asarray(per).reshape(starts, population)
+        shortfall = np.minimum(margin - np.asarray(lp, float), INFEASIBLE_RANK)  # -inf margins rank last, finitely
+        per = np.where(shortfall > 0, INFEASIBLE_RANK + shortfall, np.asarray(per, float)).reshape(starts, population)
         for i, e in enumerate(es):
             e.tell([(x[i, j], float(per[i, j])) for j in range(population)])
         hits = np.flatnonzero(np.asarray(lost_after) & (np.asarray(lp) >= margin))
@@ -388,7 +442,8 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
         history.append({"iteration": generation - 1, "cost": cost, "min_robustness": best,
                         "counterexamples": len(found)})
         log(f"  cma-es generation {generation}: min R {best:.4f}, {len(found)} counterexamples, {cost} forward rollouts")
-    return {"method": "cma-es", "cost_ratio": 1.0, "history": history, "counterexamples": found}
+    return {"method": "cma-es", "cost_ratio": 1.0, "screening_seconds": screening, "history": history,
+            "counterexamples": found}
 
 
 def summarise(runs: dict) -> dict:
@@ -409,29 +464,36 @@ def summarise(runs: dict) -> dict:
 
 
 def run_falsification(flight: Flight, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, cmaes=False,
-                      cost_ratio=None, first_seed=0, log=print):
+                      pool=1, cost_ratio=None, first_seed=0, log=print):
     """Every method for each seed at the same cost in forward equivalents (the gradient run's, its
-    measured ratio included; ``cost_ratio`` fixes it instead): per method, ``summarise``'s numbers."""
-    runs = {"gradient": [], "random": []}
+    measured ratio included; ``cost_ratio`` fixes it instead): per method, ``summarise``'s numbers.
+    ``pool`` > 1 screens the gradient's and CMA-ES's starts for the floor (``floor_draws``) and adds
+    ``random-floor``, random search over the same screening."""
+    if pool < 1:
+        raise ValueError(f"pool: must be ≥ 1, got {pool}")
+    runs = {"gradient": [], "random": [], **({"random-floor": []} if pool > 1 else {})}
     ratio = cost_ratio
     for seed in range(first_seed, first_seed + seeds):
         key = jax.random.PRNGKey(seed)
         log(f"seed {seed}: gradient search, {starts} starts × {iterations} iterations")
-        g = gradient_search(flight, spec, jax.random.fold_in(key, 0), starts, iterations, margin,
+        g = gradient_search(flight, spec, jax.random.fold_in(key, 0), starts, iterations, margin, pool=pool,
                             cost_ratio=ratio, log=log)
         ratio = g["cost_ratio"]  # measured once, on the first seed's batch
         budget = int(round(starts * iterations * ratio))
         log(f"seed {seed}: random search, {budget} draws (the gradient run's cost)")
-        r = random_search(flight, spec, jax.random.fold_in(key, 1), budget, margin, log=log)
         runs["gradient"].append(g)
-        runs["random"].append(r)
+        runs["random"].append(random_search(flight, spec, jax.random.fold_in(key, 1), budget, margin, log=log))
+        if pool > 1:
+            log(f"seed {seed}: random search over the floor screening (pool {pool}), {budget} draws")
+            runs["random-floor"].append(random_search(flight, spec, jax.random.fold_in(key, 3), budget, margin, pool,
+                                                      log=log))
         if cmaes:
             log(f"seed {seed}: CMA-ES, {budget} forward rollouts")
             runs.setdefault("cma-es", []).append(cmaes_search(flight, spec, jax.random.fold_in(key, 2), budget,
-                                                              starts, margin=margin, log=log))
+                                                              starts, margin=margin, pool=pool, log=log))
     budget = starts * iterations * ratio
-    return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "iterations": iterations, "cost_ratio": ratio,
-            "budget_forward_equivalents": budget, "summary": summarise(runs), "runs": runs}
+    return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "iterations": iterations, "pool": pool,
+            "cost_ratio": ratio, "budget_forward_equivalents": budget, "summary": summarise(runs), "runs": runs}
 
 
 def fault_type_spec(spec: SamplerSpec, fault_type: str) -> SamplerSpec:
