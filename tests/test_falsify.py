@@ -86,7 +86,7 @@ def test_the_frontier_brackets_the_margin_where_counterexamples_stop(monkeypatch
     0.13, is no wider than the tolerance, and every probe's margin is inside [low, high]."""
     edge = 0.13
 
-    def oracle(flight, spec, seeds, starts, iterations, margin, cost_ratio=None, first_seed=0, log=print):
+    def oracle(flight, spec, seeds, starts, iterations, margin, pool=1, cost_ratio=None, first_seed=0, log=print):
         found = [{"budget_margin": margin + 0.5 * (edge - margin)}] if margin <= edge else []
         return {"cost_ratio": 2.0, "budget_forward_equivalents": 10.0, "summary": {},
                 "runs": {"gradient": [{"counterexamples": found}]}}
@@ -200,3 +200,46 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     h = 1e-5
     fd = (float(at(0.7 + h)[0][0]) - float(at(0.7 - h)[0][0])) / (2 * h)
     assert g != 0.0 and abs(g - fd) <= 1e-5 * max(1.0, abs(fd)), (g, fd)
+
+
+def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws():
+    """floor_draws(key, 4, spec, m, pool=3) against a recount with the numpy LP: among the first 12
+    sampler draws with a fault and an LP margin ≥ m, the 4 of the smallest margin, in that order."""
+    spec, m = u.SamplerSpec(duration=10.0), 0.2
+    draws, margins, _ = F.floor_draws(jax.random.PRNGKey(4), 4, spec, margin=m, pool=3, chunk=64)
+    params = jax.device_get(draw_parameters(jax.random.fold_in(jax.random.PRNGKey(4), 0), 64, spec))
+    sc = jax.vmap(lambda p: scenario_of_draw(p, spec))({k: jnp.asarray(v) for k, v in params.items()})
+    lp = feasibility(sc)["budget_margin"]
+    eligible = np.flatnonzero((lp >= m) & (np.asarray(params["fault_type"]) != 0))[:12]
+    assert len(eligible) == 12  # the recount holds the screening's whole pool
+    expected = eligible[np.argsort(lp[eligible], kind="stable")[:4]]
+    np.testing.assert_allclose(margins, lp[expected], rtol=1e-10, atol=1e-10)
+    for k in ("fault_type", "fault_thruster", "fault_onset", "fault_severity", "current_amplitude"):
+        np.testing.assert_array_equal(draws[k], np.asarray(params[k])[expected])
+    with pytest.raises(ValueError, match="pool: must be ≥ 1"):
+        F.floor_draws(jax.random.PRNGKey(4), 4, spec, pool=0)
+
+
+def test_the_projection_keeps_the_longest_step_within_the_margin():
+    """From within-margin starts, a step that pushes every severity and current up: the projected
+    iterate is z + α·step for the largest α of BACKTRACK whose numpy-LP margin is ≥ m (α = 0 when
+    none is), recounted α by α."""
+    spec, m = u.SamplerSpec(duration=10.0), 0.1
+    draws, _, _ = F.floor_draws(jax.random.PRNGKey(6), 4, spec, margin=m, pool=2, chunk=64)
+    starts, z = F.starts_of(draws, spec)
+    push = {k: jnp.full_like(v, 3.0 if k in ("fault_severity", "current_amplitude") else 0.0) for k, v in z.items()}
+    moved, alpha = F._projection(F._program_spec(spec), F._n_grid(spec))(z, push, starts, jnp.asarray(m))
+
+    def lp_at(a):
+        x = jax.tree_util.tree_map(lambda v, d: v + a * d, z, push)
+        d = F.draws_of(x, starts, spec)
+        return feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(d))["budget_margin"]
+
+    within = np.stack([lp_at(a) >= m for a in F.BACKTRACK])  # (A, n)
+    within[-1] = True
+    expected = np.asarray(F.BACKTRACK)[np.argmax(within, axis=0)]
+    np.testing.assert_array_equal(np.asarray(alpha), expected)
+    assert np.any(expected < 1.0)  # the push leaves the margin for some start: the projection acted
+    np.testing.assert_allclose(np.asarray(moved["fault_severity"]), np.asarray(z["fault_severity"]) + 3.0 * expected)
+    landed = feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(F.draws_of(moved, starts, spec)))
+    assert np.all(landed["budget_margin"] >= m - 1e-9), landed["budget_margin"]

@@ -372,9 +372,10 @@ def cmd_frontier(args) -> int:
     metadata = run_metadata("uasnn frontier", flights=[f.label for f in flights], gains_files=args.gains,
                             fault_types=list(args.fault_types), low=args.low, high=args.high, probes=args.probes,
                             tolerance=args.tolerance, seeds=args.seeds, starts=args.starts,
-                            iterations=args.iterations, spec=spec.to_dict())
+                            iterations=args.iterations, pool=args.pool, spec=spec.to_dict())
     result = run_frontier(flights, spec, tuple(args.fault_types), args.low, args.high, args.probes, args.tolerance,
-                          args.seeds, args.starts, args.iterations, log=lambda text: print(text, flush=True))
+                          args.seeds, args.starts, args.iterations, args.pool,
+                          log=lambda text: print(text, flush=True))
     write_frontier(result, args.out, metadata)
     for r in result["frontiers"]:
         found = "none found" if r["found"] is None else f"found at margin {r['found']:+.4f}"
@@ -599,6 +600,7 @@ def _falsify_parser(sub):
     fr.add_argument("--seeds", type=_positive_int, default=1, help="seeds per probe and method (default 1)")
     fr.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per probe (default 16)")
     fr.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per probe (default 8)")
+    fr.add_argument("--pool", type=_positive_int, default=1, help="as falsify's --pool (default 1)")
     _add_common(fr, "results/frontier")
     fr.set_defaults(func=cmd_frontier)
 

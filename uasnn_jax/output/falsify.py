@@ -77,30 +77,33 @@ def render_frontier(result: dict) -> str:
     fr = result["frontiers"]
     first = fr[0]
     budget = first.get("budget_forward_equivalents") or 0.0
+    methods = list(first["probes"][0]["summary"])  # the methods every probe ran, in their order
+    pool = result.get("pool", 1)
     lines = ["# The fault-tolerance frontier", "",
              f"Per flight and fault type (one fault, no second): bisection over the required budget margin in "
              f"[{result['low']:+g}, {result['high']:+g}], at most {result['probes']} probes, tolerance "
              f"{result['tolerance']:g}. A probe is the gradient method ({first['starts']} starts × "
              f"{first['iterations']} iterations, a gradient costing {result['cost_ratio']:.1f} forward rollouts) and "
-             f"random search at its cost: {budget:.0f} forward-equivalents × {first['seeds']} seed(s) per method.", "",
+             f"random search at its cost" + (f", starts and random-floor screened from {pool}× as many draws"
+                                              if pool > 1 else "") +
+             f": {budget:.0f} forward-equivalents × {first['seeds']} seed(s) per method.", "",
              "*found*: the largest budget margin of a verified counterexample (numpy LP margin, fault-free twin kept, "
              "verdict at dt/5); *none found above*: the lowest probed margin above it where no method found one, "
              "a search result, not a bound.", "",
-             "| flight | fault | found at margin | none found above | probes | counterexamples (gradient / random) |",
+             f"| flight | fault | found at margin | none found above | probes | counterexamples ({' / '.join(methods)}) |",
              "|---|---|---|---|---|---|"]
     for r in fr:
-        by = {m: sum(1 for c in r["counterexamples"] if c["method"] == m) for m in ("gradient", "random")}
+        by = [str(sum(1 for c in r["counterexamples"] if c["method"] == m)) for m in methods]
         cells = _bracket(r) if r["found"] is not None else f"— | {_bracket(r)}"
-        lines.append(f"| {r['label']} | {r['fault_type']} | {cells} | {len(r['probes'])} | "
-                     f"{by['gradient']} / {by['random']} |")
-    lines += ["", "## Probes", "", "| flight | fault | margin probed | gradient | random | largest margin found |",
-              "|---|---|---|---|---|---|"]
+        lines.append(f"| {r['label']} | {r['fault_type']} | {cells} | {len(r['probes'])} | {' / '.join(by)} |")
+    lines += ["", "## Probes", "", f"| flight | fault | margin probed | {' | '.join(methods)} | largest margin found |",
+              "|---|---|---|" + "---|" * len(methods) + "---|"]
     for r in fr:
         for p in r["probes"]:
             s = p["summary"]
             found = "—" if p["largest_margin_found"] is None else f"{p['largest_margin_found']:+.4f}"
-            lines.append(f"| {r['label']} | {r['fault_type']} | {p['margin']:+.4f} | "
-                         f"{s['gradient']['counterexamples']} | {s['random']['counterexamples']} | {found} |")
+            counts = " | ".join(str(s[m]["counterexamples"]) for m in methods)
+            lines.append(f"| {r['label']} | {r['fault_type']} | {p['margin']:+.4f} | {counts} | {found} |")
     cross = result["cross"]
     lines += ["", f"## The flights on the same counterexamples ({cross['n']} draws, every flight's)", ""]
     if cross["n"]:

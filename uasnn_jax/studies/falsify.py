@@ -505,10 +505,11 @@ def fault_type_spec(spec: SamplerSpec, fault_type: str) -> SamplerSpec:
 
 
 def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=0.1, probes=5, tolerance=0.02,
-             seeds=1, starts=16, iterations=8, cost_ratio=None, log=print):
+             seeds=1, starts=16, iterations=8, pool=1, cost_ratio=None, log=print):
     """The fault-tolerance frontier of ``flight`` for one fault type: the largest budget margin at which a
     search (gradient and random at the same cost, ``run_falsification``) finds a counterexample, by
-    bisection over the required margin in [``low``, ``high``].
+    bisection over the required margin in [``low``, ``high``]; ``pool`` screens the starts
+    (``floor_draws``) and adds ``random-floor``.
 
     A probe at margin m that finds counterexamples raises the lower end to the largest LP margin among
     them (each is ≥ m); one that finds none lowers the upper end to m. The answer is a bracket: a
@@ -522,8 +523,9 @@ def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=
 
     def probe(margin):
         log(f"{flight.label} / {fault_type}: probe at margin ≥ {margin:+.4f}")
-        r = run_falsification(flight, typed, seeds, starts, iterations, margin, cost_ratio=record.get("cost_ratio"),
-                              first_seed=len(record["probes"]) * seeds, log=lambda *_: None)
+        r = run_falsification(flight, typed, seeds, starts, iterations, margin, pool=pool,
+                              cost_ratio=record.get("cost_ratio"), first_seed=len(record["probes"]) * seeds,
+                              log=lambda *_: None)
         record["cost_ratio"], record["budget_forward_equivalents"] = r["cost_ratio"], r["budget_forward_equivalents"]
         found = [{"method": method, "probe_margin": margin, **c} for method, runs in r["runs"].items()
                  for run in runs for c in run["counterexamples"]]
@@ -551,7 +553,7 @@ def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=
         else:
             lo = max(lo, found_high)
     record.update({"found": lo, "none_found_above": hi if lo is not None else low, "seeds": seeds,
-                   "starts": starts, "iterations": iterations})
+                   "starts": starts, "iterations": iterations, "pool": pool})
     return record
 
 
@@ -572,13 +574,13 @@ def cross_flights(records, flights, spec: SamplerSpec):
 
 
 def run_frontier(flights, spec: SamplerSpec, fault_types=FAULT_TYPES[1:], low=-0.4, high=0.1, probes=5,
-                 tolerance=0.02, seeds=1, starts=16, iterations=8, log=print):
+                 tolerance=0.02, seeds=1, starts=16, iterations=8, pool=1, log=print):
     """``frontier`` for every flight and fault type (one cost ratio, measured on the first search, for
     all), then every counterexample flown by every flight (``cross_flights``)."""
     records, ratio = [], None
     for flight in flights:
         for fault_type in fault_types:
-            r = frontier(flight, spec, fault_type, low, high, probes, tolerance, seeds, starts, iterations,
+            r = frontier(flight, spec, fault_type, low, high, probes, tolerance, seeds, starts, iterations, pool,
                          cost_ratio=ratio, log=log)
             ratio = r["cost_ratio"]
             records.append(r)
@@ -589,7 +591,7 @@ def run_frontier(flights, spec: SamplerSpec, fault_types=FAULT_TYPES[1:], low=-0
                 best = max(r["counterexamples"], key=lambda c: c["budget_margin"])
                 traces[(flight.label, r["fault_type"])] = counterexample_trace(flight, spec, best["draw"])
     return {"spec": spec.to_dict(), "low": low, "high": high, "probes": probes, "tolerance": tolerance,
-            "cost_ratio": ratio, "frontiers": records, "cross": cross_flights(records, flights, spec),
+            "pool": pool, "cost_ratio": ratio, "frontiers": records, "cross": cross_flights(records, flights, spec),
             "traces": traces}
 
 
