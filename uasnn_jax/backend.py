@@ -18,6 +18,12 @@ whole loop into one kernel. Two kinds of thing follow, both named here and nowhe
   default aborts the process after a minute, which a split gradient whose one share is sub-stepped
   can reach.
 
+**Compiler options** of one program:
+
+- ``UNOPTIMISED``: XLA's backend optimisation level 0, for a program that runs once on a few rows
+  before a rollout (the start linearisation of ``sim.checks``): the user waits for its compilation,
+  which level 0 halves, not for its run.
+
 **In-graph helpers**, which the core calls instead of carrying the trick inline. On any other
 backend each reduces to the plain operation:
 
@@ -47,6 +53,7 @@ COLLECTIVE_WAIT = ("--xla_cpu_collective_call_warn_stuck_timeout_seconds=3600",
 # jaxlib versions from which XLA knows a flag (an unknown flag stops XLA, so older versions go without it)
 NEWER_FLAGS_SINCE = (0, 10, 2)
 OPT_OUT_ENV = "UASNN_NO_XLA_FLAGS"  # set to 1: the package never touches XLA_FLAGS
+UNOPTIMISED = {"xla_backend_optimization_level": 0}  # jax.jit(..., compiler_options=UNOPTIMISED)
 
 
 def _jaxlib_version() -> tuple:

@@ -203,7 +203,7 @@ def cmd_reproduce(args) -> int:
 
     def progress(message):
         step[0] += 1
-        print(f"[{step[0]}/{2 + len(other)}] {message}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+        print(f"[{step[0]}/{1 + len(other)}] {message}  ({time.perf_counter() - t0:.1f} s)", flush=True)
 
     gains = paper_gains()
     result = run_paper(gains, duration=args.duration, dt=args.dt, save_every=args.save_every, other_gains=other,

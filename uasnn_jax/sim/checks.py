@@ -8,6 +8,7 @@ checks the shapes ``simulate`` and ``simulate_batch`` expect.
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 
@@ -17,6 +18,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .._pytree import replace
+from ..backend import UNOPTIMISED
 from .batch import per_scenario_gains
 from .closed_loop import closed_loop_rhs, initial_state, loop_constants
 from .stepping import RK4_STABILITY_LIMIT
@@ -31,7 +33,7 @@ def _rk4_gain(z):
 CHECK_BATCH = 32  # scenarios per call of the start linearisation (one compilation for every batch size)
 
 
-@jax.jit
+@functools.partial(jax.jit, compiler_options=UNOPTIMISED)  # run once, on CHECK_BATCH rows: compile it quickly
 def _start_linearisation(sc, gains):
     """At t = 0, for a (CHECK_BATCH,)-batch of scenarios and their controllers: the controller's
     stiffness indicator (``Controller.stiffness``) and the Jacobian of the closed loop's vector field

@@ -115,6 +115,13 @@ class CaseRun:
         i = self.index(case)
         return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), self.scenarios)
 
+    def split(self, n: int):
+        """(the first ``n`` cases with their traces, the rest without): two runs flown as one batch."""
+        part = lambda tree, rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], tree)
+        head, tail = slice(None, n), slice(n, None)
+        return (CaseRun(self.cases[head], self.summary[head], part(self.scenarios, head), part(self.trace, head)),
+                CaseRun(self.cases[tail], self.summary[tail], part(self.scenarios, tail), None))
+
 
 def run_cases(cases, gains: Gains, *, duration, dt, save_every=None) -> CaseRun:
     """One compiled batch over every case: recorded every ``save_every`` steps, or metrics only."""
@@ -222,10 +229,12 @@ def run_paper(gains: Gains, *, duration=100.0, dt=0.01, save_every=10, other_gai
     grid and comparison claims of further gain sets (metrics only, the same cases)."""
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
-    recorded = run_cases(RECORDED_CASES, gains, duration=duration, dt=dt, save_every=save_every)
-    say(f"{len(RECORDED_CASES)} recorded rollouts (paper grid and TSPPC-vs-PPC), one batch")
-    swept = run_cases(SWEPT_CASES, gains, duration=duration, dt=dt)
-    say(f"{len(SWEPT_CASES)} metrics-only rollouts (u_max and current sweeps), one batch")
+    # one batch, one compiled program: the sweeps are recorded too (and the record dropped), which costs
+    # less than compiling a second, metrics-only program for them
+    recorded, swept = run_cases(RECORDED_CASES + SWEPT_CASES, gains, duration=duration, dt=dt,
+                                save_every=save_every).split(len(RECORDED_CASES))
+    say(f"{len(RECORDED_CASES)} recorded rollouts (paper grid and TSPPC-vs-PPC) and {len(SWEPT_CASES)} of the u_max "
+        "and current sweeps, one batch")
     u_low = saturating_u_max(swept)
     claims = tuple(recorded_claims(recorded) + saturated_claims(swept, u_low))
     other = {}
