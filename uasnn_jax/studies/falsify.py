@@ -417,7 +417,7 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
     start, z = starts_of(params, spec)
     flat, unflat = _flat(z)
     _, forward, _ = _programs(spec, flight.controller)
-    many, m = _repeat(start, population), jnp.asarray(float(margin))
+    many = _repeat(start, population)
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
     es = [CMA(mean=flat[i], sigma=sigma, population_size=population, seed=seed + i) for i in range(starts)]
     found, seen, cost, generation, history, best = [], set(), 0, 0, [], np.inf
