@@ -204,7 +204,7 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
 
 def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws():
     """floor_draws(key, 4, spec, m, pool=3) against a recount with the numpy LP: among the first 12
-    sampler draws with a fault and an LP margin ≥ m, the 4 of the smallest margin, in that order."""
+    sampler draws with a fault and an LP margin ≥ m, the 4 of the smallest margin, in draw order."""
     spec, m = u.SamplerSpec(duration=10.0), 0.2
     draws, margins, _ = F.floor_draws(jax.random.PRNGKey(4), 4, spec, margin=m, pool=3, chunk=64)
     params = jax.device_get(draw_parameters(jax.random.fold_in(jax.random.PRNGKey(4), 0), 64, spec))
@@ -212,7 +212,7 @@ def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws
     lp = feasibility(sc)["budget_margin"]
     eligible = np.flatnonzero((lp >= m) & (np.asarray(params["fault_type"]) != 0))[:12]
     assert len(eligible) == 12  # the recount holds the screening's whole pool
-    expected = eligible[np.argsort(lp[eligible], kind="stable")[:4]]
+    expected = np.sort(eligible[np.argsort(lp[eligible], kind="stable")[:4]])
     np.testing.assert_allclose(margins, lp[expected], rtol=1e-10, atol=1e-10)
     for k in ("fault_type", "fault_thruster", "fault_onset", "fault_severity", "current_amplitude"):
         np.testing.assert_array_equal(draws[k], np.asarray(params[k])[expected])

@@ -265,8 +265,9 @@ def distinct(records) -> int:
 
 def floor_draws(key, n, spec: SamplerSpec, margin=0.0, pool=1, chunk=4096):
     """``n`` host sampler draws of ``key`` with a fault and a budget margin ≥ ``margin``: among the first
-    ``pool · n`` such draws, the ``n`` of the smallest margin (``pool`` = 1: the first ``n``, in margin
-    order). Screened by the JAX margin (equal to the numpy LP, docs/model.md §10), no rollout flown.
+    ``pool · n`` such draws, the ``n`` of the smallest margin (``pool`` = 1: the first ``n``), in the
+    sampler's order (a random search's cost to its first counterexample counts draws in that order).
+    Screened by the JAX margin (equal to the numpy LP, docs/model.md §10), no rollout flown.
     Returns (draws, their margins, the seconds the screening took)."""
     if pool < 1:
         raise ValueError(f"pool: must be ≥ 1, got {pool}")
@@ -284,7 +285,7 @@ def floor_draws(key, n, spec: SamplerSpec, margin=0.0, pool=1, chunk=4096):
             raise ValueError(f"margin: fewer than {pool * n} draws with a fault and a margin ≥ {margin} in "
                              f"{part * chunk} draws of the spec")
     m = np.concatenate(margins)[:pool * n]
-    order = np.argsort(m, kind="stable")[:n]
+    order = np.sort(np.argsort(m, kind="stable")[:n])
     draws = {k: np.concatenate([d[k] for d in kept])[:pool * n][order] for k in kept[0]}
     return draws, m[order], time.perf_counter() - t0
 
