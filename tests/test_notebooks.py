@@ -10,8 +10,9 @@ from helpers import SHORT
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 # the tuning and falsification notebooks compile their own gradient programs in the kernel (≈ 1–2 min
-# each on 2 cores): slow
-COMPILE_BOUND = ("tuning", "falsification")
+# each on 2 cores), the Monte Carlo notebook its own sampler and runner programs (≈ 30 s; `uasnn
+# montecarlo` itself runs in tests/test_montecarlo.py): slow
+COMPILE_BOUND = ("tuning", "falsification", "monte_carlo")
 EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if any(k in p.name for k in COMPILE_BOUND) else p
             for p in NOTEBOOKS]
 

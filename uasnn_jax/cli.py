@@ -572,8 +572,8 @@ def _falsify_parser(sub):
                    help="sampler ranges searched: a preset or a JSON/TOML file of SamplerSpec fields")
     f.add_argument("--margin", type=float, default=0.0, help="required thrust-budget margin (docs/model.md §10)")
     f.add_argument("--seeds", type=_positive_int, default=3, help="independent searches per method (default 3)")
-    f.add_argument("--starts", type=_positive_int, default=32, help="gradient starts per seed, one batch (default 32)")
-    f.add_argument("--iterations", type=_positive_int, default=15, help="gradient iterations per seed (default 15)")
+    f.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per seed, one batch (default 16)")
+    f.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per seed (default 8)")
     f.add_argument("--pool", type=_positive_int, default=1,
                    help="screen the starts from this many times as many draws for the smallest margin, and add "
                         "random search over the same screening (default 1: no screening)")
