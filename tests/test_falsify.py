@@ -236,8 +236,7 @@ def test_the_projection_keeps_the_longest_step_within_the_margin():
         return feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(d))["budget_margin"]
 
     within = np.stack([lp_at(a) >= m for a in F.BACKTRACK])  # (A, n)
-    within[-1] = True
-    expected = np.asarray(F.BACKTRACK)[np.argmax(within, axis=0)]
+    expected = np.where(within.any(axis=0), np.asarray(F.BACKTRACK)[np.argmax(within, axis=0)], 0.0)
     np.testing.assert_array_equal(np.asarray(alpha), expected)
     assert np.any(expected < 1.0)  # the push leaves the margin for some start: the projection acted
     np.testing.assert_allclose(np.asarray(moved["fault_severity"]), np.asarray(z["fault_severity"]) + 3.0 * expected)

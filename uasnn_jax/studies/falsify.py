@@ -52,8 +52,8 @@ from ..sim.sampling import SamplerSpec, draw_parameters, scenario_of_draw
 from .montecarlo import RESOLVE_FACTOR, Flight, fault_free, first_onset
 
 # a step that would leave the budget is cut to the longest of these fractions of it that stays within
-# (0: the iterate stays where it is)
-BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.0)
+# (none: the iterate stays where it is)
+BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0625)
 INFEASIBLE_RANK = 10.0  # CMA-ES ranks a candidate below the margin at this + its shortfall (R̃ ≤ 1 within)
 ONSET_WINDOW = 10.0  # s: counterexamples are distinct by fault type, thruster and onset window
 
@@ -162,16 +162,14 @@ def _losses(z, starts, gains, spec, kind, n_grid):
     r = simulate_batch(scenarios, gains, metrics_only=True, adjoint="discrete", devices=jax.devices()[:1])
     onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
     robustness = 1.0 - r.metrics.max_ratio_after_onset
-    budget = jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
+    budget = _budget_margins(n_grid)(scenarios)
     surrogate = soft_robustness(r.metrics, onset, scenarios.dt)
     return surrogate, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
 
 
 def _margins_of(z, starts, spec, n_grid):
     """The JAX budget margin of every start's draw (no rollout)."""
-    draws = draws_of(z, starts, spec)
-    scenarios = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws)
-    return jax.vmap(lambda sc: budget_margin(sc, n_grid))(scenarios)
+    return _budget_margins(n_grid)(jax.vmap(functools.partial(scenario_of_draw, spec=spec))(draws_of(z, starts, spec)))
 
 
 def _program_spec(spec: SamplerSpec) -> SamplerSpec:
@@ -202,14 +200,13 @@ def _forward(spec: SamplerSpec, kind: str, n_grid: int):
 @functools.lru_cache(maxsize=8)
 def _projection(spec: SamplerSpec, n_grid: int):
     """``f(z, update, starts, margin)``: per start, z + α·update for the largest α of ``BACKTRACK`` whose
-    JAX margin is ≥ ``margin`` (α = 0 keeps z). The required margin is an argument, so a bisection over
-    it compiles once."""
+    JAX margin is ≥ ``margin``, α = 0 (z kept) when none is. The required margin is an argument, so a
+    bisection over it compiles once."""
     def project(z, update, starts, margin):
         alphas = jnp.asarray(BACKTRACK)
         moved = lambda a: jax.tree_util.tree_map(lambda x, d: x + a * d, z, update)
-        margins = jax.vmap(lambda a: _margins_of(moved(a), starts, spec, n_grid))(alphas)  # (A, n)
-        ok = (margins >= margin) | (alphas == 0.0)[:, None]
-        alpha = alphas[jnp.argmax(ok, axis=0)]  # the first (longest) step that stays within
+        ok = jax.vmap(lambda a: _margins_of(moved(a), starts, spec, n_grid))(alphas) >= margin  # (A, n)
+        alpha = jnp.where(ok.any(axis=0), alphas[jnp.argmax(ok, axis=0)], 0.0)  # the longest step within
         along = lambda x, d: x + jnp.reshape(alpha, alpha.shape + (1,) * (d.ndim - 1)) * d
         return jax.tree_util.tree_map(along, z, update), alpha
     return jax.jit(project)
