@@ -66,8 +66,13 @@ def test_the_search_commands_state_their_defaults_and_refuse_what_does_nothing(c
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     helps = {a.dest: a.help for a in sub.choices["minimax"]._actions}
-    for name in ("rounds", "steps", "margin", "starts", "iterations"):
+    for name in ("rounds", "steps", "margin", "pool", "draws", "starts", "iterations"):
         assert f"(default {getattr(MinimaxConfig(), name):g})" in helps[name], name
+    assert f"(default {MinimaxConfig().adversary})" in helps["adversary"]
+    from tuning.minimax import EVAL_BUDGET
+    assert f"(default {EVAL_BUDGET}," in helps["eval_budget"]
+    assert main(["minimax", "--starts", "8", "--out", "/nonexistent/never"]) == 2
+    assert "--starts: do nothing with --adversary random-floor" in capsys.readouterr().err
     assert main(["falsify", "--controller", "ppc", "--gains", "results/tuning/tuned_gains.json", "--out",
                  "/nonexistent/never"]) == 2
     assert "a --gains file names its own law" in capsys.readouterr().err

@@ -4,17 +4,22 @@
 
 The outer minimisation is ``uasnn tune``'s: its objective (``tuning.objective``), its gradient
 (``tuning.train.gradient_fn``) and its parameterisation, so the static conditions of (26) hold by
-construction (``tuning.params``). The inner maximisation is the falsifier's gradient search
-(``studies.falsify.gradient_search``) against the gains of the moment. Rounds alternate:
+construction (``tuning.params``). The inner maximisation is one of the falsifier's methods against the
+gains of the moment (``adversary``): ``"random-floor"``, the sampler's faulty draws screened for the
+lowest budget margin ≥ m (``studies.falsify.floor_draws``) and flown, the method that finds the most
+counterexamples per rollout (results/falsify_floor); or ``"gradient"``, the projected gradient search
+from such draws (``studies.falsify.gradient_search``). Rounds alternate:
 
 1. the adversary searches against the current gains at the required margin ``margin``;
-2. its hardest draws (every verified counterexample first, then the lowest robustness reached) join a
-   pool of the last ``pool`` adversarial draws;
+2. its hardest draws (lowest robustness R, every loss first) join the adversarial draws, of which the
+   last ``adversarial`` enter every tuning batch;
 3. the tuner takes ``steps`` optimiser steps, each on ``batch`` fresh within-budget draws of the
-   training key plus the whole pool.
+   training key plus those adversarial draws.
 
-The batch's shape never changes (the pool is padded by repetition until it is full), so the gradient
-compiles once.
+The batch's shape never changes (the adversarial draws are repeated until there are enough), so the
+gradient compiles once. The gains are then judged by the same adversary at the same budget on new
+draws (``adversary_rates``: every gain set flies the same screened draws, so their counterexamples are
+paired draw by draw) and on held-out random draws.
 """
 
 from __future__ import annotations
@@ -28,33 +33,46 @@ import numpy as np
 import optax
 
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import Flight, gradient_search
+from uasnn_jax.studies import Flight, first_onset, floor_draws, gradient_search
 
 from .objective import OBJECTIVES
 from .params import Margins, from_gains, to_gains
 from .train import TuneConfig, gradient_fn, keys, training_reference
 
+ADVERSARIES = ("random-floor", "gradient")
+# the evaluation's draws per seed: the forward-equivalents per seed of results/falsify_floor (16 starts × 8
+# iterations × its measured gradient cost ratio), so that the paper's gains there and here meet the same draws
+EVAL_BUDGET = 782
+EVAL_KEY = 3  # the evaluation seed's fold, ``run_falsification``'s for random-floor (the same draws)
+
 
 @dataclasses.dataclass(frozen=True)
 class MinimaxConfig:
-    rounds: int = 4
+    rounds: int = 6
     steps: int = 10  # tuner steps per round
     learning_rate: float = 0.02
     clip: float = 1.0
-    margin: float = -0.1  # the adversary's required budget margin (where the frontier says losses exist)
-    starts: int = 16  # the adversary's gradient starts per round
-    iterations: int = 6  # the adversary's iterations per round
-    hard: int = 4  # the adversary's draws a round adds to the pool
-    pool: int = 8  # adversarial draws in every tuning batch
+    adversary: str = "random-floor"  # one of ADVERSARIES
+    margin: float = 0.0  # the adversary's required budget margin
+    pool: int = 16  # the floor screening: the lowest-margin draws of pool × as many faulty draws
+    draws: int = 256  # random-floor: screened draws flown per round
+    starts: int = 16  # gradient: starts per round
+    iterations: int = 6  # gradient: iterations per round
+    hard: int = 4  # the adversary's draws a round adds
+    adversarial: int = 8  # adversarial draws in every tuning batch (the last ones added)
 
     def __post_init__(self):
-        for name in ("rounds", "steps", "starts", "iterations", "hard", "pool"):
+        if self.adversary not in ADVERSARIES:
+            raise ValueError(f"adversary: must be one of {', '.join(ADVERSARIES)}, got {self.adversary!r}")
+        for name in ("rounds", "steps", "pool", "draws", "starts", "iterations", "hard", "adversarial"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
-        if self.hard > self.pool:
-            raise ValueError(f"hard: must be ≤ pool ({self.pool}), got {self.hard}")
-        if self.hard > self.starts:
-            raise ValueError(f"hard: must be ≤ starts ({self.starts}), got {self.hard}")
+        if self.hard > self.adversarial:
+            raise ValueError(f"hard: must be ≤ adversarial ({self.adversarial}), got {self.hard}")
+        searched = self.draws if self.adversary == "random-floor" else self.starts
+        if self.hard > searched:
+            raise ValueError(f"hard: must be ≤ the adversary's {'draws' if self.adversary == 'random-floor' else 'starts'}"
+                             f" ({searched}), got {self.hard}")
         for name in ("learning_rate", "clip"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
@@ -71,9 +89,38 @@ def hardest(search: dict, n: int) -> dict:
     return {k: np.stack([r[k] for r in rows]) for k in final}
 
 
-def _pooled(pool: list, size: int) -> dict:
-    """The pool's last ``size`` draws, repeated from the oldest until there are ``size``."""
-    rows = pool[-size:]
+def floor_round(flight: Flight, spec, key, mm: MinimaxConfig) -> dict:
+    """One random-floor adversary round: ``mm.draws`` screened draws (``floor_draws``) flown by
+    ``flight``; returns the ``mm.hard`` of lowest robustness among those whose fault began (the ones
+    lost after the onset first: their R ≤ the envelope's), the smallest R and how many were lost after
+    the onset (not verified: the round only chooses training draws)."""
+    from uasnn_jax.studies.falsify import fly_draws
+
+    params, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
+    s = fly_draws(flight, spec, params)
+    onset = first_onset(params)
+    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float), np.inf)
+    lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
+    order = np.lexsort((robustness, ~lost))[: mm.hard]  # lost first, then by R
+    return {"hard": {k: np.asarray(v)[order] for k, v in params.items()}, "min_robustness": float(np.min(robustness)),
+            "lost_after_onset": int(lost.sum())}
+
+
+def _adversary_round(flight: Flight, spec, key, mm: MinimaxConfig, ratio):
+    """(the round's hardest draws, its record, the gradient's cost ratio) for ``mm.adversary``."""
+    if mm.adversary == "random-floor":
+        r = floor_round(flight, spec, key, mm)
+        return r["hard"], {"adversary_min_robustness": r["min_robustness"],
+                           "adversary_lost_after_onset": r["lost_after_onset"]}, ratio
+    search = gradient_search(flight, spec, key, mm.starts, mm.iterations, mm.margin, pool=mm.pool, cost_ratio=ratio,
+                             log=lambda *_: None)
+    return hardest(search, mm.hard), {"adversary_min_robustness": min(h["min_robustness"] for h in search["history"]),
+                                      "adversary_lost_after_onset": len(search["counterexamples"])}, search["cost_ratio"]
+
+
+def _repeated(rows: list, size: int) -> dict:
+    """The last ``size`` rows, repeated from the oldest until there are ``size``."""
+    rows = rows[-size:]
     rows = [rows[i % len(rows)] for i in range(size)]
     return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 
@@ -84,7 +131,7 @@ def _concat(a, b):
 
 def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), weights=None, log=print):
     """Alternate the adversary and the tuner from the gains ``start`` (TSPPC ``Gains``); returns the
-    raw parameters and the history (per round: the adversary's smallest robustness and counterexamples
+    raw parameters and the history (per round: the adversary's smallest robustness and its losses
     against the gains of that round, the tuner's losses)."""
     weights = OBJECTIVES[cfg.objective] if weights is None else weights
     spec = cfg.spec()
@@ -96,15 +143,12 @@ def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), 
     reference = training_reference(cfg)
     grad = gradient_fn(cfg, weights, margins)
     build = jax.vmap(lambda p: scenario_of_draw(p, spec))
-    pool, history, ratio, t0 = [], [], None, time.perf_counter()
+    found, history, ratio, t0 = [], [], None, time.perf_counter()
     for rnd in range(mm.rounds):
         flight = Flight("minimax", "tsppc", to_gains(raw, margins))
-        search = gradient_search(flight, spec, jax.random.fold_in(adversary_key, rnd), mm.starts, mm.iterations,
-                                 mm.margin, cost_ratio=ratio, log=lambda *_: None)
-        ratio = search["cost_ratio"]
-        hard = hardest(search, mm.hard)
-        pool += [{k: v[i] for k, v in hard.items()} for i in range(mm.hard)]
-        adversarial = build({k: jnp.asarray(v) for k, v in _pooled(pool, mm.pool).items()})
+        hard, record, ratio = _adversary_round(flight, spec, jax.random.fold_in(adversary_key, rnd), mm, ratio)
+        found += [{k: v[i] for k, v in hard.items()} for i in range(mm.hard)]
+        adversarial = build({k: jnp.asarray(v) for k, v in _repeated(found, mm.adversarial).items()})
         losses = []
         for step in range(mm.steps):
             fresh, _ = cfg.draw(jax.random.fold_in(train_key, 10_000 + rnd * mm.steps + step), cfg.batch)
@@ -112,37 +156,52 @@ def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), 
             updates, state = opt.update(g, state, raw)
             raw = jax.tree_util.tree_map(np.asarray, optax.apply_updates(raw, updates))
             losses.append(float(value))
-        record = {"round": rnd, "adversary_min_robustness": min(h["min_robustness"] for h in search["history"]),
-                  "adversary_counterexamples": len(search["counterexamples"]),
-                  "loss_first": losses[0], "loss_last": losses[-1], "seconds": time.perf_counter() - t0}
+        record = {"round": rnd, **record, "loss_first": losses[0], "loss_last": losses[-1],
+                  "seconds": time.perf_counter() - t0}
         history.append(record)
         log(f"[round {rnd + 1}/{mm.rounds}] adversary: min R {record['adversary_min_robustness']:.4f}, "
-            f"{record['adversary_counterexamples']} counterexamples; tuner loss {losses[0]:.4f} → {losses[-1]:.4f} "
+            f"{record['adversary_lost_after_onset']} lost after onset; tuner loss {losses[0]:.4f} → {losses[-1]:.4f} "
             f"({record['seconds']:.0f} s)")
     return raw, history
 
 
-def adversary_rates(flights, spec, margin, seeds, starts, iterations, first_seed, log=print):
-    """The falsifier against each flight at the same budget (``run_falsification``: the gradient method
-    and random search, ``seeds`` seeds from ``first_seed``, disjoint from the training rounds' keys):
-    {label: its summary, the smallest robustness each gradient seed reached}."""
-    from uasnn_jax.studies import run_falsification
+def adversary_rates(flights, spec, margin, pool, seeds, budget=EVAL_BUDGET, first_seed=0, log=print):
+    """Random-floor search against every flight on the same draws (``random_search_paired``): ``seeds``
+    seeds of ``budget`` screened draws each, seed s from ``fold_in(PRNGKey(s), EVAL_KEY)`` (keys disjoint
+    from the training rounds'). Returns per label the summary over seeds (``summarise``: seeds
+    falsified with its interval, counterexamples, distinct ones), the counterexamples per draw with
+    their Wilson interval, and every pair's McNemar table on the draws (a draw "kept" where it is not a
+    verified counterexample)."""
+    from uasnn_jax.analysis.statistics import paired, rate
+    from uasnn_jax.studies import random_search_paired
+    from uasnn_jax.studies.falsify import summarise
 
-    out, ratio = {}, None
-    for f in flights:
-        log(f"adversary against {f.label}: {seeds} seeds at margin ≥ {margin:+g}")
-        r = run_falsification(f, spec, seeds, starts, iterations, margin, cost_ratio=ratio, first_seed=first_seed,
-                              log=lambda *_: None)
-        ratio = r["cost_ratio"]
-        out[f.label] = {"summary": r["summary"], "budget_forward_equivalents": r["budget_forward_equivalents"],
-                        "min_robustness": [min(h["min_robustness"] for h in g["history"]) for g in r["runs"]["gradient"]]}
-    return out
+    labels = [f.label for f in flights]
+    runs, falsified, screening = {k: [] for k in labels}, {k: [] for k in labels}, 0.0
+    for seed in range(first_seed, first_seed + seeds):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_KEY)
+        r = random_search_paired(flights, spec, key, budget, margin, pool, log=lambda *_: None)
+        for k in labels:
+            runs[k].append(r["runs"][k])
+            falsified[k].append(r["falsified"][k])
+        screening += r["runs"][labels[0]]["screening_seconds"]
+        log(f"adversary seed {seed}: " + ", ".join(f"{k} {len(r['runs'][k]['counterexamples'])}" for k in labels))
+    summary = summarise(runs)
+    hit = {k: np.concatenate(v) for k, v in falsified.items()}
+    for k in labels:
+        summary[k]["per_draw"] = rate(hit[k])
+    pairs = {f"{a} vs {b}": paired(~hit[a], ~hit[b]) for i, a in enumerate(labels) for b in labels[i + 1:]}
+    return {"method": "random-floor", "margin": margin, "pool": pool, "seeds": seeds, "first_seed": first_seed,
+            "budget_per_seed": budget, "screening_seconds": screening, "summary": summary, "pairs": pairs,
+            "counterexamples": {k: [c for run in runs[k] for c in run["counterexamples"]] for k in labels}}
 
 
-def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seeds=5, force=False, log=print):
+def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seeds=10, eval_budget=EVAL_BUDGET,
+                  force=False, log=print):
     """Min–max gains from the tuned gains of ``tuned_path``, then the paper's, the tuned and the min–max
-    gains against the same adversary budget (``adversary_rates``) and on ``cfg.heldout`` within-budget
-    held-out draws (the Monte Carlo study, paired McNemar); writes ``out``."""
+    gains against the same adversary on the same draws (``adversary_rates``, seeds 0 … eval_seeds − 1)
+    and on ``cfg.heldout`` within-budget held-out draws (the Monte Carlo study, paired McNemar); writes
+    ``out``."""
     from uasnn_jax import paper_gains
     from uasnn_jax.output import (load_gains, prepare_output, result_folder, run_metadata, save_gains, with_provenance,
                                   write_json, write_text_atomic)
@@ -153,13 +212,13 @@ def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seed
 
     out = prepare_output(out, force=force)
     started = run_metadata("uasnn minimax", config=dataclasses.asdict(cfg), minimax=dataclasses.asdict(mm),
-                           start=str(tuned_path), eval_seeds=eval_seeds)
+                           start=str(tuned_path), eval_seeds=eval_seeds, eval_budget=eval_budget)
     tuned, _ = load_gains(tuned_path)
     raw, history = minimax_train(cfg, mm, tuned, log=log)
     flights = [Flight("paper", "tsppc", paper_gains()), Flight("tuned", "tsppc", tuned),
                Flight("minimax", "tsppc", to_gains(raw))]
-    rates = adversary_rates(flights, cfg.spec(), mm.margin, eval_seeds, mm.starts, mm.iterations,
-                            first_seed=1000, log=log)
+    log(f"adversary: random-floor against {len(flights)} gain sets, {eval_seeds} seeds × {eval_budget} draws")
+    rates = adversary_rates(flights, cfg.spec(), mm.margin, mm.pool, eval_seeds, eval_budget, log=log)
     log(f"held-out: {len(flights)} flights on {cfg.heldout} within-budget draws (seed {heldout_seed(cfg)})")
     mc = run_montecarlo(cfg.heldout, heldout_seed(cfg), cfg.spec(), flights, within_budget=True)
     stats = study_statistics(mc)
@@ -171,32 +230,47 @@ def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seed
         save_gains(tmp / "minimax_gains.json", to_gains(raw), command="uasnn minimax", start=str(tuned_path))
         write_history(tmp / "history.csv", history)
         write_json(tmp / "minimax.json", result)
-        write_text_atomic(tmp / "report.md", with_provenance(_markdown(result, mm, eval_seeds), started))
+        write_text_atomic(tmp / "report.md", with_provenance(_markdown(result, mm), started))
         write_json(tmp / "config.json", started)
     return result
 
 
-def _markdown(r, mm: MinimaxConfig, eval_seeds) -> str:
+def _adversary_line(mm: MinimaxConfig) -> str:
+    if mm.adversary == "random-floor":
+        return (f"the random-floor adversary ({mm.draws} draws, the lowest-margin of {mm.pool}× as many faulty draws "
+                f"with margin ≥ {mm.margin:+g})")
+    return (f"the gradient adversary ({mm.starts} starts × {mm.iterations} iterations from the floor screening, pool "
+            f"{mm.pool}, margin ≥ {mm.margin:+g})")
+
+
+def _markdown(r, mm: MinimaxConfig) -> str:
+    a = r["adversary"]
     lines = ["# Min–max gains: TSPPC tuned against the falsifier", "",
-             f"{mm.rounds} rounds; each: the gradient falsifier ({mm.starts} starts × {mm.iterations} iterations, "
-             f"margin ≥ {mm.margin:+g}) against the gains of the moment, its {mm.hard} hardest draws into a pool of "
-             f"{mm.pool}, then {mm.steps} tuner steps on fresh within-budget draws plus the pool. (26)'s static "
-             "conditions hold by construction (tuning/params.py).", "",
-             "## Rounds", "", "| round | adversary's min R | counterexamples | tuner loss (first → last) |",
+             f"{mm.rounds} rounds; each: {_adversary_line(mm)} against the gains of the moment, its {mm.hard} hardest "
+             f"draws added to the adversarial draws, then {mm.steps} tuner steps on fresh within-budget draws plus the "
+             f"last {mm.adversarial} adversarial draws. (26)'s static conditions hold by construction (tuning/params.py).",
+             "", "## Rounds", "",
+             "| round | adversary's min R | lost after the onset (not verified) | tuner loss (first → last) |",
              "|---|---|---|---|"]
-    lines += [f"| {h['round'] + 1} | {h['adversary_min_robustness']:.4f} | {h['adversary_counterexamples']} | "
+    lines += [f"| {h['round'] + 1} | {h['adversary_min_robustness']:.4f} | {h['adversary_lost_after_onset']} | "
               f"{h['loss_first']:.4f} → {h['loss_last']:.4f} |" for h in r["history"]]
-    budget = next(iter(r["adversary"].values()))["budget_forward_equivalents"]
-    lines += ["", f"## The adversary at the same budget ({eval_seeds} new seeds × {budget:.0f} forward-equivalents "
-                  f"per method, margin ≥ {r['margin']:+g})", "",
-              "| gains | gradient: seeds falsified (95 % CI) | gradient counterexamples | random: seeds falsified | "
-              "random counterexamples | gradient's min R per seed |", "|---|---|---|---|---|---|"]
-    for label, a in r["adversary"].items():
-        g, rnd = a["summary"]["gradient"], a["summary"]["random"]
-        ci = lambda m: f"[{m['falsified_interval_95'][0]:.2f}, {m['falsified_interval_95'][1]:.2f}]"
-        lines.append(f"| {label} | {g['falsified']}/{g['seeds']} {ci(g)} | {g['counterexamples']} | "
-                     f"{rnd['falsified']}/{rnd['seeds']} | {rnd['counterexamples']} | "
-                     f"{', '.join(f'{x:.4f}' for x in a['min_robustness'])} |")
+    lines += ["", f"## The adversary on the same draws ({a['seeds']} seeds × {a['budget_per_seed']} draws, "
+                  f"margin ≥ {a['margin']:+g})", "",
+              f"Random-floor search (the lowest-margin 1/{a['pool']} of the sampler's faulty draws within the margin; "
+              "every gain set flies the same draws, seed s from `fold_in(PRNGKey(s), 3)`, the draws of "
+              "`uasnn falsify`'s random-floor at the same seed and budget); every counterexample verified (LP margin, "
+              "fault-free twin kept, verdict at dt/5).", "",
+              "| gains | seeds falsified (95 % CI) | counterexamples | distinct | per draw (95 % CI) |",
+              "|---|---|---|---|---|"]
+    for label, m in a["summary"].items():
+        lo, hi = m["falsified_interval_95"]
+        d = m["per_draw"]
+        lines.append(f"| {label} | {m['falsified']}/{m['seeds']} [{lo:.2f}, {hi:.2f}] | {m['counterexamples']} | "
+                     f"{m['distinct']} | {d['rate']:.4f} [{d['interval_95'][0]:.4f}, {d['interval_95'][1]:.4f}] |")
+    lines += ["", "Paired on the draws (\"kept\": not a verified counterexample):", "",
+              "| pair | both kept | only the first | only the second | neither | McNemar p |", "|---|---|---|---|---|---|"]
+    lines += [f"| {k} | {p['both']} | {p['only_first']} | {p['only_second']} | {p['neither']} | {p['mcnemar_p']:.3g} |"
+              for k, p in a["pairs"].items()]
     h = r["heldout"]
     lines += ["", f"## Held out: {h['n']} within-budget draws (seed {h['seed']})", "", "| gains | kept (95 % CI) |",
               "|---|---|"]

@@ -397,15 +397,20 @@ def _fault_types(text):
 
 
 def cmd_minimax(args) -> int:
-    from tuning.minimax import MinimaxConfig, minimax_study
+    from tuning.minimax import EVAL_BUDGET, MinimaxConfig, minimax_study
     from tuning.train import TuneConfig
 
+    adversary = args.adversary or MinimaxConfig().adversary
+    unused = ("starts", "iterations") if adversary == "random-floor" else ("draws",)
+    given = [f"--{k}" for k in unused if getattr(args, k) is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)}: do nothing with --adversary {adversary}")
     cfg = TuneConfig(batch=args.batch, heldout=args.heldout, seed=args.seed, spec_preset=args.spec,
                      duration=args.duration)
-    given = {k: getattr(args, k) for k in ("rounds", "steps", "margin", "starts", "iterations")}
-    mm = MinimaxConfig(**{k: v for k, v in given.items() if v is not None})
-    minimax_study(cfg, mm, args.out, args.start, eval_seeds=args.eval_seeds, force=args.force,
-                  log=lambda text: print(text, flush=True))
+    fields = ("rounds", "steps", "adversary", "margin", "pool", "draws", "starts", "iterations")
+    mm = MinimaxConfig(**{k: getattr(args, k) for k in fields if getattr(args, k) is not None})
+    minimax_study(cfg, mm, args.out, args.start, eval_seeds=args.eval_seeds,
+                  eval_budget=args.eval_budget or EVAL_BUDGET, force=args.force, log=lambda text: print(text, flush=True))
     print(f"wrote {args.out}/: minimax_gains.json, report.md, minimax.json, history.csv, config.json")
     return 0
 
@@ -610,14 +615,20 @@ def _minimax_parser(sub):
     x = sub.add_parser("minimax", help="tune TSPPC's gains against the falsifier (rounds of search and tuning)")
     x.add_argument("--start", default="results/tuning/tuned_gains.json",
                    help="the TSPPC gains file to start from (default results/tuning/tuned_gains.json)")
-    x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 4)")
+    x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 6)")
     x.add_argument("--steps", type=_positive_int, help="tuner steps per round (default 10)")
-    x.add_argument("--margin", type=float, help="the adversary's required budget margin (default -0.1)")
-    x.add_argument("--starts", type=_positive_int, help="adversary starts per round (default 16)")
-    x.add_argument("--iterations", type=_positive_int, help="adversary iterations per round (default 6)")
+    x.add_argument("--adversary", choices=["random-floor", "gradient"],
+                   help="the falsifier's method in the rounds (default random-floor)")
+    x.add_argument("--margin", type=float, help="the adversary's required budget margin (default 0)")
+    x.add_argument("--pool", type=_positive_int, help="the floor screening, as falsify's --pool (default 16)")
+    x.add_argument("--draws", type=_positive_int, help="random-floor: screened draws flown per round (default 256)")
+    x.add_argument("--starts", type=_positive_int, help="gradient: starts per round (default 16)")
+    x.add_argument("--iterations", type=_positive_int, help="gradient: iterations per round (default 6)")
     x.add_argument("--batch", type=_positive_int, default=8, help="fresh training draws per step (default 8)")
-    x.add_argument("--eval-seeds", type=_positive_int, default=5,
-                   help="adversary seeds against each gain set afterwards (default 5)")
+    x.add_argument("--eval-seeds", type=_positive_int, default=10,
+                   help="random-floor seeds against every gain set afterwards, on the same draws (default 10)")
+    x.add_argument("--eval-budget", type=_positive_int,
+                   help="screened draws per evaluation seed (default 782, results/falsify_floor's budget)")
     x.add_argument("--heldout", type=_positive_int, default=4096, help="held-out within-budget draws (default 4096)")
     x.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the training draws (default 0)")
     x.add_argument("--spec", default="fault_tolerance", choices=list(SPEC_PRESETS), help="sampler preset")

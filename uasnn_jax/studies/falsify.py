@@ -223,6 +223,11 @@ def _flight_scenarios(flight: Flight, spec: SamplerSpec, draws):
     return flight.scenarios(jax.vmap(build)({k: jnp.asarray(v) for k, v in draws.items()}))
 
 
+def fly_draws(flight: Flight, spec: SamplerSpec, draws) -> Summary:
+    """The metrics of ``flight`` on a dict of draws (``run_rollouts``)."""
+    return Summary.of(run_rollouts(_flight_scenarios(flight, spec, draws), flight.gains))
+
+
 def _programs(spec: SamplerSpec, kind: str):
     shared, n_grid = _program_spec(spec), _n_grid(spec)
     return _objective(shared, kind, n_grid), _forward(shared, kind, n_grid), _projection(shared, n_grid)
@@ -235,12 +240,11 @@ def _verify(params, flight: Flight, spec: SamplerSpec, margin: float, candidates
     if not len(candidates):
         return []
     pick = lambda d, idx: {k: jnp.asarray(np.asarray(v)[idx]) for k, v in d.items()}
-    fly = lambda s, draws: Summary.of(run_rollouts(_flight_scenarios(flight, s, draws), flight.gains))
     sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))(pick(params, candidates))
     lp = feasibility(sc)["budget_margin"]
-    twins = fly(spec, fault_free(params, candidates))
-    fine = fly(dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR), pick(params, candidates))
-    coarse = fly(spec, pick(params, candidates))
+    twins = fly_draws(flight, spec, fault_free(params, candidates))
+    fine = fly_draws(flight, dataclasses.replace(spec, dt=spec.dt / RESOLVE_FACTOR), pick(params, candidates))
+    coarse = fly_draws(flight, spec, pick(params, candidates))
     onset = first_onset({k: np.asarray(v)[candidates] for k, v in params.items()})
     out = []
     for j, i in enumerate(candidates):
@@ -353,6 +357,14 @@ def _budget_margins(n_grid: int):
     return jax.jit(jax.vmap(lambda sc: budget_margin(sc, n_grid)))
 
 
+def _flown_counterexamples(flight: Flight, spec: SamplerSpec, params, margin):
+    """``flight`` on the host draws ``params``: its Summary and the verified counterexamples among the
+    draws it lost after the first onset (``_verify``)."""
+    s = fly_draws(flight, spec, params)
+    hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params)))
+    return s, _verify(params, flight, spec, margin, hits)
+
+
 def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, pool=1, chunk=512, log=print):
     """Random search: ``budget`` forward rollouts of ``floor_draws`` (chunks of ``chunk`` from
     ``fold_in(key, chunk index)``): ``pool`` = 1, the sampler's draws with a fault and a margin ≥
@@ -365,12 +377,9 @@ def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, po
         n = int(min(chunk, budget - done))
         params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
         screening += seconds
-        s = Summary.of(run_rollouts(_flight_scenarios(flight, spec, params), flight.gains))
-        onset = first_onset(params)
-        hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= onset))
-        for record in _verify(params, flight, spec, margin, hits):
-            found.append({**record, "cost": done + record["index"] + 1})
-        began = onset <= spec.duration
+        s, records = _flown_counterexamples(flight, spec, params, margin)
+        found += [{**record, "cost": done + record["index"] + 1} for record in records]
+        began = first_onset(params) <= spec.duration
         robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
         best = min(best, float(np.min(robustness[began], initial=np.inf)))
         done, part = done + n, part + 1
@@ -378,6 +387,34 @@ def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, po
         log(f"  random {done}/{budget}: {len(found)} counterexamples")
     return {"method": "random" if pool == 1 else "random-floor", "cost_ratio": 1.0, "pool": pool,
             "screening_seconds": screening, "history": history, "counterexamples": found}
+
+
+def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, pool=1, chunk=512, log=print):
+    """``random_search`` for several flights on the same draws: each chunk of ``floor_draws`` is screened
+    once and flown by every flight, so the flights' counterexamples are paired draw by draw (the draws are
+    those ``random_search`` flies from the same ``key``, ``budget``, ``pool`` and ``chunk``). Returns per
+    flight label its record (``random_search``'s counterexamples, costs in the shared draws' order) and,
+    per label, whether each draw is a verified counterexample."""
+    labels = [f.label for f in flights]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"flights: labels must be distinct, got {labels}")
+    found = {label: [] for label in labels}
+    falsified = {label: np.zeros(int(budget), bool) for label in labels}
+    done, part, screening = 0, 0, 0.0
+    while done < budget:
+        n = int(min(chunk, budget - done))
+        params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
+        screening += seconds
+        for f in flights:
+            _, records = _flown_counterexamples(f, spec, params, margin)
+            found[f.label] += [{**r, "cost": done + r["index"] + 1} for r in records]
+            falsified[f.label][[done + r["index"] for r in records]] = True
+        done, part = done + n, part + 1
+        log(f"  paired random {done}/{budget}: " + ", ".join(f"{k} {len(v)}" for k, v in found.items()))
+    method = "random" if pool == 1 else "random-floor"
+    runs = {label: {"method": method, "cost_ratio": 1.0, "pool": pool, "screening_seconds": screening,
+                    "counterexamples": found[label]} for label in labels}
+    return {"runs": runs, "falsified": falsified}
 
 
 def _flat(z):
@@ -564,8 +601,7 @@ def cross_flights(records, flights, spec: SamplerSpec):
     if not draws:
         return {"n": 0, "kept": {}, "pairs": {}}
     params = {k: np.asarray([d[k] for d in draws]) for k in draws[0]}
-    kept = {f.label: np.asarray(Summary.of(run_rollouts(_flight_scenarios(f, spec, params), f.gains)).success)
-            for f in flights}
+    kept = {f.label: np.asarray(fly_draws(f, spec, params).success) for f in flights}
     labels = [f.label for f in flights]
     pairs = {f"{a} vs {b}": paired(kept[a], kept[b]) for i, a in enumerate(labels) for b in labels[i + 1:]}
     return {"n": len(draws), "kept": {k: v.tolist() for k, v in kept.items()}, "pairs": pairs}
