@@ -5,6 +5,9 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import uasnn_jax as u
@@ -72,3 +75,32 @@ def test_provenance_ignores_results_and_counts_untracked_files(tmp_path):
     report = with_provenance("# Title\nbody\n", {"git_revision": dirty})
     assert report.splitlines()[:3] == ["# Title", "", f"Source: revision `{head[:12]}` **with uncommitted changes** "
                                        "(the revision alone does not reproduce it)."]
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_paper_scenario_is_its_parts_assembled_eagerly(dtype):
+    """``paper_scenario`` assembles its Scenario in one compiled program; every leaf equals, bit for bit,
+    ``build_scenario`` run operation by operation on the same parts (B₀ included: compiled, r × d would
+    be fused into multiply-adds)."""
+    from uasnn_jax.control.envelope import paper_envelope
+    from uasnn_jax.control.trajectory import paper_trajectory
+    from uasnn_jax.physics.current import paper_current
+    from uasnn_jax.physics.thrusters import paper_fault
+    from uasnn_jax.sim.scenario import build_scenario
+
+    cases = [(("straight", "incipient", "table3", "tsppc"), {}),
+             (("spiral", "intermittent", "tf20", "ppc"), dict(u_max=85.0, faulty_thruster=5, current_amplitude=0.4)),
+             (("spiral", "abrupt", "table3", "tsppc_variant"),
+              dict(initial_error=(0.3, -0.2, 0.1, 0.1, 0.1, 0.1), dt=0.005, model_error=-0.1, duration=20.0))]
+    for (trajectory, fault, envelope, controller), kw in cases:
+        got = u.paper_scenario(trajectory, fault, envelope=envelope, controller=controller, dtype=dtype, **kw)
+        p = dict(u_max=60.0, current_amplitude=0.25, dt=0.01, model_error=0.2, faulty_thruster=0,
+                 initial_error=(-1.5, -1.5, -1.5, 1.5, 1.5, 1.5), duration=100.0) | kw
+        want = build_scenario(trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
+                              current=paper_current(p["current_amplitude"], dtype),
+                              fault=paper_fault(fault, p["faulty_thruster"], dtype), initial_error=p["initial_error"],
+                              n_steps=int(round(p["duration"] / p["dt"])), controller=controller,
+                              model_error=p["model_error"], u_max=p["u_max"], dt=p["dt"], dtype=dtype)
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(want)[0], jax.tree_util.tree_leaves(got)):
+            assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b)), jax.tree_util.keystr(path)

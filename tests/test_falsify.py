@@ -80,6 +80,30 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
             assert record["twin_max_ratio"] < 1
 
 
+@pytest.mark.slow
+def test_the_paired_random_search_is_each_flights_own_random_search():
+    """Several flights on the same screened draws: each flight's counterexamples (draw, cost, end) are
+    those of its own ``random_search`` from the same key, budget and pool, flown separately; the
+    per-draw flags mark exactly their costs. Short horizon, strong currents and the margin floor
+    lowered, so that there are counterexamples to compare."""
+    spec = u.SamplerSpec(duration=20.0, onset=(5.0, 15.0), current_amplitude=(0.3, 0.7))
+    flights = [Flight("paper", "tsppc", u.paper_gains()), Flight("soft", "tsppc", u.replace(u.paper_gains(),
+                                                                                             K1=u.paper_gains().K1 * 0.5))]
+    key, quiet = jax.random.PRNGKey(4), (lambda *_: None)
+    both = F.random_search_paired(flights, spec, key, budget=48, margin=-3.0, pool=2, chunk=32, log=quiet)
+    total = 0
+    for f in flights:
+        alone = F.random_search(f, spec, key, budget=48, margin=-3.0, pool=2, chunk=32, log=quiet)
+        got = both["runs"][f.label]["counterexamples"]
+        assert [(c["cost"], c["t_end"], c["draw"]) for c in got] == \
+            [(c["cost"], c["t_end"], c["draw"]) for c in alone["counterexamples"]]
+        assert np.flatnonzero(both["falsified"][f.label]).tolist() == [c["cost"] - 1 for c in got]
+        total += len(got)
+    assert total > 0
+    with pytest.raises(ValueError, match="labels must be distinct"):
+        F.random_search_paired([flights[0], flights[0]], spec, key, budget=4, log=quiet)
+
+
 def test_the_frontier_brackets_the_margin_where_counterexamples_stop(monkeypatch):
     """With an oracle search that finds a counterexample exactly when the required margin is at most
     0.13 (at margin 0.13 + (0.13 − m) / 2, halfway back to the edge), the bisection's bracket holds

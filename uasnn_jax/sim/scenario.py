@@ -6,6 +6,7 @@ directly and the Monte Carlo sampler calls it through ``jax.vmap``.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -151,14 +152,30 @@ def paper_scenario(
     check_choice("controller", controller, CONTROLLERS)
     check_faulty_thruster(faulty_thruster)
     n_steps = n_steps_of(duration, dt)
+    numbers = dict(u_max=u_max, current_amplitude=current_amplitude, dt=dt, model_error=model_error,
+                   faulty_thruster=faulty_thruster, initial_error=initial_error, eta0=eta0, nu0=nu0, sigma=sigma)
     dtype = dtype or jnp.result_type(float)
-    scenario = build_scenario(
-        trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
-        current=paper_current(current_amplitude, dtype), fault=paper_fault(fault, faulty_thruster, dtype),
-        initial_error=initial_error, n_steps=n_steps, controller=controller, model_error=model_error,
-        u_max=u_max, dt=dt, nu0=nu0, sigma=sigma, eta0=eta0, dtype=dtype)
+    # B₀ from ``thruster_matrix`` run eagerly, as the sampler's scenarios never have it: compiled into the
+    # assembly, XLA would fuse r × d into multiply-adds and move its entries by an ulp
+    numbers["B0"] = thruster_matrix(dtype=dtype)
+    scenario = _assemble_paper_scenario(numbers, trajectory=trajectory, fault=fault, envelope=envelope,
+                                        controller=controller, n_steps=n_steps, dtype=dtype)
     check_scenario(scenario)
     return scenario
+
+
+@functools.partial(jax.jit, static_argnames=("trajectory", "fault", "envelope", "controller", "n_steps", "dtype"))
+def _assemble_paper_scenario(numbers, *, trajectory, fault, envelope, controller, n_steps, dtype):
+    """``paper_scenario``'s Scenario from its named parts and its numbers, as one compiled program: run
+    eagerly, its few dozen jnp operations would each be dispatched (and, in a fresh process, compiled)
+    as a program of its own. The numbers are arguments, so every paper case of one shape shares it."""
+    n = numbers
+    scenario = build_scenario(
+        trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
+        current=paper_current(n["current_amplitude"], dtype), fault=paper_fault(fault, n["faulty_thruster"], dtype),
+        initial_error=n["initial_error"], n_steps=n_steps, controller=controller, model_error=n["model_error"],
+        u_max=n["u_max"], dt=n["dt"], nu0=n["nu0"], sigma=n["sigma"], eta0=n["eta0"], dtype=dtype)
+    return replace(scenario, B0=n["B0"])
 
 
 def stack_scenarios(scenarios):
