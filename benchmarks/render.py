@@ -39,6 +39,21 @@ def revisions_section(b) -> list:
     return lines + [""]
 
 
+def cold_start_section(b) -> list:
+    lines = ["## Start-up: a fresh process, empty and warm compilation cache", "",
+             f"{_source(b)}. Before `{b['revisions']['before']}`, after `{b['revisions']['after']}`; each command in a "
+             "fresh process, first with an empty compilation cache and then with the cache it filled, the trees "
+             "alternating, best of the rounds (`benchmarks/cold_start.py`). Wall times include Python's start and "
+             "JAX's import.", "",
+             "| command | cache | before (s) | after (s) | after / before |", "|---|---|---|---|---|"]
+    names = {"first_command": "`uasnn simulate --case straight --fault incipient`", "reproduce": "`uasnn reproduce --force`"}
+    for which, best in b["best"].items():
+        for key, label in (("empty_cache_s", "empty"), ("warm_cache_s", "warm")):
+            lo, hi = best["before"][key], best["after"][key]
+            lines.append(f"| {names.get(which, which)} | {label} | {lo:.1f} | {hi:.1f} | {hi / lo:.2f} |")
+    return lines + [""]
+
+
 def gradient_parts_section(b) -> list:
     best, compile_s = b["best_s"], b["compile_s"]
     fwd = best["forward rollout"]
@@ -137,6 +152,8 @@ def main():
         lines += throughput_section(b)
     if (b := _load("benchmarks_revisions.json")) is not None:
         lines += revisions_section(b)
+    if (b := _load("benchmarks_cold_start.json")) is not None:
+        lines += cold_start_section(b)
     for path in sorted(R.glob("benchmarks_gradient_parts*.json")):
         lines += gradient_parts_section(json.loads(path.read_text()))
     if (b := _load("backend_measurements.json")) is not None:

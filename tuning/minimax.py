@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import Flight, first_onset, floor_draws, gradient_search
+from uasnn_jax.studies import Flight, first_onset, floor_draws, fly_draws, gradient_search
 
 from .objective import OBJECTIVES
 from .params import Margins, from_gains, to_gains
@@ -94,8 +94,6 @@ def floor_round(flight: Flight, spec, key, mm: MinimaxConfig) -> dict:
     ``flight``; returns the ``mm.hard`` of lowest robustness among those whose fault began (the ones
     lost after the onset first: their R ≤ the envelope's), the smallest R and how many were lost after
     the onset (not verified: the round only chooses training draws)."""
-    from uasnn_jax.studies.falsify import fly_draws
-
     params, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
     s = fly_draws(flight, spec, params)
     onset = first_onset(params)
@@ -172,9 +170,8 @@ def adversary_rates(flights, spec, margin, pool, seeds, budget=EVAL_BUDGET, firs
     falsified with its interval, counterexamples, distinct ones), the counterexamples per draw with
     their Wilson interval, and every pair's McNemar table on the draws (a draw "kept" where it is not a
     verified counterexample)."""
-    from uasnn_jax.analysis.statistics import paired, rate
-    from uasnn_jax.studies import random_search_paired
-    from uasnn_jax.studies.falsify import summarise
+    from uasnn_jax.analysis import paired, rate
+    from uasnn_jax.studies import random_search_paired, summarise
 
     labels = [f.label for f in flights]
     runs, falsified, screening = {k: [] for k in labels}, {k: [] for k in labels}, 0.0

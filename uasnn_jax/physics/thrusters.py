@@ -10,6 +10,7 @@ incipient, intermittent and abrupt faults on different thrusters together.
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import jax.numpy as jnp
@@ -104,6 +105,15 @@ def fault_slot(kind, thruster, onset, severity, ramp=0.0, amplitude=0.0, on_time
         off_time=jnp.where(is_("intermittent"), f(off_time), zero),
         permanent_after=jnp.where(is_("intermittent"), f(permanent_after), f(math.inf) * one),
     )
+
+
+def paper_fault_parameters(name) -> dict:
+    """Every keyword parameter of ``fault_slot`` for the paper's fault ``name`` (``PAPER_FAULT_PARAMETERS``
+    over ``fault_slot``'s defaults): one structure for every fault type, so a program that takes them as
+    data serves all four."""
+    defaults = {k: p.default for k, p in inspect.signature(fault_slot).parameters.items()
+                if p.default is not inspect.Parameter.empty and k != "dtype"}
+    return {**defaults, **PAPER_FAULT_PARAMETERS[name]}
 
 
 def fault_profile(*slots) -> FaultProfile:

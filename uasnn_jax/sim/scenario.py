@@ -18,8 +18,8 @@ from ..control.controller import CONTROLLERS, SIGMA
 from ..control.envelope import ENVELOPE_PRESETS, Envelope, paper_envelope
 from ..control.trajectory import PAPER_TRAJECTORIES, Trajectory, desired_pose, paper_trajectory
 from ..physics.current import FEASIBLE_AMPLITUDE, OceanCurrent, paper_current
-from ..physics.thrusters import (N_THRUSTERS, PAPER_FAULT_PARAMETERS, U_MAX, FaultProfile, paper_fault,
-                                 thruster_matrix)
+from ..physics.thrusters import (FAULT_TYPES, N_THRUSTERS, PAPER_FAULT_PARAMETERS, U_MAX, FaultProfile, fault_profile,
+                                 fault_slot, paper_fault_parameters, thruster_matrix)
 from ..physics.vehicle import VehicleParams, nominal_vehicle, perturb
 
 PAPER_MODEL_ERROR = 0.2  # Δ: the truth model is the nominal one × 1.2
@@ -152,30 +152,33 @@ def paper_scenario(
     check_choice("controller", controller, CONTROLLERS)
     check_faulty_thruster(faulty_thruster)
     n_steps = n_steps_of(duration, dt)
+    dtype = dtype or jnp.result_type(float)
+    parts = dict(trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
+                 fault_kind=FAULT_TYPES.index(fault), fault_parameters=paper_fault_parameters(fault),
+                 # B₀ from ``thruster_matrix`` run eagerly, as the sampler's scenarios never have it: compiled
+                 # into the assembly, XLA would fuse r × d into multiply-adds and move entries by an ulp
+                 B0=thruster_matrix(dtype=dtype))
     numbers = dict(u_max=u_max, current_amplitude=current_amplitude, dt=dt, model_error=model_error,
                    faulty_thruster=faulty_thruster, initial_error=initial_error, eta0=eta0, nu0=nu0, sigma=sigma)
-    dtype = dtype or jnp.result_type(float)
-    # B₀ from ``thruster_matrix`` run eagerly, as the sampler's scenarios never have it: compiled into the
-    # assembly, XLA would fuse r × d into multiply-adds and move its entries by an ulp
-    numbers["B0"] = thruster_matrix(dtype=dtype)
-    scenario = _assemble_paper_scenario(numbers, trajectory=trajectory, fault=fault, envelope=envelope,
-                                        controller=controller, n_steps=n_steps, dtype=dtype)
+    scenario = _assemble_paper_scenario(parts, numbers, controller=controller, n_steps=n_steps, dtype=dtype)
     check_scenario(scenario)
     return scenario
 
 
-@functools.partial(jax.jit, static_argnames=("trajectory", "fault", "envelope", "controller", "n_steps", "dtype"))
-def _assemble_paper_scenario(numbers, *, trajectory, fault, envelope, controller, n_steps, dtype):
-    """``paper_scenario``'s Scenario from its named parts and its numbers, as one compiled program: run
-    eagerly, its few dozen jnp operations would each be dispatched (and, in a fresh process, compiled)
-    as a program of its own. The numbers are arguments, so every paper case of one shape shares it."""
+@functools.partial(jax.jit, static_argnames=("controller", "n_steps", "dtype"))
+def _assemble_paper_scenario(parts, numbers, *, controller, n_steps, dtype):
+    """``paper_scenario``'s Scenario from its parts and numbers, as one compiled program: run eagerly, its
+    few dozen jnp operations would each be dispatched (and, in a fresh process, compiled) as a program of
+    its own. The trajectory, envelope, fault type and numbers are data, so every paper case of one
+    controller and horizon shares the program."""
     n = numbers
+    fault = fault_profile(fault_slot(parts["fault_kind"], n["faulty_thruster"], dtype=dtype, **parts["fault_parameters"]))
     scenario = build_scenario(
-        trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
-        current=paper_current(n["current_amplitude"], dtype), fault=paper_fault(fault, n["faulty_thruster"], dtype),
-        initial_error=n["initial_error"], n_steps=n_steps, controller=controller, model_error=n["model_error"],
-        u_max=n["u_max"], dt=n["dt"], nu0=n["nu0"], sigma=n["sigma"], eta0=n["eta0"], dtype=dtype)
-    return replace(scenario, B0=n["B0"])
+        trajectory=parts["trajectory"], envelope=parts["envelope"], current=paper_current(n["current_amplitude"], dtype),
+        fault=fault, initial_error=n["initial_error"], n_steps=n_steps, controller=controller,
+        model_error=n["model_error"], u_max=n["u_max"], dt=n["dt"], nu0=n["nu0"], sigma=n["sigma"], eta0=n["eta0"],
+        dtype=dtype)
+    return replace(scenario, B0=parts["B0"])
 
 
 def stack_scenarios(scenarios):
