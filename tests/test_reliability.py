@@ -3,6 +3,9 @@ error path in the CLI, an honest --resume."""
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -149,8 +152,6 @@ def test_ctrl_c_through_the_cli_keeps_previous_results(tmp_path):
     """SIGINT in the middle of a run: exit code 130, one line on stderr, the previous results
     byte for byte, no temporary folder beside them."""
     import signal
-    import subprocess
-    import sys
 
     out = tmp_path / "mc"
     out.mkdir()
@@ -176,8 +177,6 @@ def test_an_interrupt_that_native_code_swallowed_still_keeps_previous_results(tm
     """A SIGINT whose KeyboardInterrupt is caught on its way (as JAX's callbacks and worker threads
     can drop it) still keeps the result folder from being committed: the handler of
     ``runtime.record_interrupts`` remembers it. In a child process (the flag is process-wide)."""
-    import subprocess
-    import sys
     import textwrap
 
     script = textwrap.dedent(f"""
@@ -265,10 +264,6 @@ def test_compilation_cache_persists_programs_and_can_be_turned_off(tmp_path):
     """configure_compilation_cache (the CLI calls it) points JAX's persistent cache at
     UASNN_COMPILATION_CACHE, so a compiled program is written there and a second process loads it
     instead of compiling (JAX's own cache-hit event); ``off`` leaves it off."""
-    import os
-    import subprocess
-    import sys
-
     script = (
         "import jax, uasnn_jax as u\n"
         "from jax._src import monitoring\n"
@@ -303,8 +298,6 @@ def test_a_device_may_wait_minutes_for_the_others_at_a_collective():
     XLA:CPU's defaults abort the process after a 60 s wait there (checked: exit by SIGABRT); with
     configure_cpu's flags the sum waits, without the "may be stuck" log. In a child process (the
     flags are process-wide); a host callback makes device 0 arrive 65 s late."""
-    import subprocess
-    import sys
 
     script = (
         "import time, numpy as np, uasnn_jax as u\n"
@@ -322,3 +315,15 @@ def test_a_device_may_wait_minutes_for_the_others_at_a_collective():
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "1.0"  # 0 + 1
     assert "may be stuck" not in done.stderr
+
+
+@pytest.mark.slow
+def test_a_refused_step_size_exits_cleanly_while_the_rollout_compiles():
+    """The rollout's program compiles in a thread while the start check runs; when the check refuses
+    the inputs, the process prints its one line and exits with 2 once that compilation is done —
+    never aborted by XLA torn down under a running compilation."""
+    proc = subprocess.run([sys.executable, "-m", "uasnn_jax", "simulate", "--dt", "1.0", "--duration", "10"],
+                          capture_output=True, text=True, env={**os.environ, "UASNN_COMPILATION_CACHE": "off"},
+                          timeout=600)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()] and "makes RK4 unstable" in proc.stderr

@@ -79,7 +79,9 @@ def _checked_call(jitted, scenario, gains, *args, **static):
         except Exception:  # noqa: BLE001 — the call below compiles again and raises it where the user sees it
             pass
 
-    ahead = threading.Thread(target=compile_ahead, name="uasnn-compile-ahead", daemon=True)
+    # not a daemon: were the check to refuse the inputs, the interpreter waits for the compilation at exit
+    # (the refusal is printed first) instead of tearing XLA down under it, which aborts the process
+    ahead = threading.Thread(target=compile_ahead, name="uasnn-compile-ahead")
     ahead.start()
     check_step_size(scenario, gains)
     ahead.join()

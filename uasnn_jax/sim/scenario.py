@@ -155,8 +155,8 @@ def paper_scenario(
     dtype = dtype or jnp.result_type(float)
     parts = dict(trajectory=paper_trajectory(trajectory, dtype), envelope=paper_envelope(envelope, dtype=dtype),
                  fault_kind=FAULT_TYPES.index(fault), fault_parameters=paper_fault_parameters(fault),
-                 # B₀ from ``thruster_matrix`` run eagerly, as the sampler's scenarios never have it: compiled
-                 # into the assembly, XLA would fuse r × d into multiply-adds and move entries by an ulp
+                 # B₀ from ``thruster_matrix`` run op by op: compiled into the assembly, XLA would fuse r × d
+                 # into multiply-adds, an ulp away from the eagerly built scenario
                  B0=thruster_matrix(dtype=dtype))
     numbers = dict(u_max=u_max, current_amplitude=current_amplitude, dt=dt, model_error=model_error,
                    faulty_thruster=faulty_thruster, initial_error=initial_error, eta0=eta0, nu0=nu0, sigma=sigma)
