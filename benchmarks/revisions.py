@@ -115,6 +115,11 @@ def main():
     args = ap.parse_args()
     out = output_path(args)
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
+    from uasnn_jax.output.records import run_metadata, write_json
+
+    # the revisions and the time before anything runs: the trees measured, not the trees at the end
+    started = run_metadata(f"python benchmarks/revisions.py --before {args.before} --rounds {args.rounds}",
+                           revisions={side: _revision(tree) for side, tree in trees.items()})
     runs = {which: {side: [] for side in trees} for which in args.only}
     for r in range(args.rounds):
         for which in args.only:
@@ -123,12 +128,7 @@ def main():
                 print(f"round {r + 1} {which} {side}: {runs[which][side][-1]}", flush=True)
     best = {which: {side: min(rs, key=lambda x: x["run_s"]) for side, rs in sides.items()}
             for which, sides in runs.items()}
-
-    from uasnn_jax.output.records import run_metadata, write_json
-
-    result = run_metadata(f"python benchmarks/revisions.py --before {args.before} --rounds {args.rounds}",
-                          revisions={side: _revision(tree) for side, tree in trees.items()}, runs=runs, best=best)
-    write_json(out, result)
+    write_json(out, {**started, "runs": runs, "best": best})
     print(f"wrote {out} (python benchmarks/render.py → docs/performance.md)")
 
 

@@ -48,7 +48,7 @@ EVAL_KEY = 3  # the evaluation seed's fold, ``run_falsification``'s for random-f
 
 @dataclasses.dataclass(frozen=True)
 class MinimaxConfig:
-    rounds: int = 6
+    rounds: int = 8
     steps: int = 10  # tuner steps per round
     learning_rate: float = 0.02
     clip: float = 1.0

@@ -615,7 +615,7 @@ def _minimax_parser(sub):
     x = sub.add_parser("minimax", help="tune TSPPC's gains against the falsifier (rounds of search and tuning)")
     x.add_argument("--start", default="results/tuning/tuned_gains.json",
                    help="the TSPPC gains file to start from (default results/tuning/tuned_gains.json)")
-    x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 6)")
+    x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 8)")
     x.add_argument("--steps", type=_positive_int, help="tuner steps per round (default 10)")
     x.add_argument("--adversary", choices=["random-floor", "gradient"],
                    help="the falsifier's method in the rounds (default random-floor)")
