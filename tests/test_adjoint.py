@@ -5,6 +5,7 @@ it."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from uasnn_jax.sim.adjoint import rk4_step_adjoint
 from uasnn_jax.sim.integrator import rk4_step
@@ -106,11 +107,9 @@ def test_forward_step_gradient_equals_jax_reverse_mode_of_the_plain_step():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
 
 
-def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
-    """Every input at once (time, state, step, table, parameters), and each alone: the backward pass
-    differentiates only the inputs that carry a tangent, so each subset is its own program."""
+def _gradients_agree(argnum_sets):
     args = inputs()
-    for argnums in ((0, 1, 2, 3, 4), (1,), (2,), (3,), (4,)):
+    for argnums in argnum_sets:
         want = jax.grad(lambda *a: loss(plain_step, *a), argnums=argnums, allow_int=True)(*args)
         got = jax.grad(lambda *a: loss(adjoint_step, *a), argnums=argnums, allow_int=True)(*args)
         for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
@@ -118,6 +117,18 @@ def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
                 continue
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-11, atol=1e-13 * float(np.max(np.abs(a))))
             assert np.any(np.asarray(a) != 0)
+
+
+def test_gradient_equals_jax_reverse_mode_of_the_plain_step():
+    """Every input at once (time, state, step, table, parameters)."""
+    _gradients_agree([(0, 1, 2, 3, 4)])
+
+
+@pytest.mark.slow
+def test_gradient_of_each_input_alone_equals_jax_reverse_mode():
+    """Each input alone: the backward pass differentiates only the inputs that carry a tangent, so each
+    subset is its own program."""
+    _gradients_agree([(1,), (2,), (3,), (4,)])
 
 
 def test_one_scenario_without_a_batch_axis():

@@ -22,6 +22,7 @@ def _one_error_line(capsys):
     return err
 
 
+@pytest.mark.slow  # two fresh processes compiling a Monte Carlo: the lock itself is tested in-process below
 def test_two_runs_into_one_folder_cannot_both_succeed(tmp_path):
     """Two montecarlo runs started together into one --out: one writes, the other exits 2 with one
     line before computing; the folder holds the winner's run and no lock is left behind."""

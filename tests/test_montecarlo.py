@@ -184,6 +184,11 @@ def test_tiny_cli_run(tmp_path):
     assert data["budget_margin"].shape == (6,) and data["worst_k"].shape == (6, 8)
     assert set(np.unique(data["tsppc/fine_success"])) <= {-1, 0, 1}
     assert data["param_current_amplitude"].max() <= 0.5
+    # no fault of these draws starts within the short horizon (onsets from 20 s): none is counted as tolerated
+    faulty = int(np.sum(data["param_fault_type"] > 0))
+    assert ts["faults_never_started"] == faulty > 0
+    assert all(ts["within_budget"]["success_by_fault_type"][t]["n"] == 0 for t in u.physics.FAULT_TYPES[1:])
+    assert "begin only after the horizon" in (out / "report.md").read_text()
 
 
 def test_bad_sampler_spec_and_cli_values():
