@@ -318,10 +318,9 @@ def test_a_device_may_wait_minutes_for_the_others_at_a_collective():
 
 
 @pytest.mark.slow
-def test_a_refused_step_size_exits_cleanly_while_the_rollout_compiles():
-    """The rollout's program compiles in a thread while the start check runs; when the check refuses
-    the inputs, the process prints its one line and exits with 2 once that compilation is done —
-    never aborted by XLA torn down under a running compilation."""
+def test_a_refused_step_size_exits_cleanly_from_a_fresh_process():
+    """A fresh process whose start check refuses the step prints one line and exits with 2 (the
+    in-process CLI tests cannot see an abort at the interpreter's exit)."""
     proc = subprocess.run([sys.executable, "-m", "uasnn_jax", "simulate", "--dt", "1.0", "--duration", "10"],
                           capture_output=True, text=True, env={**os.environ, "UASNN_COMPILATION_CACHE": "off"},
                           timeout=600)

@@ -9,8 +9,6 @@ later steps hold the last valid state (``events``).
 
 from __future__ import annotations
 
-import threading
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +20,7 @@ from .closed_loop import loop_constants
 from .metrics import OBSERVER_T0, SETTLE_BY, SETTLE_TOL, MetricsConfig
 from .scan import ADJOINTS, Rollout, RolloutOptions, rollout
 from .signals import Sharing
-from .validation import check_gains, check_scenario, is_concrete
+from .validation import check_gains, check_scenario
 
 
 def _positive_divisor(name, k, n):
@@ -64,30 +62,6 @@ _rollout_jit = jax.jit(_rollout_one, static_argnames=("options",))
 _rollout_batch_jit = jax.jit(rollout_batch_on, static_argnames=("options", "sharing", "mesh"))
 
 
-def _checked_call(jitted, scenario, gains, *args, **static):
-    """``check_step_size`` on the concrete inputs, then ``jitted(scenario, gains, *args, **static)``.
-    The start check compiles and runs a program of its own, so the rollout's program is compiled
-    meanwhile, in a background thread: the user waits for the longer of the two compilations, not for
-    their sum, and nothing runs before the check has passed. The call reuses that executable (JAX
-    keeps it with the lowered program); an error of the compilation is the call's to raise."""
-    if not is_concrete((scenario, gains)):
-        return jitted(scenario, gains, *args, **static)
-
-    def compile_ahead():
-        try:
-            jitted.lower(scenario, gains, *args, **static).compile()
-        except Exception:  # noqa: BLE001 — the call below compiles again and raises it where the user sees it
-            pass
-
-    # not a daemon: were the check to refuse the inputs, the interpreter waits for the compilation at exit
-    # (the refusal is printed first) instead of tearing XLA down under it, which aborts the process
-    ahead = threading.Thread(target=compile_ahead, name="uasnn-compile-ahead")
-    ahead.start()
-    check_step_size(scenario, gains)
-    ahead.join()
-    return jitted(scenario, gains, *args, **static)
-
-
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="autodiff", checkpoint_every=None,
              mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
     """Roll out the closed loop of one ``scenario`` under ``gains`` (pure; jit/vmap/grad-able).
@@ -108,7 +82,8 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="auto
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenario, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenario, gains, save_every, metrics_only)
-    return _checked_call(_rollout_jit, scenario, gains, cfg, options=options)
+    check_step_size(scenario, gains)
+    return _rollout_jit(scenario, gains, cfg, options)
 
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoint="autodiff",
@@ -132,8 +107,9 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoin
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, gains, save_every, metrics_only)
-    return _checked_call(_rollout_batch_jit, scenarios, gains, cfg, options=options, sharing=Sharing.detect(scenarios),
-                         mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
+    check_step_size(scenarios, gains)
+    return _rollout_batch_jit(scenarios, gains, cfg, options, sharing=Sharing.detect(scenarios),
+                              mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
 
 
 def rollout_batch_unchecked(scenarios, gains, *, sharing=Sharing(), mesh=None, mu2=MU2, settle_tol=SETTLE_TOL,

@@ -25,7 +25,8 @@ counterexamples live near the floor, where the envelope has the least thrust to 
 All are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward
 pass; screening by the margin computes no rollout and is reported in seconds.
 ``frontier`` bisects over the required margin m for one fault type; ``cross_flights`` flies every
-counterexample by every controller.
+counterexample by every controller; ``random_search_paired`` flies the same screened draws by several
+controllers or gain sets, so that their counterexamples pair draw by draw.
 """
 
 from __future__ import annotations
