@@ -226,6 +226,7 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     assert g != 0.0 and abs(g - fd) <= 1e-5 * max(1.0, abs(fd)), (g, fd)
 
 
+@pytest.mark.slow  # compiles the margin program of its own horizon
 def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws():
     """floor_draws(key, 4, spec, m, pool=3) against a recount with the numpy LP: among the first 12
     sampler draws with a fault and an LP margin ≥ m, the 4 of the smallest margin, in draw order."""
@@ -244,6 +245,7 @@ def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws
         F.floor_draws(jax.random.PRNGKey(4), 4, spec, pool=0)
 
 
+@pytest.mark.slow  # compiles the margin program of its own horizon
 def test_the_projection_keeps_the_longest_step_within_the_margin():
     """From within-margin starts, a step that pushes every severity and current up: the projected
     iterate is z + α·step for the largest α of BACKTRACK whose numpy-LP margin is ≥ m (α = 0 when
