@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from revisions import _revision  # noqa: E402
+from revisions import started_record  # noqa: E402
 from throughput import output_arguments, output_path  # noqa: E402
 
 COMMANDS = {
@@ -66,11 +66,7 @@ def main():
     args = ap.parse_args()
     out = output_path(args)
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
-    from uasnn_jax.output.records import run_metadata, write_json
-
-    # the revisions and the time before anything runs: the trees measured, not the trees at the end
-    started = run_metadata(f"python benchmarks/cold_start.py --before {args.before} --rounds {args.rounds}",
-                           revisions={side: _revision(tree) for side, tree in trees.items()})
+    started = started_record(f"python benchmarks/cold_start.py --before {args.before} --rounds {args.rounds}", trees)
     runs = {which: {side: [] for side in trees} for which in COMMANDS}
     for r in range(args.rounds):
         for which in COMMANDS:
@@ -79,6 +75,8 @@ def main():
                 print(f"round {r + 1} {which} {side}: {runs[which][side][-1]}", flush=True)
     best = {which: {side: {k: min(run[k] for run in rs) for k in rs[0]} for side, rs in sides.items()}
             for which, sides in runs.items()}
+    from uasnn_jax.output.records import write_json
+
     write_json(out, {**started, "runs": runs, "best": best})
     print(f"wrote {out} (python benchmarks/render.py → docs/performance.md)")
 

@@ -105,6 +105,14 @@ def _revision(tree: Path) -> str:
     return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+def started_record(command, trees) -> dict:
+    """``run_metadata`` with each tree's revision, taken before anything runs: the trees measured, not
+    the trees as they are when the run ends."""
+    from uasnn_jax.output.records import run_metadata
+
+    return run_metadata(command, revisions={side: _revision(tree) for side, tree in trees.items()})
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--before", type=Path, required=True)
@@ -115,11 +123,7 @@ def main():
     args = ap.parse_args()
     out = output_path(args)
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
-    from uasnn_jax.output.records import run_metadata, write_json
-
-    # the revisions and the time before anything runs: the trees measured, not the trees at the end
-    started = run_metadata(f"python benchmarks/revisions.py --before {args.before} --rounds {args.rounds}",
-                           revisions={side: _revision(tree) for side, tree in trees.items()})
+    started = started_record(f"python benchmarks/revisions.py --before {args.before} --rounds {args.rounds}", trees)
     runs = {which: {side: [] for side in trees} for which in args.only}
     for r in range(args.rounds):
         for which in args.only:
@@ -128,6 +132,8 @@ def main():
                 print(f"round {r + 1} {which} {side}: {runs[which][side][-1]}", flush=True)
     best = {which: {side: min(rs, key=lambda x: x["run_s"]) for side, rs in sides.items()}
             for which, sides in runs.items()}
+    from uasnn_jax.output.records import write_json
+
     write_json(out, {**started, "runs": runs, "best": best})
     print(f"wrote {out} (python benchmarks/render.py → docs/performance.md)")
 

@@ -83,7 +83,7 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
 @pytest.mark.slow
 def test_the_paired_random_search_is_each_flights_own_random_search():
     """Several flights on the same screened draws: each flight's counterexamples (draw, cost, end) are
-    those of its own ``random_search`` from the same key, budget and pool, flown separately; the
+    those of its own ``random_search`` from the same key, budget and pool, flown alone; the
     per-draw flags mark exactly their costs. Short horizon, strong currents and the margin floor
     lowered, so that there are counterexamples to compare."""
     spec = u.SamplerSpec(duration=20.0, onset=(5.0, 15.0), current_amplitude=(0.3, 0.7))

@@ -247,7 +247,8 @@ def _markdown(r, mm: MinimaxConfig) -> str:
              f"draws added to the adversarial draws, then {mm.steps} tuner steps on fresh within-budget draws plus the "
              f"last {mm.adversarial} adversarial draws. (26)'s static conditions hold by construction (tuning/params.py).",
              "", "## Rounds", "",
-             "| round | adversary's min R | lost after the onset (not verified) | tuner loss (first → last) |",
+             f"| round | adversary's min R | lost after the onset ({'not verified' if mm.adversary == 'random-floor' else 'verified'}) "
+             "| tuner loss (first → last) |",
              "|---|---|---|---|"]
     lines += [f"| {h['round'] + 1} | {h['adversary_min_robustness']:.4f} | {h['adversary_lost_after_onset']} | "
               f"{h['loss_first']:.4f} → {h['loss_last']:.4f} |" for h in r["history"]]

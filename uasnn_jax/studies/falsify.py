@@ -358,14 +358,6 @@ def _budget_margins(n_grid: int):
     return jax.jit(jax.vmap(lambda sc: budget_margin(sc, n_grid)))
 
 
-def _flown_counterexamples(flight: Flight, spec: SamplerSpec, params, margin):
-    """``flight`` on the host draws ``params``: its Summary and the verified counterexamples among the
-    draws it lost after the first onset (``_verify``)."""
-    s = fly_draws(flight, spec, params)
-    hits = np.flatnonzero(~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params)))
-    return s, _verify(params, flight, spec, margin, hits)
-
-
 def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, pool=1, chunk=512, log=print):
     """Random search: ``budget`` forward rollouts of ``floor_draws`` (chunks of ``chunk`` from
     ``fold_in(key, chunk index)``): ``pool`` = 1, the sampler's draws with a fault and a margin ≥
@@ -373,48 +365,41 @@ def random_search(flight: Flight, spec: SamplerSpec, key, budget, margin=0.0, po
     them (the ``random-floor`` ablation: the gradient's start screening without the gradient). Each
     candidate is verified as the gradient's are. Its history: after each chunk, the smallest R so far
     among the draws whose fault began."""
-    found, done, part, history, best, screening = [], 0, 0, [], np.inf, 0.0
-    while done < budget:
-        n = int(min(chunk, budget - done))
-        params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
-        screening += seconds
-        s, records = _flown_counterexamples(flight, spec, params, margin)
-        found += [{**record, "cost": done + record["index"] + 1} for record in records]
-        began = first_onset(params) <= spec.duration
-        robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
-        best = min(best, float(np.min(robustness[began], initial=np.inf)))
-        done, part = done + n, part + 1
-        history.append({"cost": done, "min_robustness": best, "counterexamples": len(found)})
-        log(f"  random {done}/{budget}: {len(found)} counterexamples")
-    return {"method": "random" if pool == 1 else "random-floor", "cost_ratio": 1.0, "pool": pool,
-            "screening_seconds": screening, "history": history, "counterexamples": found}
+    return random_search_paired([flight], spec, key, budget, margin, pool, chunk, log)["runs"][flight.label]
 
 
 def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, pool=1, chunk=512, log=print):
     """``random_search`` for several flights on the same draws: each chunk of ``floor_draws`` is screened
-    once and flown by every flight, so the flights' counterexamples are paired draw by draw (the draws are
-    those ``random_search`` flies from the same ``key``, ``budget``, ``pool`` and ``chunk``). Returns per
-    flight label its record (``random_search``'s counterexamples, costs in the shared draws' order) and,
-    per label, whether each draw is a verified counterexample."""
+    once and flown by every flight, so the flights' counterexamples are paired draw by draw. Returns per
+    flight label its ``random_search`` record, and per label whether each draw is a verified
+    counterexample."""
     labels = [f.label for f in flights]
     if len(set(labels)) != len(labels):
         raise ValueError(f"flights: labels must be distinct, got {labels}")
-    found = {label: [] for label in labels}
+    found, history = {label: [] for label in labels}, {label: [] for label in labels}
+    best = {label: np.inf for label in labels}
     falsified = {label: np.zeros(int(budget), bool) for label in labels}
     done, part, screening = 0, 0, 0.0
     while done < budget:
         n = int(min(chunk, budget - done))
         params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
         screening += seconds
+        began = first_onset(params) <= spec.duration
         for f in flights:
-            _, records = _flown_counterexamples(f, spec, params, margin)
+            s = fly_draws(f, spec, params)
+            lost = ~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params))
+            records = _verify(params, f, spec, margin, np.flatnonzero(lost))
             found[f.label] += [{**r, "cost": done + r["index"] + 1} for r in records]
             falsified[f.label][[done + r["index"] for r in records]] = True
+            robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
+            best[f.label] = min(best[f.label], float(np.min(robustness[began], initial=np.inf)))
+            history[f.label].append({"cost": done + n, "min_robustness": best[f.label],
+                                     "counterexamples": len(found[f.label])})
         done, part = done + n, part + 1
-        log(f"  paired random {done}/{budget}: " + ", ".join(f"{k} {len(v)}" for k, v in found.items()))
+        log(f"  random {done}/{budget}: " + ", ".join(f"{k} {len(v)} counterexamples" for k, v in found.items()))
     method = "random" if pool == 1 else "random-floor"
     runs = {label: {"method": method, "cost_ratio": 1.0, "pool": pool, "screening_seconds": screening,
-                    "counterexamples": found[label]} for label in labels}
+                    "history": history[label], "counterexamples": found[label]} for label in labels}
     return {"runs": runs, "falsified": falsified}
 
 
