@@ -8,7 +8,8 @@ import pytest
 from uasnn_jax import paper_gains, paper_scenario, simulate
 from uasnn_jax.physics import kinematics
 from uasnn_jax.sim.closed_loop import LoopState, closed_loop_rhs, loop_constants
-from uasnn_jax.control.controller import ObserverState, apply_input_matrix, auxiliary_update, input_matrix
+from uasnn_jax.control.controller import (ObserverState, apply_input_matrix, auxiliary_update, input_matrix,
+                                         input_matrix_norm2)
 from uasnn_jax.physics.kinematics import attitude
 from uasnn_jax.physics.vehicle import mass_matrix
 
@@ -59,6 +60,22 @@ def test_allocation_inverts_H():
         u = const.B0_pinv @ (const.m0 * jnp.linalg.solve(kinematics(eta), w))
         np.testing.assert_allclose(np.asarray(apply_input_matrix(sc.B0, const.m0, attitude(eta), u)), np.asarray(w),
                                    atol=1e-9)
+
+
+def test_input_matrix_norm_without_forming_H():
+    """‖H‖²_F from the attitude and M₀⁻¹B₀ alone equals that of the dense J M₀⁻¹ B₀, at attitudes far from
+    level (R's orthogonality is what removes it), one scenario and a batch-last batch."""
+    sc = paper_scenario("straight", "none", current_amplitude=0.25, duration=1.0)
+    m0 = loop_constants(sc).m0
+    rng = np.random.default_rng(3)
+    etas = np.concatenate([rng.normal(size=(5, 3)), rng.uniform(-1.4, 1.4, size=(5, 3))], axis=1)
+    Minv_B0 = np.linalg.inv(np.asarray(mass_matrix(sc.nominal))) @ np.asarray(sc.B0)
+    dense = [np.sum((np.asarray(kinematics(jnp.asarray(eta))) @ Minv_B0) ** 2) for eta in etas]
+    for eta, want in zip(etas, dense):
+        np.testing.assert_allclose(float(input_matrix_norm2(sc.B0, m0, attitude(jnp.asarray(eta)))), want, rtol=1e-13)
+    B0_batch, m0_batch = jnp.asarray(sc.B0)[..., None] * jnp.ones(5), m0[:, None] * jnp.ones(5)
+    batch = input_matrix_norm2(B0_batch, m0_batch, attitude(jnp.asarray(etas.T)))
+    np.testing.assert_allclose(np.asarray(batch), dense, rtol=1e-13)
 
 
 @pytest.mark.parametrize("trajectory,fault", [("straight", "incipient"), ("spiral", "abrupt")])

@@ -60,6 +60,18 @@ def apply_input_matrix(B0, m0, att, u):
     return att.J_apply(matvec(B0, u) / m0)
 
 
+def input_matrix_norm2(B0, m0, att):
+    """‖H‖²_F without forming H: with X = M₀⁻¹B₀ split into its force rows X₁ and moment rows X₂,
+    ‖H‖²_F = ‖R X₁‖²_F + ‖T X₂‖²_F = ‖X₁‖²_F + Σ_kl (TᵀT)_kl (X₂X₂ᵀ)_kl (R is orthogonal). One number
+    per scenario from the attitude's six sines and cosines, where the 6×8 H repeats them 48 times."""
+    X = B0 / m0[:, None]
+    X1, X2 = X[:3], X[3:]
+    T = att.T
+    TtT = jnp.sum(T[:, :, None] * T[:, None, :], axis=0)  # (3, 3, *batch)
+    G = jnp.sum(X2[:, None] * X2[None, :], axis=2)  # X₂X₂ᵀ, (3, 3, *batch)
+    return jnp.sum(X1**2, axis=(0, 1)) + jnp.sum(TtT * G, axis=(0, 1))
+
+
 def observer_estimate(gains, z_D, s, I_s):
     """(24) D̂ = z_D + K₁ s + P ∫s."""
     return z_D + gains.K1 * s + gains.P * I_s
@@ -84,11 +96,16 @@ def auxiliary_update(z_a, H, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
     ‖z_a‖ < σ:  unchanged (the paper), or z_a ← z_a − dt HΔu (the documented variant).
     ‖H‖ is the Frobenius norm. H, Δu, z_a are taken at the start of the step.
     """
+    return auxiliary_step(z_a, matvec(H, delta_u), jnp.sum(H**2, axis=(0, 1)), delta_u, K3, sigma, dt, aux_enabled,
+                          aux_variant)
+
+
+def auxiliary_step(z_a, H_du, H_norm2, delta_u, K3, sigma, dt, aux_enabled, aux_variant):
+    """``auxiliary_update`` from H Δu and ‖H‖²_F (``apply_input_matrix``, ``input_matrix_norm2``)."""
     norm2 = jnp.sum(z_a**2, axis=0)
     active = norm2 >= sigma**2
     safe_norm2 = jnp.where(active, norm2, 1.0)
-    H_du = matvec(H, delta_u)
-    c = jnp.sum(H**2, axis=(0, 1)) * jnp.sum(delta_u**2, axis=0) / (2.0 * safe_norm2)
+    c = H_norm2 * jnp.sum(delta_u**2, axis=0) / (2.0 * safe_norm2)
     implicit = (z_a - dt * H_du) / (1.0 + dt * (K3 + c))
     below = jnp.where(aux_variant, z_a - dt * H_du, z_a)
     updated = jnp.where(active, implicit, below)
@@ -172,8 +189,9 @@ class PrescribedPerformance(Controller):
     def advance(self, state, plant, command, model, dt):
         """(23) with H, Δu = u − u_c and z_a at the step's start."""
         delta_u = command.u - saturate(command.u, model.u_max)
-        return auxiliary_update(state.held, input_matrix(model.B0, model.m0, plant.att), delta_u, self.K3,
-                                model.sigma, dt, model.aux_enabled, model.aux_variant)
+        return auxiliary_step(state.held, apply_input_matrix(model.B0, model.m0, plant.att, delta_u),
+                              input_matrix_norm2(model.B0, model.m0, plant.att), delta_u, self.K3, model.sigma, dt,
+                              model.aux_enabled, model.aux_variant)
 
     def stiffness(self, dt, record):
         return stiffness_indicator(dt, record.r, self)

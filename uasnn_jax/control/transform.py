@@ -19,8 +19,8 @@ def transform(epsilon, lo, hi):
 
 
 def transform_inv(z, lo, hi):
-    """(15) ε = S⁻¹(z)."""
-    return 0.5 * (jnp.log(z - lo) - jnp.log(hi - z))
+    """(15) ε = S⁻¹(z) = ½ ln((z − lo)/(hi − z)), one logarithm per axis."""
+    return 0.5 * jnp.log((z - lo) / (hi - z))
 
 
 def clamp_to_band(z, lo, hi, margin=CLAMP_MARGIN):

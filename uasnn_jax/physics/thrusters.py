@@ -4,7 +4,7 @@
 
 A fault profile is data: a ``FaultProfile`` holds the parameters of a few fault
 "slots", each acting on one thruster, and ``fault_effectiveness`` evaluates k(t) for all
-eight thrusters with the same arithmetic for every profile, so ``vmap`` can batch
+eight thrusters (``slot_levels``, then ``on_thrusters``) with the same arithmetic for every profile, so ``vmap`` can batch
 incipient, intermittent and abrupt faults on different thrusters together.
 """
 
@@ -153,21 +153,32 @@ def abrupt_fault(thruster=0, dtype=None) -> FaultProfile:
     return paper_fault("abrupt", thruster, dtype)
 
 
-def fault_effectiveness(fault: FaultProfile, t):
-    """k(t) ∈ [0, 1]⁸, the loss of effectiveness of every thruster (docs/model.md §2, clipped)."""
+def slot_levels(fault: FaultProfile, t):
+    """k_j(t) of every fault slot j (slots first, then the batch): the time-dependent part of k(t),
+    every transcendental of it. The ripple's two phases, during the ramp and after it, share one sine
+    of the phase that applies."""
     tau = t - fault.onset
     ramp_safe = jnp.where(fault.ramp > 0, fault.ramp, 1.0)
     in_ramp = tau < fault.ramp
     level = fault.severity * jnp.where(fault.ramp > 0, jnp.clip(tau / ramp_safe, 0.0, 1.0), 1.0)
-    ripple = fault.amplitude * jnp.where(
-        in_ramp, jnp.sin(fault.omega_ramp * tau), jnp.sin(fault.omega_hold * (tau - fault.ramp))
-    )
+    ripple = fault.amplitude * jnp.sin(jnp.where(in_ramp, fault.omega_ramp * tau, fault.omega_hold * (tau - fault.ramp)))
     period = fault.on_time + fault.off_time
     period_safe = jnp.where(period > 0, period, 1.0)
     on = (fault.off_time <= 0) | (jnp.mod(jnp.maximum(tau, 0.0), period_safe) < fault.on_time)
     on = on | (t >= fault.permanent_after)
-    k_slot = jnp.clip(level + ripple, 0.0, 1.0) * (on & (tau >= 0)).astype(level.dtype)
+    return jnp.clip(level + ripple, 0.0, 1.0) * (on & (tau >= 0)).astype(level.dtype)
+
+
+def on_thrusters(fault: FaultProfile, k_slot):
+    """k ∈ [0, 1]⁸ of the eight thrusters from the slots' levels ``k_slot`` (``slot_levels``): two
+    slots on one thruster compose multiplicatively, 1 − k = Π (1 − k_j). Arithmetic only, so the
+    rollout tabulates the slots' levels and expands them here, in the step, without evaluating a
+    transcendental once per thruster."""
     thrusters = jnp.arange(N_THRUSTERS).reshape((1, N_THRUSTERS) + (1,) * (k_slot.ndim - 1))
-    onehot = (fault.thruster[:, None] == thrusters).astype(level.dtype)  # (slots, 8, *batch)
-    # Two slots on one thruster compose multiplicatively: 1 − k = Π (1 − k_j).
+    onehot = (fault.thruster[:, None] == thrusters).astype(k_slot.dtype)  # (slots, 8, *batch)
     return 1.0 - jnp.prod(1.0 - onehot * k_slot[:, None], axis=0)
+
+
+def fault_effectiveness(fault: FaultProfile, t):
+    """k(t) ∈ [0, 1]⁸, the loss of effectiveness of every thruster (docs/model.md §2, clipped)."""
+    return on_thrusters(fault, slot_levels(fault, t))

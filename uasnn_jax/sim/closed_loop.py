@@ -21,7 +21,7 @@ from ..control.transform import clamp_to_band, transform_inv
 from ..physics.current import body_frame_current
 from ..physics.kinematics import attitude
 from ..physics.linalg import matvec
-from ..physics.thrusters import saturate
+from ..physics.thrusters import on_thrusters, saturate
 from ..physics.vehicle import acceleration, mass_diagonal
 from .signals import TimeSignals, signals_at
 
@@ -113,7 +113,7 @@ def closed_loop_rhs(t, x: LoopState, held, sc, controller, const: LoopConstants,
     u_c = saturate(cmd.u, sc.u_max)
 
     att, nu = plant.att, x.nu
-    k_fault = jnp.broadcast_to(sig.k_fault, u_c.shape)
+    k_fault = jnp.broadcast_to(on_thrusters(sc.fault, sig.k_slot), u_c.shape)
     tau = matvec(sc.B0, (1.0 - k_fault) * u_c)
     nu_c, nu_c_dot = body_frame_current(sig.v_c, sig.v_c_dot, att, nu)
     nu_dot = acceleration(sc.truth, att, nu, tau, nu_c, nu_c_dot)

@@ -1,7 +1,7 @@
 """Time-only signals, tabulated outside the RK4 loop (docs/model.md §8).
 
-The desired trajectory (η_d, η̇_d, η̈_d), the envelope (ρ, ρ̇, ρ̈), the faults' k(t) and the
-current's inertial velocity depend on time and on the scenario's parameters only, never on the
+The desired trajectory (η_d, η̇_d, η̈_d), the envelope (ρ, ρ̇, ρ̈), the fault slots' levels k_j(t) and
+the current's inertial velocity depend on time and on the scenario's parameters only, never on the
 state. The rollout evaluates them once per chunk of steps, vectorised over the chunk's stage times
 (t, t + dt/2, t + dt of every step), and feeds them to the steps as the scan's inputs. When every
 scenario of a batch shares a group of parameters (detected on concrete inputs, never assumed),
@@ -20,7 +20,7 @@ from .._pytree import pytree_dataclass
 from ..control.envelope import envelope
 from ..control.trajectory import desired
 from ..physics.current import inertial_current
-from ..physics.thrusters import fault_effectiveness
+from ..physics.thrusters import slot_levels
 
 GROUPS = ("trajectory", "envelope", "fault", "current")  # the scenario fields the signals depend on
 
@@ -35,7 +35,7 @@ class TimeSignals:
     rho: jnp.ndarray
     rho_dot: jnp.ndarray
     rho_ddot: jnp.ndarray
-    k_fault: jnp.ndarray  # (8,)
+    k_slot: jnp.ndarray  # (slots,) the fault slots' levels (``physics.thrusters.slot_levels``)
     v_c: jnp.ndarray  # (3,) inertial current velocity (NED)
     v_c_dot: jnp.ndarray  # (3,)
 
@@ -45,7 +45,7 @@ def signals_at(sc, t) -> TimeSignals:
     eta_d, eta_d_dot, eta_d_ddot = desired(sc.trajectory, t)
     rho, rho_dot, rho_ddot = envelope(sc.envelope, t)
     v_c, v_c_dot = inertial_current(sc.current, t)
-    return TimeSignals(eta_d, eta_d_dot, eta_d_ddot, rho, rho_dot, rho_ddot, fault_effectiveness(sc.fault, t),
+    return TimeSignals(eta_d, eta_d_dot, eta_d_ddot, rho, rho_dot, rho_ddot, slot_levels(sc.fault, t),
                        v_c, v_c_dot)
 
 
@@ -91,7 +91,7 @@ def tabulate(sc, steps, sharing: Sharing = Sharing()) -> tuple:
     def at(t):
         eta_d, eta_d_dot, eta_d_ddot = jax.vmap(lambda tt: desired(pick("trajectory"), tt))(t)
         rho, rho_dot, rho_ddot = jax.vmap(lambda tt: envelope(pick("envelope"), tt))(t)
-        k = jax.vmap(lambda tt: fault_effectiveness(pick("fault"), tt))(t)
+        k = jax.vmap(lambda tt: slot_levels(pick("fault"), tt))(t)
         v_c, v_c_dot = jax.vmap(lambda tt: inertial_current(pick("current"), tt))(t)
         return TimeSignals(eta_d, eta_d_dot, eta_d_ddot, rho, rho_dot, rho_ddot, k, v_c, v_c_dot)
 
