@@ -135,6 +135,31 @@ def throughput_section(b) -> list:
     return lines + [""]
 
 
+def step_anatomy_section(b) -> list:
+    """One block of distinct scenarios on one core: time, the work the step needs, where the samples fall."""
+    lines = ["## Where a step's time goes: one block on one core", "",
+             f"{_source(b)}. One structure-of-arrays block of paper-grid scenarios, 1000 steps, on one device, "
+             "against XLA's count of the work of one RK4 stage's vector field compiled alone (four per step; each "
+             "operation of the model once), perf's samples of the run and libm's calls counted by uprobes "
+             "(`benchmarks/step_anatomy.py`).", "",
+             "| dtype | block | ns per scenario-step | flops per scenario-step (4 stages) | transcendentals per "
+             "scenario-step (4 stages) | achieved Gflop/s | samples in libm | samples in compiled code |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in b["rows"]:
+        flops, trans = 4 * r["stage_flops_per_scenario"], 4 * r["stage_transcendentals_per_scenario"]
+        objects = r.get("samples", {}).get("by_object_percent", {})
+        libm = sum(v for k, v in objects.items() if k.startswith("libm"))
+        lines.append(f"| {r['dtype']} | {r['block']} | {r['ns_per_scenario_step']:.0f} | {flops:.0f} | {trans:.0f} | "
+                     f"{flops / r['ns_per_scenario_step']:.2f} | {libm:.0f} % | {objects.get('compiled code', float('nan')):.0f} % |")
+    calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
+    if calls:
+        lines += ["", "libm calls per scenario-step (uprobes; XLA:CPU evaluates float64 transcendentals by these scalar "
+                  "calls, float32 ones mostly inline):", "", "| dtype | " + " | ".join(calls[0][1]) + " | total |",
+                  "|---|" + "---|" * (len(calls[0][1]) + 1)]
+        lines += [f"| {d} | " + " | ".join(f"{v:.1f}" for v in c.values()) + f" | {sum(c.values()):.1f} |" for d, c in calls]
+    return lines + [""]
+
+
 def backend_section(b) -> list:
     lines = ["## The measurements behind each XLA:CPU setting and structural choice", "", b["about"], "",
              f"Machine: {b['machine']}.", "", "| setting | commit | workload | result |", "|---|---|---|---|"]
@@ -154,6 +179,8 @@ def main():
         lines += revisions_section(b)
     if (b := _load("benchmarks_cold_start.json")) is not None:
         lines += cold_start_section(b)
+    if (b := _load("benchmarks_step_anatomy.json")) is not None:
+        lines += step_anatomy_section(b)
     for path in sorted(R.glob("benchmarks_gradient_parts*.json")):
         lines += gradient_parts_section(json.loads(path.read_text()))
     if (b := _load("backend_measurements.json")) is not None:

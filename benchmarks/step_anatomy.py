@@ -1,0 +1,198 @@
+"""Where a step's time goes: one block of distinct scenarios on one core, against the work it needs.
+
+    python benchmarks/step_anatomy.py [--out results/benchmarks_step_anatomy.json] [--force]
+
+One structure-of-arrays block (``sim.batch.BLOCK_SCENARIOS`` paper-grid scenarios, 1000 steps, the
+sharing ``run_rollouts`` detects) compiled for one device and run in this process, float64 and float32:
+
+- **time** per scenario-step (best of the runs after the first);
+- **the work the step needs**, from XLA's cost analysis of one RK4 stage's vector field
+  (``closed_loop_rhs``) compiled alone on the block: flops and transcendentals per scenario-stage, so
+  four per step. It counts each operation of the model once, whatever the rollout's fusion repeats;
+- **where the run's samples fall** (``perf record`` on this process, when perf is installed): libm's
+  scalar sine, cosine and logarithm (XLA:CPU calls them for float64, one element at a time) against
+  the code XLA compiled;
+- **libm calls per scenario-step** (``perf stat`` on uprobes of libm, when perf may add them, as root):
+  the transcendentals the compiled program evaluates, against the four stages' count above. Their
+  ratio is what fusion duplicates (XLA:CPU fuses a producer into each consumer and evaluates it once
+  per element the consumer reads).
+
+Results go to results/benchmarks_step_anatomy.json and, through ``benchmarks/render.py``,
+docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+LIBM_SYMBOLS = ("__sin_fma", "__cos_fma", "__sincos_fma", "__ieee754_log_fma", "__ieee754_exp_fma")
+
+WORKER = r"""
+import json, os, sys, time
+sys.path.insert(0, sys.argv[1])
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import uasnn_jax as u
+import workloads
+from uasnn_jax.sim import rollout as R
+from uasnn_jax.sim.batch import BLOCK_SCENARIOS, batch_last
+from uasnn_jax.sim.closed_loop import closed_loop_rhs, initial_state, loop_constants
+from uasnn_jax.sim.rollout import metrics_config, rollout_batch_on
+from uasnn_jax.sim.scan import RolloutOptions
+from uasnn_jax.sim.signals import Sharing, signals_at
+
+dtype = {"float64": jnp.float64, "float32": jnp.float32}[sys.argv[2]]
+steps, repeats, ready = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+block = BLOCK_SCENARIOS
+sc = workloads.paper_grid(block, steps, dtype)
+sharing = Sharing.detect(jax.device_get(sc))
+gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), u.make_gains())
+cfg = metrics_config(sc, R.MU2, R.SETTLE_TOL, R.OBSERVER_T0, R.SETTLE_BY)
+run = jax.jit(lambda s, g, c: rollout_batch_on(s, g, c, RolloutOptions(metrics_only=True), sharing, None))
+compiled = run.lower(sc, gains, cfg).compile()
+
+# one stage's vector field on the same block, batch last, compiled alone: the work of one stage
+const = batch_last(jax.vmap(loop_constants)(sc))
+scb = batch_last(sc)
+gb = jax.tree_util.tree_map(lambda g: g[..., None], gains)
+x0, held = initial_state(scb, gb, const)
+field = jax.jit(lambda x, t: closed_loop_rhs(t, x, held, scb, gb, const, signals_at(scb, t)))
+cost = field.lower(x0, jnp.asarray(1.0, dtype)).compile().cost_analysis()
+cost = cost[0] if isinstance(cost, list) else cost
+
+jax.block_until_ready(compiled(sc, gains, cfg))
+open(ready, "w").write("1")
+times = []
+for _ in range(repeats):
+    t0 = time.perf_counter(); jax.block_until_ready(compiled(sc, gains, cfg)); times.append(time.perf_counter() - t0)
+print(json.dumps({"dtype": sys.argv[2], "block": block, "steps": steps, "sharing": str(sharing), "repeats": repeats,
+                  "run_s": min(times), "ns_per_scenario_step": min(times) / (block * steps) * 1e9,
+                  "stage_flops_per_scenario": cost.get("flops", float("nan")) / block,
+                  "stage_transcendentals_per_scenario": cost.get("transcendentals", float("nan")) / block,
+                  "stage_bytes_per_scenario": cost.get("bytes accessed", float("nan")) / block}))
+"""
+
+
+def _libm() -> str | None:
+    out = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True).stdout
+    for line in out.splitlines():
+        if line.strip().startswith("libm.so.6 ") and "x86-64" in line:
+            return line.split("=>")[-1].strip()
+    return None
+
+
+def _probes(libm) -> list:
+    """The uprobes on libm's transcendentals that perf could add (names as perf lists them)."""
+    added = []
+    for symbol in LIBM_SYMBOLS:
+        subprocess.run(["perf", "probe", "-q", "-x", libm, symbol], capture_output=True, text=True)
+        listed = subprocess.run(["perf", "probe", "-l"], capture_output=True, text=True).stdout
+        if f"probe_libm:{symbol}" in listed:
+            added.append(f"probe_libm:{symbol}")
+    return added
+
+
+def _measure(dtype, steps, repeats, tool) -> dict:
+    """The worker in a fresh process; ``tool`` ('record', 'stat' or None) attaches perf to it once the
+    program is compiled and has run once."""
+    with tempfile.TemporaryDirectory(prefix="uasnn-anatomy-") as tmp:
+        ready = Path(tmp) / "ready"
+        env = {**os.environ, "UASNN_COMPILATION_CACHE": "off", "XLA_FLAGS": ""}
+        proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT / "benchmarks"), dtype, str(steps),
+                                 str(repeats), str(ready)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=ROOT, env=env)
+        while not ready.exists() and proc.poll() is None:
+            time.sleep(0.2)
+        perf, data = None, Path(tmp) / "perf.data"
+        if tool == "record":
+            perf = subprocess.Popen(["perf", "record", "-q", "-F", "499", "-p", str(proc.pid), "-o", str(data)],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        elif tool == "stat":
+            perf = subprocess.Popen(["perf", "stat", "-x", ",", "-o", str(Path(tmp) / "stat.csv"), "-e",
+                                     ",".join(_PROBES), "-p", str(proc.pid)],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out, err = proc.communicate()
+        if proc.returncode != 0:
+            raise SystemExit(f"step_anatomy worker failed:\n{err[-3000:]}")
+        row = json.loads(out.strip().splitlines()[-1])
+        if perf is not None:
+            perf.send_signal(2)
+            perf.wait(timeout=120)
+        if tool == "record":
+            row["samples"] = _shares(data)
+        elif tool == "stat":
+            calls = {}
+            for line in (Path(tmp) / "stat.csv").read_text().splitlines():
+                parts = line.split(",")
+                if len(parts) > 2 and parts[2].startswith("probe_libm:") and parts[0].strip().isdigit():
+                    calls[parts[2].split(":")[1]] = int(parts[0]) / (row["block"] * steps * repeats)
+            row["libm_calls_per_scenario_step"] = calls
+        return row
+
+
+def _shares(data: Path) -> dict:
+    """Shares of perf's samples by shared object, and of libm's symbols."""
+    report = lambda sort: subprocess.run(["perf", "report", "-i", str(data), "--no-children", "--sort", sort,
+                                          "--stdio", "-q", "-g", "none"], capture_output=True, text=True).stdout
+    share = lambda line: float(line.split("%")[0])
+    by_object, by_symbol = {}, {}
+    for line in report("dso").splitlines():
+        if "%" in line:
+            name = line.split("%", 1)[1].strip()
+            by_object["compiled code" if name.startswith("[JIT]") else name] = share(line)
+    for line in report("dso,sym").splitlines():
+        if "%" in line and "libm" in line:
+            by_symbol[re.split(r"\]\s+", line)[-1].strip()] = share(line)
+    return {"by_object_percent": by_object, "libm_by_symbol_percent": by_symbol}
+
+
+_PROBES: list = []
+
+
+def main():
+    from throughput import output_arguments, output_path
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=1000)
+    output_arguments(ap, "results/benchmarks_step_anatomy.json")
+    args = ap.parse_args()
+    out = output_path(args)
+    from revisions import started_record
+
+    started = started_record(f"python benchmarks/step_anatomy.py --steps {args.steps}", {"measured": ROOT})
+    perf = shutil.which("perf") is not None
+    libm = _libm() if perf else None
+    _PROBES.extend(_probes(libm) if libm and os.geteuid() == 0 else [])
+    rows = []
+    for dtype in ("float64", "float32"):
+        row = _measure(dtype, args.steps, 5, None)
+        if perf:
+            row.update({k: v for k, v in _measure(dtype, args.steps, 10, "record").items() if k == "samples"})
+        if _PROBES:
+            row.update({k: v for k, v in _measure(dtype, args.steps, 2, "stat").items()
+                        if k == "libm_calls_per_scenario_step"})
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    from uasnn_jax.output import write_json
+
+    write_json(out, {**started, "rows": rows, "perf": perf, "probes": _PROBES,
+                     "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                                 "cpu": platform.processor() or platform.machine()}})
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
