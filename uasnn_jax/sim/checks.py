@@ -114,7 +114,7 @@ def machine_memory() -> int:
 
 def trace_numbers(scenario, controller) -> int:
     """Numbers per scenario and recorded sample of an ``Observation`` under ``controller``: the stage's
-    outputs (its record included) and t, η, ν, alive (shapes only; nothing is computed)."""
+    outputs (its record included) and ε, t, η, ν, alive (shapes only; nothing is computed)."""
     batched = np.ndim(scenario.dt) > 0
     one = lambda tree, drop: jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(np.shape(x)[drop:], jnp.result_type(x)), tree)
@@ -127,7 +127,7 @@ def trace_numbers(scenario, controller) -> int:
         return closed_loop_rhs(jnp.zeros_like(sc.dt), x0, held, sc, ctrl, const)[1]
 
     out = jax.eval_shape(stage, sc, ctrl)
-    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(out)) + 1 + 6 + 6 + 1
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(out)) + 6 + 1 + 6 + 6 + 1
 
 
 def trace_bytes(scenario, controller, save_every=1) -> int:

@@ -72,7 +72,6 @@ class StageOutput:
     eta_d: jnp.ndarray
     e: jnp.ndarray  # η − η_d (unclamped)
     rho: jnp.ndarray
-    epsilon: jnp.ndarray  # ε = S⁻¹(z) of (15), z of the error clamped into the band
     u: jnp.ndarray  # (8,) commanded
     u_c: jnp.ndarray  # (8,) saturated
     D: jnp.ndarray  # the lumped uncertainty of (20) the nominal model leaves: ë − G − H u_c
@@ -121,12 +120,19 @@ def closed_loop_rhs(t, x: LoopState, held, sc, controller, const: LoopConstants,
     H_u_c = apply_input_matrix(sc.B0, const.m0, att, u_c)
     D = att.J_apply(nu_dot) + plant.J_dot_nu - ref.eta_d_ddot - G - H_u_c
 
-    e = x.eta - ref.eta_d
-    z = clamp_to_band(e / ref.rho, const.lo, const.hi) * ref.rho / ref.rho  # the clamped error's z, as the law's
     x_dot = LoopState(eta=plant.eta_dot, nu=nu_dot, law=cmd.flow_dot)
-    out = StageOutput(eta_d=ref.eta_d, e=e, rho=ref.rho, epsilon=transform_inv(z, const.lo, const.hi), u=cmd.u,
-                      u_c=u_c, D=D, k_fault=k_fault, law=cmd.record)
+    out = StageOutput(eta_d=ref.eta_d, e=x.eta - ref.eta_d, rho=ref.rho, u=cmd.u, u_c=u_c, D=D, k_fault=k_fault,
+                      law=cmd.record)
     return x_dot, out
+
+
+def transformed_error(out: StageOutput, const: LoopConstants):
+    """ε = S⁻¹(z) of (15) at a stage, z the error's clamped into the band (the arithmetic of TSPPC's
+    ``_error``): the specification's transformed error, whatever the controller. Evaluated once per step
+    from the first stage's outputs, not in the vector field, whose four stages would each pay its
+    logarithms."""
+    z = clamp_to_band(out.e / out.rho, const.lo, const.hi) * out.rho / out.rho
+    return transform_inv(z, const.lo, const.hi)
 
 
 def initial_state(sc, controller, const: LoopConstants):

@@ -20,7 +20,8 @@ from jax.ad_checkpoint import checkpoint_name
 
 from .._pytree import pytree_dataclass, replace, static_field
 from .adjoint import rk4_step_adjoint
-from .closed_loop import LoopConstants, LoopState, StageOutput, advance_held, closed_loop_rhs, initial_state
+from .closed_loop import (LoopConstants, LoopState, StageOutput, advance_held, closed_loop_rhs, initial_state,
+                          transformed_error)
 from .events import Status, end_of_rollout, hold, invalid_inputs, made_safe
 from .metrics import Metrics, MetricsConfig, accumulate, initial_metrics
 from .signals import Sharing, signals_at, tabulate
@@ -59,9 +60,10 @@ class RolloutOptions:
 @pytree_dataclass
 class Observation(StageOutput):
     """What a rollout records at the start of each saved step: the first RK4 stage's outputs
-    (``StageOutput``, the controller's record in ``law``) and the time, the vehicle's state and whether
-    the rollout is alive."""
+    (``StageOutput``, the controller's record in ``law``), the transformed error ε of (15), and the time,
+    the vehicle's state and whether the rollout is alive."""
 
+    epsilon: jnp.ndarray  # ε = S⁻¹(z) of (15) (``closed_loop.transformed_error``)
     t: jnp.ndarray
     eta: jnp.ndarray
     nu: jnp.ndarray
@@ -166,7 +168,8 @@ def _step_fn(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions)
         x_new, out = take_step(_field, _signals, _count, t, carry.state, dt, table, params)
         held_new = advance_held(controller, carry.held, sc, const, carry.state, t, out, dt)
         stage = {f.name: getattr(out, f.name) for f in dataclasses.fields(StageOutput)}
-        obs = Observation(**stage, t=t, eta=carry.state.eta, nu=carry.state.nu, alive=carry.status.alive)
+        obs = Observation(**stage, epsilon=transformed_error(out, const), t=t, eta=carry.state.eta, nu=carry.state.nu,
+                          alive=carry.status.alive)
         stiff = controller.stiffness(dt, out.law)
         metrics = accumulate(carry.metrics, obs, sc, cfg, const, carry.status.alive, stiff, controller)
         status = end_of_rollout(carry.status, x_new, t + dt, table[2], sc, const)
