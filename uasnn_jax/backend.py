@@ -32,12 +32,17 @@ backend each reduces to the plain operation:
 - ``select_column(whole, part, hit)``: put one gathered scenario back into its batch by a select,
   never a scatter (XLA:CPU's fusion emitter mis-compiles a scatter inside a ``cond`` with
   multi-output fusion on).
+- ``sin_cos(x)`` and ``log(x)``: XLA:CPU evaluates float64 sines, cosines and logarithms by calling
+  libm once per element (its float32 ones, and float64 ``exp``, are vectorised inline), which made
+  them most of a step's time; these are fdlibm's kernels written as array arithmetic, so XLA
+  vectorises them along the batch, with the derivatives of the functions they stand for.
 
 The measurements behind each choice are on one page, docs/performance.md.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 
@@ -135,3 +140,110 @@ def select_column(whole, part, hit):
     since XLA:CPU mis-compiles a scatter inside a ``cond`` with multi-output fusion on. The argument
     order is ``sim.stepping.each_stiff``'s merge."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(hit, b, a), whole, part)
+
+
+# fdlibm (Sun Microsystems, 1993): k_sin.c, k_cos.c, the medium case of e_rem_pio2.c, e_log.c
+_SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
+        2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10)
+_COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05,
+        -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
+_INV_PIO2 = 6.36619772367581382433e-01
+_PIO2_1 = 1.57079632673412561417e+00  # the first 33 bits of π/2: n π/2 is exact for |n| < 2²⁰
+_PIO2_1T = 6.07710050650619224932e-11  # π/2 − _PIO2_1
+REDUCTION_LIMIT = 2.0**19 * math.pi  # |x| below it: the reduction is exact to ≈ 2⁻⁸⁵, the result within 1 ulp
+_LOG = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01, 2.222219843214978396e-01,
+        1.818357216161805012e-01, 1.531383769920937332e-01, 1.479819860511658591e-01)
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+
+
+def _vectorised(x) -> bool:
+    return _on_cpu() and jnp.result_type(x) == jnp.float64
+
+
+def _horner(z, coefficients):
+    acc = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        acc = c + z * acc
+    return acc
+
+
+def _sin_cos_kernels(x):
+    """fdlibm's sin and cos: x = n π/2 + r (Cody–Waite, two parts), |r| ≤ π/4, the kernels' polynomials
+    on r, the quadrant n mod 4."""
+    n = jnp.round(x * _INV_PIO2)
+    r = (x - n * _PIO2_1) - n * _PIO2_1T
+    z = r * r
+    s = r + (r * z) * (_SIN[0] + z * _horner(z, _SIN[1:]))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    c = w + (((1.0 - w) - hz) + z * (z * _horner(z, _COS)))
+    q = n.astype(jnp.int32) & 3
+    sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
+    cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
+    return sin, cos
+
+
+@jax.custom_jvp
+def _sin_cos(x):
+    # beyond the exact reduction, x is first reduced by whole turns in float64 (an absolute error of
+    # about ulp(x)); inf and NaN give NaN, as libm's
+    big = jnp.abs(x) >= REDUCTION_LIMIT
+    turns = jnp.round(x * (0.5 / math.pi))
+    return _sin_cos_kernels(jnp.where(big, x - turns * (2.0 * math.pi), x))
+
+
+@_sin_cos.defjvp
+def _sin_cos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sin_cos(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+def sin_cos(x):
+    """(sin x, cos x): fdlibm's kernels as array arithmetic for float64 on CPU (within 1 ulp of libm for
+    |x| < ``REDUCTION_LIMIT``), ``jnp.sin``/``jnp.cos`` elsewhere."""
+    if not _vectorised(x):
+        return jnp.sin(x), jnp.cos(x)
+    return _sin_cos(x)
+
+
+def _log_kernel(x):
+    """fdlibm's log: x = 2ᵏ (1 + f) with 1 + f in [√2/2, √2) from the bits, s = f/(2 + f), the
+    polynomial in s². Within 1 ulp of libm for positive normal x; 0 → −inf, x < 0 or NaN → NaN,
+    inf → inf (subnormal inputs are zero on XLA:CPU)."""
+    bits = jax.lax.bitcast_convert_type(x, jnp.int64)
+    high = bits >> 32
+    k = (high >> 20) - 1023
+    high = high & 0x000FFFFF
+    i = (high + 0x95F64) & 0x100000
+    k = k + (i >> 20)
+    m = jax.lax.bitcast_convert_type(((high | (i ^ 0x3FF00000)) << 32) | (bits & 0xFFFFFFFF), jnp.float64)
+    f = m - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    w = z * z
+    R = z * (_LOG[0] + w * (_LOG[2] + w * (_LOG[4] + w * _LOG[6]))) + w * (_LOG[1] + w * (_LOG[3] + w * _LOG[5]))
+    hfsq = 0.5 * f * f
+    dk = k.astype(jnp.float64)
+    y = dk * _LN2_HI - ((hfsq - (s * (hfsq + R) + dk * _LN2_LO)) - f)
+    y = jnp.where(x == 0, -jnp.inf, y)
+    y = jnp.where((x < 0) | jnp.isnan(x), jnp.nan, y)
+    return jnp.where(x == jnp.inf, jnp.inf, y)
+
+
+@jax.custom_jvp
+def _log(x):
+    return _log_kernel(x)
+
+
+@_log.defjvp
+def _log_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _log(x), dx / x
+
+
+def log(x):
+    """ln x: fdlibm's kernel as array arithmetic for float64 on CPU, ``jnp.log`` elsewhere."""
+    if not _vectorised(x):
+        return jnp.log(x)
+    return _log(x)

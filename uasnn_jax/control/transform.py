@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
+from ..backend import log
 
 CLAMP_MARGIN = 1e-3  # docs/model.md §4: z clamped into the band shrunk by 1e-3 of its width
 
@@ -19,8 +20,9 @@ def transform(epsilon, lo, hi):
 
 
 def transform_inv(z, lo, hi):
-    """(15) ε = S⁻¹(z) = ½ ln((z − lo)/(hi − z)), one logarithm per axis."""
-    return 0.5 * jnp.log((z - lo) / (hi - z))
+    """(15) ε = S⁻¹(z) = ½ ln((z − lo)/(hi − z)), one logarithm per axis (``backend.log``: vectorised on
+    XLA:CPU in float64)."""
+    return 0.5 * log((z - lo) / (hi - z))
 
 
 def clamp_to_band(z, lo, hi, margin=CLAMP_MARGIN):

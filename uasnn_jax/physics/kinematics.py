@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
+from ..backend import sin_cos
 from .linalg import cross, matmul, matvec, transpose
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")  # names of the six components of η
@@ -139,9 +140,10 @@ class Attitude:
 
 
 def euler_attitude(theta_euler) -> Attitude:
-    """The Attitude of Euler angles Θ = (φ, θ, ψ): one cos and one sin per angle."""
-    phi, theta, psi = theta_euler[0], theta_euler[1], theta_euler[2]
-    return Attitude(jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta), jnp.cos(psi), jnp.sin(psi))
+    """The Attitude of Euler angles Θ = (φ, θ, ψ): one cos and one sin per angle (``backend.sin_cos``:
+    vectorised on XLA:CPU in float64)."""
+    sin, cos = sin_cos(theta_euler[:3])
+    return Attitude(cos[0], sin[0], cos[1], sin[1], cos[2], sin[2])
 
 
 def attitude(eta) -> Attitude:
