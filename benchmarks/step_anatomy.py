@@ -55,7 +55,7 @@ from uasnn_jax.sim.scan import RolloutOptions
 from uasnn_jax.sim.signals import Sharing, signals_at
 
 dtype = {"float64": jnp.float64, "float32": jnp.float32}[sys.argv[2]]
-steps, repeats, ready = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+steps, repeats, ready, done = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6]
 block = BLOCK_SCENARIOS
 sc = workloads.paper_grid(block, steps, dtype)
 sharing = Sharing.detect(jax.device_get(sc))
@@ -78,6 +78,9 @@ open(ready, "w").write("1")
 times = []
 for _ in range(repeats):
     t0 = time.perf_counter(); jax.block_until_ready(compiled(sc, gains, cfg)); times.append(time.perf_counter() - t0)
+open(done, "w").write("1")  # the profiler stops here, before anything but the runs is sampled
+while os.path.exists(done):
+    time.sleep(0.05)
 print(json.dumps({"dtype": sys.argv[2], "block": block, "steps": steps, "sharing": str(sharing), "repeats": repeats,
                   "run_s": min(times), "ns_per_scenario_step": min(times) / (block * steps) * 1e9,
                   "stage_flops_per_scenario": cost.get("flops", float("nan")) / block,
@@ -109,10 +112,10 @@ def _measure(dtype, steps, repeats, tool) -> dict:
     """The worker in a fresh process; ``tool`` ('record', 'stat' or None) attaches perf to it once the
     program is compiled and has run once."""
     with tempfile.TemporaryDirectory(prefix="uasnn-anatomy-") as tmp:
-        ready = Path(tmp) / "ready"
+        ready, done = Path(tmp) / "ready", Path(tmp) / "done"
         env = {**os.environ, "UASNN_COMPILATION_CACHE": "off", "XLA_FLAGS": ""}
         proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT / "benchmarks"), dtype, str(steps),
-                                 str(repeats), str(ready)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 str(repeats), str(ready), str(done)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, cwd=ROOT, env=env)
         while not ready.exists() and proc.poll() is None:
             time.sleep(0.2)
@@ -124,13 +127,16 @@ def _measure(dtype, steps, repeats, tool) -> dict:
             perf = subprocess.Popen(["perf", "stat", "-x", ",", "-o", str(Path(tmp) / "stat.csv"), "-e",
                                      ",".join(_PROBES), "-p", str(proc.pid)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while not done.exists() and proc.poll() is None:
+            time.sleep(0.05)
+        if perf is not None:  # stopped at the end of the timed runs
+            perf.send_signal(2)
+            perf.wait(timeout=120)
+        done.unlink(missing_ok=True)
         out, err = proc.communicate()
         if proc.returncode != 0:
             raise SystemExit(f"step_anatomy worker failed:\n{err[-3000:]}")
         row = json.loads(out.strip().splitlines()[-1])
-        if perf is not None:
-            perf.send_signal(2)
-            perf.wait(timeout=120)
         if tool == "record":
             row["samples"] = _shares(data)
         elif tool == "stat":
@@ -180,7 +186,7 @@ def main():
     for dtype in ("float64", "float32"):
         row = _measure(dtype, args.steps, 5, None)
         if perf:
-            row.update({k: v for k, v in _measure(dtype, args.steps, 10, "record").items() if k == "samples"})
+            row.update({k: v for k, v in _measure(dtype, args.steps, 30, "record").items() if k == "samples"})
         if _PROBES:
             row.update({k: v for k, v in _measure(dtype, args.steps, 2, "stat").items()
                         if k == "libm_calls_per_scenario_step"})
