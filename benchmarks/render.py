@@ -143,14 +143,16 @@ def step_anatomy_section(b) -> list:
              "operation of the model once), perf's samples of the run and libm's calls counted by uprobes "
              "(`benchmarks/step_anatomy.py`).", "",
              "| dtype | block | ns per scenario-step | flops per scenario-step (4 stages) | transcendentals per "
-             "scenario-step (4 stages) | achieved Gflop/s | samples in libm | samples in compiled code |",
-             "|---|---|---|---|---|---|---|---|"]
+             "scenario-step (4 stages) | bytes through the stage's fusions per scenario-step (4 stages) | "
+             "achieved Gflop/s | achieved GB/s | samples in libm | samples in compiled code |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in b["rows"]:
         flops, trans = 4 * r["stage_flops_per_scenario"], 4 * r["stage_transcendentals_per_scenario"]
+        moved, ns = 4 * r["stage_bytes_per_scenario"], r["ns_per_scenario_step"]
         objects = r.get("samples", {}).get("by_object_percent", {})
         libm = sum(v for k, v in objects.items() if k.startswith("libm"))
-        lines.append(f"| {r['dtype']} | {r['block']} | {r['ns_per_scenario_step']:.0f} | {flops:.0f} | {trans:.0f} | "
-                     f"{flops / r['ns_per_scenario_step']:.2f} | {libm:.0f} % | {objects.get('compiled code', float('nan')):.0f} % |")
+        lines.append(f"| {r['dtype']} | {r['block']} | {ns:.0f} | {flops:.0f} | {trans:.0f} | {moved:.0f} | "
+                     f"{flops / ns:.2f} | {moved / ns:.1f} | {libm:.0f} % | {objects.get('compiled code', float('nan')):.0f} % |")
     calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
     if calls:
         lines += ["", "libm calls per scenario-step (uprobes; XLA:CPU evaluates float64 transcendentals by these scalar "

@@ -75,6 +75,8 @@ cost = cost[0] if isinstance(cost, list) else cost
 
 jax.block_until_ready(compiled(sc, gains, cfg))
 open(ready, "w").write("1")
+while os.path.exists(ready):  # until the profiler is attached
+    time.sleep(0.05)
 times = []
 for _ in range(repeats):
     t0 = time.perf_counter(); jax.block_until_ready(compiled(sc, gains, cfg)); times.append(time.perf_counter() - t0)
@@ -127,6 +129,9 @@ def _measure(dtype, steps, repeats, tool) -> dict:
             perf = subprocess.Popen(["perf", "stat", "-x", ",", "-o", str(Path(tmp) / "stat.csv"), "-e",
                                      ",".join(_PROBES), "-p", str(proc.pid)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if perf is not None:
+            time.sleep(2.0)  # perf attaches to every thread before the timed runs start
+        ready.unlink(missing_ok=True)
         while not done.exists() and proc.poll() is None:
             time.sleep(0.05)
         if perf is not None:  # stopped at the end of the timed runs
@@ -188,7 +193,7 @@ def main():
         if perf:
             row.update({k: v for k, v in _measure(dtype, args.steps, 30, "record").items() if k == "samples"})
         if _PROBES:
-            row.update({k: v for k, v in _measure(dtype, args.steps, 2, "stat").items()
+            row.update({k: v for k, v in _measure(dtype, args.steps, 4, "stat").items()
                         if k == "libm_calls_per_scenario_step"})
         print(json.dumps(row), flush=True)
         rows.append(row)
