@@ -4,8 +4,9 @@
 
 A fault profile is data: a ``FaultProfile`` holds the parameters of a few fault
 "slots", each acting on one thruster, and ``fault_effectiveness`` evaluates k(t) for all
-eight thrusters (``slot_levels``, then ``on_thrusters``) with the same arithmetic for every profile, so ``vmap`` can batch
-incipient, intermittent and abrupt faults on different thrusters together.
+eight thrusters (``slot_levels``, then ``on_thrusters``) with the same arithmetic for every
+profile, so ``vmap`` can batch incipient, intermittent and abrupt faults on different
+thrusters together.
 """
 
 from __future__ import annotations

@@ -127,7 +127,7 @@ def closed_loop_rhs(t, x: LoopState, held, sc, controller, const: LoopConstants,
 
 
 def transformed_error(out: StageOutput, const: LoopConstants):
-    """ε = S⁻¹(z) of (15) at a stage, z the error's clamped into the band (the arithmetic of TSPPC's
+    """ε = S⁻¹(z) of (15) at a stage, z = e/ρ clamped into the band (the arithmetic of TSPPC's
     ``_error``): the specification's transformed error, whatever the controller. Evaluated once per step
     from the first stage's outputs, not in the vector field, whose four stages would each pay its
     logarithms."""
