@@ -78,7 +78,9 @@ def test_input_matrix_norm_without_forming_H():
     np.testing.assert_allclose(np.asarray(batch), dense, rtol=1e-13)
 
 
-@pytest.mark.parametrize("trajectory,fault", [("straight", "incipient"), ("spiral", "abrupt")])
+# the straight line's case is slow; the spiral's, which turns every attitude angle, stays in the default run
+@pytest.mark.parametrize("trajectory,fault", [pytest.param("straight", "incipient", marks=pytest.mark.slow),
+                                              ("spiral", "abrupt")])
 def test_observer_identity_along_a_rollout(trajectory, fault):
     """D̂̇ = L (D − D̂) + P s, with D̂̇ the exact derivative along the closed-loop vector field."""
     sc = paper_scenario(trajectory, fault, current_amplitude=0.25, duration=60.0)
