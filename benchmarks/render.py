@@ -155,8 +155,8 @@ def step_anatomy_section(b) -> list:
                      f"{flops / ns:.2f} | {moved / ns:.1f} | {libm:.0f} % | {objects.get('compiled code', float('nan')):.0f} % |")
     calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
     if calls:
-        lines += ["", "libm calls per scenario-step (uprobes; XLA:CPU evaluates float64 transcendentals by these scalar "
-                  "calls, float32 ones mostly inline):", "", "| dtype | " + " | ".join(calls[0][1]) + " | total |",
+        lines += ["", "libm calls per scenario-step (uprobes on libm's float64 functions, which XLA:CPU calls once per "
+                  "element; float32's sinf and sincosf are not probed, their share is in the samples column above):", "", "| dtype | " + " | ".join(calls[0][1]) + " | total |",
                   "|---|" + "---|" * (len(calls[0][1]) + 1)]
         lines += [f"| {d} | " + " | ".join(f"{v:.1f}" for v in c.values()) + f" | {sum(c.values()):.1f} |" for d, c in calls]
     return lines + [""]
