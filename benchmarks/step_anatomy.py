@@ -110,9 +110,9 @@ def _probes(libm) -> list:
     return added
 
 
-def _measure(dtype, steps, repeats, tool) -> dict:
-    """The worker in a fresh process; ``tool`` ('record', 'stat' or None) attaches perf to it once the
-    program is compiled and has run once."""
+def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
+    """The worker in a fresh process; ``tool`` ('record', or 'stat' counting ``probes``, or None)
+    attaches perf to it once the program is compiled and has run once."""
     with tempfile.TemporaryDirectory(prefix="uasnn-anatomy-") as tmp:
         ready, done = Path(tmp) / "ready", Path(tmp) / "done"
         env = {**os.environ, "UASNN_COMPILATION_CACHE": "off", "XLA_FLAGS": ""}
@@ -127,7 +127,7 @@ def _measure(dtype, steps, repeats, tool) -> dict:
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         elif tool == "stat":
             perf = subprocess.Popen(["perf", "stat", "-x", ",", "-o", str(Path(tmp) / "stat.csv"), "-e",
-                                     ",".join(_PROBES), "-p", str(proc.pid)],
+                                     ",".join(probes), "-p", str(proc.pid)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         if perf is not None:
             time.sleep(2.0)  # perf attaches to every thread before the timed runs start
@@ -170,9 +170,6 @@ def _shares(data: Path) -> dict:
     return {"by_object_percent": by_object, "libm_by_symbol_percent": by_symbol}
 
 
-_PROBES: list = []
-
-
 def main():
     from throughput import output_arguments, output_path
 
@@ -186,20 +183,20 @@ def main():
     started = started_record(f"python benchmarks/step_anatomy.py --steps {args.steps}", {"measured": ROOT})
     perf = shutil.which("perf") is not None
     libm = _libm() if perf else None
-    _PROBES.extend(_probes(libm) if libm and os.geteuid() == 0 else [])
+    probes = _probes(libm) if libm and os.geteuid() == 0 else []
     rows = []
     for dtype in ("float64", "float32"):
         row = _measure(dtype, args.steps, 5, None)
         if perf:
             row.update({k: v for k, v in _measure(dtype, args.steps, 30, "record").items() if k == "samples"})
-        if _PROBES:
-            row.update({k: v for k, v in _measure(dtype, args.steps, 4, "stat").items()
+        if probes:
+            row.update({k: v for k, v in _measure(dtype, args.steps, 4, "stat", probes).items()
                         if k == "libm_calls_per_scenario_step"})
         print(json.dumps(row), flush=True)
         rows.append(row)
     from uasnn_jax.output import write_json
 
-    write_json(out, {**started, "rows": rows, "perf": perf, "probes": _PROBES,
+    write_json(out, {**started, "rows": rows, "perf": perf, "probes": probes,
                      "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                  "cpu": platform.processor() or platform.machine()}})
     print(f"wrote {out}")

@@ -33,9 +33,9 @@ backend each reduces to the plain operation:
   never a scatter (XLA:CPU's fusion emitter mis-compiles a scatter inside a ``cond`` with
   multi-output fusion on).
 - ``sin_cos(x)`` and ``log(x)``: XLA:CPU evaluates float64 sines, cosines and logarithms by calling
-  libm once per element (its float32 ones, and float64 ``exp``, are vectorised inline), which made
-  them most of a step's time; these are fdlibm's kernels written as array arithmetic, so XLA
-  vectorises them along the batch, with the derivatives of the functions they stand for.
+  libm once per element (its float32 ones, and float64 ``exp``, are vectorised inline); these are
+  fdlibm's kernels written as array arithmetic, so XLA vectorises them along the batch, with the
+  derivatives of the functions they stand for.
 
 The measurements behind each choice are on one page, docs/performance.md.
 """
@@ -207,7 +207,8 @@ def sin_cos(x):
     return _sin_cos(x)
 
 
-def _log_kernel(x):
+@jax.custom_jvp
+def _log(x):
     """fdlibm's log: x = 2ᵏ (1 + f) with 1 + f in [√2/2, √2) from the bits, s = f/(2 + f), the
     polynomial in s². Within 1 ulp of libm for positive normal x; 0 → −inf, x < 0 or NaN → NaN,
     inf → inf (subnormal inputs are zero on XLA:CPU)."""
@@ -229,11 +230,6 @@ def _log_kernel(x):
     y = jnp.where(x == 0, -jnp.inf, y)
     y = jnp.where((x < 0) | jnp.isnan(x), jnp.nan, y)
     return jnp.where(x == jnp.inf, jnp.inf, y)
-
-
-@jax.custom_jvp
-def _log(x):
-    return _log_kernel(x)
 
 
 @_log.defjvp

@@ -20,7 +20,7 @@ from jax.flatten_util import ravel_pytree
 from .._pytree import replace
 from ..backend import UNOPTIMISED
 from .batch import per_scenario_gains
-from .closed_loop import closed_loop_rhs, initial_state, loop_constants
+from .closed_loop import closed_loop_rhs, initial_state, loop_constants, transformed_error
 from .stepping import RK4_STABILITY_LIMIT
 from .validation import is_concrete
 
@@ -124,10 +124,11 @@ def trace_numbers(scenario, controller) -> int:
     def stage(sc, ctrl):
         const = loop_constants(sc)
         x0, held = initial_state(sc, ctrl, const)
-        return closed_loop_rhs(jnp.zeros_like(sc.dt), x0, held, sc, ctrl, const)[1]
+        out = closed_loop_rhs(jnp.zeros_like(sc.dt), x0, held, sc, ctrl, const)[1]
+        return out, transformed_error(out, const)
 
     out = jax.eval_shape(stage, sc, ctrl)
-    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(out)) + 6 + 1 + 6 + 6 + 1
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(out)) + 1 + 6 + 6 + 1
 
 
 def trace_bytes(scenario, controller, save_every=1) -> int:
