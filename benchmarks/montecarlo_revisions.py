@@ -58,7 +58,7 @@ def compare_metrics(before: Path, after: Path) -> dict:
             exact[key] = int(rows.sum())
             continue
         finite = np.isfinite(x) & np.isfinite(y)
-        rel = np.abs(x - y)[finite] / np.maximum(1.0, np.abs(x[finite]))
+        rel = np.abs(x[finite] - y[finite]) / np.maximum(1.0, np.abs(x[finite]))
         floats[key] = {"max_rel": float(rel.max()) if rel.size else 0.0,
                        "nonfinite_pattern_equal": bool((np.isfinite(x) == np.isfinite(y)).all())}
     return {"only_before": sorted(set(a.files) - set(b.files)), "only_after": sorted(set(b.files) - set(a.files)),

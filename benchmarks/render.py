@@ -39,6 +39,30 @@ def revisions_section(b) -> list:
     return lines + [""]
 
 
+def montecarlo_section(b) -> list:
+    wall, v = b["wall_s"], b["verdicts"]
+    lines = ["## The Monte Carlo's default run, end to end", "",
+             f"{_source(b)}. Before `{b['revisions']['before']}`, after `{b['revisions']['after']}`; `uasnn montecarlo` "
+             "with its defaults (2 flights × 8192 draws, the dt/5 reruns and the fault-free twins) in a fresh process "
+             "with no compilation cache, one tree after the other (`benchmarks/montecarlo_revisions.py`).", "",
+             "| | before | after | after / before |", "|---|---|---|---|",
+             f"| wall time (s) | {wall['before']:.0f} | {wall['after']:.0f} | {b['after_over_before']:.3f} |"]
+    for flight in v["after"]:
+        a, z = v["before"][flight], v["after"][flight]
+        lines.append(f"| {flight}: successes, within budget, lost after a fault's onset | {a['successes']}, "
+                     f"{a['within_budget_successes']}, {a['lost_after_fault_onset']} | {z['successes']}, "
+                     f"{z['within_budget_successes']}, {z['lost_after_fault_onset']} | "
+                     f"{'same' if a == z else 'differ'} |")
+    exact = b["metrics"]["exact_fields_draws_differing"]
+    differing = {k: n for k, n in exact.items() if n}
+    name, worst = b["largest_float_difference"]
+    lines += ["", f"Verdicts (every count and outcome) {'equal' if b['verdicts_equal'] else 'not equal'}; "
+              f"{len(exact) - len(differing)} of {len(exact)} exact fields of metrics.npz equal on every draw"
+              + (f" (differing: {', '.join(f'{k} on {n} draws' for k, n in differing.items())})" if differing else "")
+              + f"; the largest relative difference of a float field: {worst['max_rel']:.2g} (`{name}`)."]
+    return lines + [""]
+
+
 def cold_start_section(b) -> list:
     lines = ["## Start-up: a fresh process, empty and warm compilation cache", "",
              f"{_source(b)}. Before `{b['revisions']['before']}`, after `{b['revisions']['after']}`; each command in a "
@@ -179,6 +203,8 @@ def main():
         lines += throughput_section(b)
     if (b := _load("benchmarks_revisions.json")) is not None:
         lines += revisions_section(b)
+    if (b := _load("benchmarks_montecarlo.json")) is not None:
+        lines += montecarlo_section(b)
     if (b := _load("benchmarks_cold_start.json")) is not None:
         lines += cold_start_section(b)
     if (b := _load("benchmarks_step_anatomy.json")) is not None:
