@@ -1,6 +1,7 @@
 """Bad input: a clear ValueError that names the field and the bound, before tracing."""
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -138,6 +139,38 @@ def test_step_size_unstable_at_the_start_is_refused():
     assert _rk4_gain(-RK4_STABILITY_LIMIT) == pytest.approx(1.0, abs=1e-12)
     with pytest.raises(ValueError, match=r"dt: 1 s makes RK4 unstable at the start.*λ = -3\.2\d+.*use dt ≤ 0\.85"):
         u.simulate(short(dt=1.0), GAINS)
+
+
+def test_rk4_half_disc_lies_in_the_stability_region():
+    """The screen's radius: |R| ≤ 1 on the boundary of the closed left half-disc of radius
+    RK4_HALF_DISC (the arc, densely, and the imaginary segment, where |R(iy)|² = 1 − y⁶/72 + y⁸/576),
+    hence inside it (maximum modulus); a slightly larger half-disc is not inside."""
+    from uasnn_jax.sim.checks import RK4_HALF_DISC, _rk4_gain
+
+    theta = np.linspace(np.pi / 2, 3 * np.pi / 2, 400_001)
+    assert _rk4_gain(RK4_HALF_DISC * np.exp(1j * theta)).max() <= 1.0
+    y = np.linspace(-RK4_HALF_DISC, RK4_HALF_DISC, 10_001)
+    closed = np.sqrt(1 - y**6 / 72 + y**8 / 576)
+    np.testing.assert_allclose(_rk4_gain(1j * y), closed, rtol=1e-13)
+    assert closed.max() <= 1.0
+    assert _rk4_gain(1.01 * RK4_HALF_DISC * np.exp(1j * theta)).max() > 1.0
+
+
+def test_step_size_check_of_a_large_batch_names_the_unstable_scenario():
+    """A batch above CHECK_BATCH runs the optimised linearisation, screened by ‖dt J‖_F: the one
+    scenario at dt = 1 s among 39 at dt = 0.01 s is refused by its index, as it is alone."""
+    from uasnn_jax.sim.checks import CHECK_BATCH, check_step_size
+
+    fine = short(dt=0.01, duration=0.1)
+    coarse = short(dt=1.0, duration=10.0)
+    n = CHECK_BATCH + 8
+    batch = u.stack_scenarios([coarse if i == 37 else fine for i in range(n)])
+    with pytest.raises(ValueError, match=r"dt \(scenario 37\): 1 s makes RK4 unstable at the start.*"
+                                         r"λ = -3\.2\d+.*use dt ≤ 0\.85"):
+        u.simulate_batch(batch, GAINS, metrics_only=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing refused, nothing warned
+        check_step_size(u.stack_scenarios([fine] * n), GAINS)
 
 
 def test_stiff_start_warns_and_the_first_passage_is_recorded():

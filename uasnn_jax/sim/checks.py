@@ -8,7 +8,6 @@ checks the shapes ``simulate`` and ``simulate_batch`` expect.
 
 from __future__ import annotations
 
-import functools
 import os
 import warnings
 
@@ -30,10 +29,15 @@ def _rk4_gain(z):
     return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
 
 
+# the radius of a closed left half-disc inside RK4's stability region: R is a polynomial, so |R| on the
+# half-disc is at most its maximum on the boundary (maximum modulus): on the imaginary segment
+# |R(iy)|² = 1 − y⁶/72 + y⁸/576 ≤ 1 for y² ≤ 8, and on the arc max |R(r e^{iθ})| ≤ 1 up to r = 2.6156
+# (a test checks both). A loop with ‖dt J‖_F ≤ this radius has every mode's |dt λ| within it, so no mode
+# with Re λ < 0 is amplified and the eigenvalues need not be computed.
+RK4_HALF_DISC = 2.6
 CHECK_BATCH = 32  # scenarios per call of the start linearisation (one compilation for every batch size)
 
 
-@functools.partial(jax.jit, compiler_options=UNOPTIMISED)  # run once, on CHECK_BATCH rows: compile it quickly
 def _start_linearisation(sc, gains):
     """At t = 0, for a (CHECK_BATCH,)-batch of scenarios and their controllers: the controller's
     stiffness indicator (``Controller.stiffness``) and the Jacobian of the closed loop's vector field
@@ -50,11 +54,22 @@ def _start_linearisation(sc, gains):
     return jax.vmap(one)(sc, gains)
 
 
+# the start linearisation compiled twice. A batch of at most CHECK_BATCH scenarios (a command's or a
+# study case's few) runs the program compiled at XLA's level 0: the user waits for its compilation,
+# which level 0 halves, not for its one run. A larger batch runs the optimised program, whose run per
+# scenario is a fraction of level 0's (results/backend_measurements.json, "start_linearisation"), so
+# that the check stays a small part of a large batch's rollout. Their numbers agree to round-off.
+_linearise_few = jax.jit(_start_linearisation, compiler_options=UNOPTIMISED)
+_linearise_many = jax.jit(_start_linearisation)
+
+
 def check_step_size(sc, gains):
     """Before a rollout (concrete inputs): refuse a dt at which RK4 is unstable for the loop
     linearised at its start — a mode with Re λ < 0 whose RK4 amplification |R(dt λ)| exceeds 1 —
     naming the largest stable step; warn when the start's stiffness indicator is already past
-    RK4's limit (a verdict then needs a rerun at a smaller dt). docs/model.md §4."""
+    RK4's limit (a verdict then needs a rerun at a smaller dt). The eigenvalues are computed only for
+    the scenarios whose ‖dt J‖_F exceeds ``RK4_HALF_DISC`` (the others have none to refuse).
+    docs/model.md §4."""
     if not is_concrete((sc, gains)):
         return
     batch = np.shape(sc.dt)
@@ -62,25 +77,28 @@ def check_step_size(sc, gains):
     flat = jax.tree_util.tree_map(lambda x: np.reshape(np.asarray(x), (n,) + np.shape(x)[len(batch):]),
                                   replace(sc, n_steps=1))
     per_scenario = jax.tree_util.tree_map(lambda g: np.broadcast_to(np.asarray(g), (n, 6)), gains)
+    linearise = _linearise_few if n <= CHECK_BATCH else _linearise_many
     pieces = []
     for lo in range(0, n, CHECK_BATCH):
         idx = np.minimum(np.arange(lo, lo + CHECK_BATCH), n - 1)
         rows = lambda tree: jax.tree_util.tree_map(lambda x: x[idx], tree)
-        pieces.append(jax.device_get(_start_linearisation(rows(flat), rows(per_scenario))))
+        pieces.append(jax.device_get(linearise(rows(flat), rows(per_scenario))))
     stiff = np.concatenate([p[0] for p in pieces])[:n]
     jac = np.concatenate([p[1] for p in pieces])[:n]
     dt = np.reshape(np.asarray(sc.dt, float), (n,))
     if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(stiff))):
         return  # non-finite inputs are the in-trace checks' business (the rollout is flagged invalid)
-    lam = np.linalg.eigvals(jac)  # (B, 24)
-    bad = (lam.real < 0) & (_rk4_gain(dt[:, None] * lam) > 1 + 1e-9)
+    wide = np.flatnonzero(dt * np.linalg.norm(jac, axis=(1, 2)) > RK4_HALF_DISC)
+    lam = np.linalg.eigvals(jac[wide])  # (W, 24)
+    bad = (lam.real < 0) & (_rk4_gain(dt[wide, None] * lam) > 1 + 1e-9)
     if bad.any():
-        b, i = np.argwhere(bad)[0]
-        worst = lam[b][bad[b]]
+        w, i = np.argwhere(bad)[0]
+        b = wide[w]
+        worst = lam[w][bad[w]]
         h = min(_largest_stable_step(l) for l in worst)
         where = f" (scenario {b})" if batch else ""
         raise ValueError(f"dt{where}: {dt[b]:g} s makes RK4 unstable at the start (a closed-loop mode λ = "
-                         f"{lam[b, i]:.4g} 1/s has |R(dt λ)| = {_rk4_gain(dt[b] * lam[b, i]):.3g} > 1); "
+                         f"{lam[w, i]:.4g} 1/s has |R(dt λ)| = {_rk4_gain(dt[b] * lam[w, i]):.3g} > 1); "
                          f"use dt ≤ {h:.3g} s")
     if np.any(stiff > RK4_STABILITY_LIMIT):
         b = int(np.argmax(stiff))
