@@ -200,6 +200,29 @@ def test_best_of_many_checks_the_folder_it_reads(tmp_path):
         read_montecarlo_folder(src)
 
 
+def test_best_of_many_reads_a_falsification_folder_and_checks_it(tmp_path):
+    from tuning.best_of_many import read_falsification_folder
+
+    src = tmp_path / "falsify"
+    src.mkdir()
+    spec = u.SamplerSpec(duration=40.0)
+    draw = lambda k: {"fault_onset": 20.0 + k, "fault_type": 3, "initial_error": [0.1 * k] * 6}
+    found = [{"budget_margin": 0.01 * k, "draw": draw(k)} for k in range(3)]
+    (src / "counterexamples.json").write_text(json.dumps({"spec": spec.to_dict(), "controller": "tsppc",
+                                                          "counterexamples": found}))
+    got_spec, draws, records = read_falsification_folder(src)
+    assert got_spec == spec and records == found
+    np.testing.assert_array_equal(draws["fault_onset"], [20.0, 21.0, 22.0])
+    assert draws["initial_error"].shape == (3, 6)
+    (src / "counterexamples.json").write_text(json.dumps({"spec": spec.to_dict(), "controller": "pid",
+                                                          "counterexamples": found}))
+    with pytest.raises(ValueError, match=r"counterexamples.json: counterexamples of 'pid'; best of many varies TSPPC"):
+        read_falsification_folder(src)
+    (src / "counterexamples.json").write_text(json.dumps({"spec": {"durationn": 1}, "controller": "tsppc"}))
+    with pytest.raises(ValueError, match=r"counterexamples.json: not a falsification's counterexamples file"):
+        read_falsification_folder(src)
+
+
 def test_result_folders_honour_the_umask_and_file_errors_name_the_file(tmp_path):
     from uasnn_jax.output.records import result_folder
 

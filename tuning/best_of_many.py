@@ -1,6 +1,8 @@
 """Best of many gains, draw by draw: is a loss the gains' fault or the draw's? (docs/tuning.md)
 
-For each draw a study lost after a fault's onset within the thrust budget, fly the same draw
+For each draw a study lost after a fault's onset within the thrust budget — the draws a Monte Carlo
+folder's TSPPC flights lost (outcome ``after_fault``), or a falsification folder's verified
+counterexamples (``uasnn falsify``'s counterexamples.json) — fly the same draw
 under many gain sets that satisfy the static conditions of (26) by construction (``to_gains``):
 the study's own gains and random sets around them, log-normal in the raw parameters at several
 spreads. A draw that no set keeps is lost to the draw (the thrusters), not to the gains; a draw
@@ -135,6 +137,25 @@ def read_montecarlo_folder(source):
     return spec, config, data
 
 
+def read_falsification_folder(source):
+    """(spec, draws, records) of a ``uasnn falsify`` result folder: counterexamples.json's spec and its
+    verified counterexamples (draws as arrays, one row each) of a TSPPC search. Any problem is a
+    ValueError naming the file."""
+    from uasnn_jax.sim import SamplerSpec
+
+    path = Path(source) / "counterexamples.json"
+    try:
+        data = json.loads(path.read_text())
+        spec = SamplerSpec.from_dict(data["spec"], where=str(path))
+        controller, found = data["controller"], data["counterexamples"]
+        draws = {k: np.stack([np.asarray(c["draw"][k]) for c in found]) for k in found[0]["draw"]} if found else {}
+    except (OSError, json.JSONDecodeError, RecursionError, KeyError, TypeError, IndexError, ValueError) as exc:
+        raise ValueError(f"{path}: not a falsification's counterexamples file ({exc})") from None
+    if controller != "tsppc":
+        raise ValueError(f"{path}: counterexamples of {controller!r}; best of many varies TSPPC's gains")
+    return spec, draws, found
+
+
 def lost_after_onset(data, config):
     """(indices, {flight label: bool (n,)}) of the draws some TSPPC flight of a Monte Carlo result
     folder (its metrics.npz ``data`` and config.json ``config``) lost after a fault's onset within
@@ -144,22 +165,50 @@ def lost_after_onset(data, config):
     return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
 
 
-def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, chunk_size=128, seed=0,
-                     margins=Margins()):
-    """The study on a Monte Carlo result folder ``source`` (``uasnn montecarlo``): the draws its
-    TSPPC flights lost after a fault's onset, each flown with the flights' gains and ``per_centre``
-    random sets around each; rescues confirmed at dt / 5. Writes ``out``/ (best_of_many.json,
-    best_of_many.npz, report.md, config.json)."""
-    source, out = Path(source), prepare_output(out, force)
-    t0 = time.perf_counter()
-    started = run_metadata("uasnn best-of-many", source=str(source), per_centre=per_centre, seed=seed,
-                           scales=list(SCALES), confirm_cap=confirm_cap,
-                           margins={k: float(getattr(margins, k)) for k in ("kappa1_static", "kappa3")})
+def _source_draws(source):
+    """(spec, draw parameters, indices, {label: lost (n,)}, budget margins (n,), centres) of a Monte
+    Carlo folder (the draws its TSPPC flights lost after a fault's onset; centres: those flights'
+    gains) or of a falsification folder (its counterexamples; centre: the gains it searched)."""
+    from uasnn_jax import paper_gains
+    from uasnn_jax.output import load_gains
+
+    if (source / "counterexamples.json").exists():
+        spec, params, found = read_falsification_folder(source)
+        gains_file = json.loads((source / "config.json").read_text()).get("gains_file")
+        label = "tsppc" if gains_file is None else f"tsppc@{Path(gains_file).stem}"
+        centres = {label: paper_gains() if gains_file is None else load_gains(gains_file)[0]}
+        n = len(found)
+        return (spec, params, np.arange(n), {label: np.ones(n, bool)},
+                np.asarray([c["budget_margin"] for c in found], float), centres)
+    if not (source / "metrics.npz").exists():
+        raise ValueError(f"--from {source}: neither a Monte Carlo folder (metrics.npz) nor a falsification folder "
+                         "(counterexamples.json)")
     spec, config, data = read_montecarlo_folder(source)
     params = {k[len("param_"):]: data[k] for k in data if k.startswith("param_")}
     indices, lost = lost_after_onset(data, config)
     centres = {f["label"]: make_gains(**f["gains"])
                for f in config["flights"] if f["controller"] == "tsppc" and f.get("law", "tsppc") == "tsppc"}
+    return spec, params, indices, lost, np.asarray(data["budget_margin"]), centres
+
+
+def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, chunk_size=128, seed=0,
+                     margins=Margins(), extra_gains=()):
+    """The study on a result folder ``source``: a Monte Carlo's (``uasnn montecarlo``: the draws its
+    TSPPC flights lost after a fault's onset) or a falsification's (``uasnn falsify``: its verified
+    counterexamples). Each draw is flown with the folder's TSPPC gains, the gains files
+    ``extra_gains`` and ``per_centre`` random sets around each; rescues confirmed at dt / 5. Writes
+    ``out``/ (best_of_many.json, best_of_many.npz, report.md, config.json)."""
+    from uasnn_jax.output import load_gains
+
+    source = Path(source)
+    spec, params, indices, lost, budget_margin, centres = _source_draws(source)  # every input read before the output
+    for path in extra_gains:
+        centres[f"tsppc@{Path(path).stem}"] = load_gains(path)[0]
+    out = prepare_output(out, force)
+    t0 = time.perf_counter()
+    started = run_metadata("uasnn best-of-many", source=str(source), per_centre=per_centre, seed=seed,
+                           scales=list(SCALES), confirm_cap=confirm_cap, extra_gains=[str(p) for p in extra_gains],
+                           margins={k: float(getattr(margins, k)) for k in ("kappa1_static", "kappa3")})
     sets, labels = gain_family(centres, per_centre, margins=margins, seed=seed)
     print(f"{len(indices)} draws lost after a fault's onset × {len(sets)} gain sets", flush=True)
 
@@ -182,9 +231,9 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
                       t_end=np.asarray(s.status.t_end).reshape(shape), confirmed_at_fine_dt=confirmed,
                       gains=np.stack([np.stack([np.asarray(getattr(g, k)) for k in ("lam", "P", "K1", "K2", "K3", "K4")])
                                       for g in sets]))
-        draws = _draw_records(indices, lost, params, np.asarray(data["budget_margin"]), s, arrays, labels, centres,
-                              confirm_cap)
-    result = {"source": str(source), "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
+        draws = _draw_records(indices, lost, params, budget_margin, s, arrays, labels, centres, confirm_cap)
+    kind = "falsification" if (source / "counterexamples.json").exists() else "montecarlo"
+    result = {"source": str(source), "kind": kind, "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
               "per_centre": per_centre, "draws": draws, "seconds": time.perf_counter() - t0,
               "saved_by_some_set": int(sum(d["rescues_confirmed_at_fine_dt"] > 0 for d in draws))}
     with result_folder(out, force) as tmp:  # the folder prepare_output claimed
@@ -224,6 +273,7 @@ def _draw_records(indices, lost, params, margin, s, arrays, labels, centres, con
             "t_end_range": [float(np.min(t_end[d])), float(np.max(t_end[d]))],
             "kept_after_onset_s": {"median": float(np.median(survived)) if survived.size else None,
                                    "longest": float(np.max(survived)) if survived.size else None},
+            "centres_keeping_it": [label for c, label in enumerate(centres) if kept[d, c]],
             "best_set": labels[best],  # a set that kept it, else the one that kept the envelope longest
             "saturation_fraction": {"flights": {label: float(saturation[d, labels.index(label)]) for label in centres},
                                     "median_over_sets": float(np.median(saturation[d]))},
@@ -237,18 +287,21 @@ def _seconds(kept):
 
 def _markdown(r):
     lines = [f"# Best of many gains on {r['source']}", "",
-             f"Each draw that a TSPPC flight lost after a fault's onset within the thrust budget, flown with "
-             f"{r['gain_sets']} gain sets: the flights' gains ({', '.join(r['centres'])}) and {r['per_centre']} random "
+             ("Each verified counterexample of the falsification (lost after the fault's onset within the budget "
+              "margin, its fault-free twin kept, at dt and dt/5)" if r.get("kind") == "falsification" else
+              "Each draw that a TSPPC flight lost after a fault's onset within the thrust budget") + ", flown with "
+             f"{r['gain_sets']} gain sets: the centres' gains ({', '.join(r['centres'])}) and {r['per_centre']} random "
              f"sets around each (raw-parameter spreads {', '.join(f'±{s:g}' for s in r['scales'])}), all satisfying the "
              "static conditions of (26). A rescue counts when the finer step dt/5 confirms it.", "",
-             "| draw | lost by | budget margin | fault (type, thruster, onset, severity) | sets keeping it | "
+             "| draw | lost by | kept by | budget margin | fault (type, thruster, onset, severity) | sets keeping it | "
              "with κ > 0 | confirmed at dt/5 | lost before the onset | envelope kept after the onset, median / longest | "
              "saturated share (flights) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for d in r["draws"]:
         f = d["fault"]
         sat = ", ".join(f"{v:.2f}" for v in d["saturation_fraction"]["flights"].values())
-        lines.append(f"| {d['index']} | {', '.join(d['lost_by'])} | {d['budget_margin']:.4f} | "
+        lines.append(f"| {d['index']} | {', '.join(d['lost_by'])} | {', '.join(d['centres_keeping_it']) or '—'} | "
+                     f"{d['budget_margin']:.4f} | "
                      f"{int(f['type'])}, {int(f['thruster']) + 1}, {f['onset']:.1f} s, {f['severity']:.3f} | "
                      f"{d['sets_keeping_it']}/{r['gain_sets']} | {d['sets_keeping_it_with_kappa_positive']} | "
                      f"{d['rescues_confirmed_at_fine_dt']}/{d['rescues_rerun_at_fine_dt']} | "

@@ -418,7 +418,8 @@ def cmd_minimax(args) -> int:
 def cmd_best_of_many(args) -> int:
     from tuning.best_of_many import run_best_of_many
 
-    run_best_of_many(args.source, args.out, per_centre=args.sets, force=args.force, seed=args.seed)
+    run_best_of_many(args.source, args.out, per_centre=args.sets, force=args.force, seed=args.seed,
+                     extra_gains=args.gains)
     return 0
 
 
@@ -638,12 +639,17 @@ def _minimax_parser(sub):
 
 
 def _best_of_many_parser(sub):
-    b = sub.add_parser("best-of-many", help="fly the draws a Monte Carlo study lost after a fault's onset with "
-                                            "many gain sets: the gains' fault or the draw's?")
+    b = sub.add_parser("best-of-many", help="fly the draws a Monte Carlo study lost after a fault's onset, or a "
+                                            "falsification's counterexamples, with many gain sets: the gains' fault "
+                                            "or the draw's?")
     b.add_argument("--from", dest="source", required=True,
-                   help="a `uasnn montecarlo` result folder (its spec.json, config.json and metrics.npz)")
+                   help="a `uasnn montecarlo` result folder (its spec.json, config.json and metrics.npz) or a "
+                        "`uasnn falsify` one (its counterexamples.json and config.json)")
+    b.add_argument("--gains", action="append", default=[], metavar="FILE",
+                   help="a TSPPC gains file flown as a further centre (repeat for several)")
     b.add_argument("--sets", type=_positive_int, default=1024,
-                   help="random gain sets around each of the folder's TSPPC gain sets (default 1024)")
+                   help="random gain sets around each centre: the folder's TSPPC gain sets and each --gains "
+                        "(default 1024)")
     b.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the gain sets (default 0)")
     _add_common(b, "results/best_of_many")
     b.set_defaults(func=cmd_best_of_many)
