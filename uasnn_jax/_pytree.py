@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 
 def static_field(**kwargs):
@@ -25,3 +27,18 @@ def pytree_dataclass(cls):
 def replace(obj, **changes):
     """``dataclasses.replace`` re-exported, so users need one import."""
     return dataclasses.replace(obj, **changes)
+
+
+def is_concrete(tree) -> bool:
+    """No leaf of ``tree`` is a tracer (the values are known: eager checks may read them)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def stack_trees(trees):
+    """One pytree with a new leading axis from a list of pytrees of one structure. Concrete leaves are
+    stacked on the host and sent once: ``jnp.stack`` of n arrays is one XLA concatenate of n operands,
+    compiled for each n, whose compilation grows with n (thousands of gain sets in ``best-of-many``).
+    Traced leaves are stacked in the trace."""
+    if is_concrete(trees):
+        return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *trees)
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)

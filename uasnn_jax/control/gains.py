@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from .._pytree import pytree_dataclass
+from .._pytree import pytree_dataclass, stack_trees
 from .controller import PrescribedPerformance
 
 # Table 4 (each times I₆)
@@ -44,4 +43,4 @@ def stack_gains(gain_sets) -> Gains:
     if not gain_sets or not all(isinstance(g, Gains) for g in gain_sets):
         raise ValueError("stack_gains: expects a non-empty list of Gains (one per scenario), got "
                          f"{[type(g).__name__ for g in gain_sets] or 'an empty list'}")
-    return jax.tree_util.tree_map(lambda *gs: jnp.stack(gs), *gain_sets)
+    return stack_trees(gain_sets)

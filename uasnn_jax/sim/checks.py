@@ -16,12 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from .._pytree import replace
+from .._pytree import is_concrete, replace
 from ..backend import UNOPTIMISED
 from .batch import per_scenario_gains
 from .closed_loop import closed_loop_rhs, initial_state, loop_constants, transformed_error
 from .stepping import RK4_STABILITY_LIMIT
-from .validation import is_concrete
 
 
 def _rk4_gain(z):

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._pytree import pytree_dataclass, replace, static_field
+from .._pytree import pytree_dataclass, replace, stack_trees, static_field
 from ..control.controller import CONTROLLERS, SIGMA
 from ..control.envelope import ENVELOPE_PRESETS, Envelope, paper_envelope
 from ..control.trajectory import PAPER_TRAJECTORIES, Trajectory, desired_pose, paper_trajectory
@@ -186,7 +186,7 @@ def stack_scenarios(scenarios):
     steps = {sc.n_steps for sc in scenarios}
     if len(steps) != 1:
         raise ValueError(f"stack_scenarios: all scenarios need the same n_steps, got {sorted(steps)}")
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
+    return stack_trees(scenarios)
 
 
 def with_envelope(scenarios, k, tf):

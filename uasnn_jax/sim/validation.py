@@ -11,16 +11,13 @@ import math
 import jax
 import numpy as np
 
+from .._pytree import is_concrete
 from ..control.envelope import band, finite_time_coefficients
 from ..control.trajectory import desired_pose
 from ..physics.kinematics import AXES
 from ..physics.thrusters import N_THRUSTERS
 
 SINGULAR_MARGIN = 0.01  # |θ| ≥ π/2 − 0.01 counts as the Euler singularity (docs/model.md §4)
-
-
-def is_concrete(tree) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
 def check_choice(name, value, choices):
