@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -198,6 +200,17 @@ def test_best_of_many_checks_the_folder_it_reads(tmp_path):
     np.savez(src / "metrics.npz", param_fault_type=np.zeros(3), budget_margin=np.zeros(3))
     with pytest.raises(ValueError, match=r"metrics.npz: missing array"):
         read_montecarlo_folder(src)
+
+
+def test_stacked_gains_are_the_rows_whether_concrete_or_traced():
+    sets = [u.make_gains(K1=0.2 + 0.1 * k, dtype=jnp.float32) for k in range(5)]
+    host = u.stack_gains(sets)
+    traced = jax.jit(u.stack_gains)(sets)
+    for name in host.parameter_names():
+        rows = np.stack([np.asarray(getattr(g, name)) for g in sets])
+        for stacked in (host, traced):
+            assert getattr(stacked, name).dtype == jnp.float32
+            np.testing.assert_array_equal(np.asarray(getattr(stacked, name)), rows)
 
 
 def test_best_of_many_reads_a_falsification_folder_and_checks_it(tmp_path):
