@@ -193,6 +193,24 @@ def adversary_rates(flights, spec, margin, pool, seeds, budget=EVAL_BUDGET, firs
             "counterexamples": {k: [c for run in runs[k] for c in run["counterexamples"]] for k in labels}}
 
 
+def judge(flights, cfg: TuneConfig, margin, pool, seeds, budget=EVAL_BUDGET, first_seed=0, log=print):
+    """Gain sets (``flights``) judged side by side: by the random-floor adversary on the same draws
+    (``adversary_rates``, seeds ``first_seed`` … ``first_seed + seeds − 1``) and on ``cfg.heldout``
+    within-budget held-out draws (the Monte Carlo study, paired McNemar)."""
+    from uasnn_jax.studies import run_montecarlo, study_statistics
+
+    from .report import heldout_seed
+
+    log(f"adversary: random-floor against {len(flights)} gain sets, {seeds} seeds × {budget} draws")
+    rates = adversary_rates(flights, cfg.spec(), margin, pool, seeds, budget, first_seed=first_seed, log=log)
+    log(f"held-out: {len(flights)} flights on {cfg.heldout} within-budget draws (seed {heldout_seed(cfg)})")
+    stats = study_statistics(run_montecarlo(cfg.heldout, heldout_seed(cfg), cfg.spec(), flights, within_budget=True))
+    return {"adversary": rates,
+            "heldout": {"n": cfg.heldout, "seed": heldout_seed(cfg),
+                        "success": {k: v["within_budget"]["success"] for k, v in stats["flights"].items()},
+                        "paired": {k: v["within_budget"] for k, v in stats["paired"].items()}}}
+
+
 def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seeds=10, eval_budget=EVAL_BUDGET,
                   force=False, log=print):
     """Min–max gains from the tuned gains of ``tuned_path``, then the paper's, the tuned and the min–max
@@ -202,9 +220,7 @@ def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seed
     from uasnn_jax import paper_gains
     from uasnn_jax.output import (load_gains, prepare_output, result_folder, run_metadata, save_gains, with_provenance,
                                   write_json, write_text_atomic)
-    from uasnn_jax.studies import run_montecarlo, study_statistics
 
-    from .report import heldout_seed
     from .train import write_history
 
     out = prepare_output(out, force=force)
@@ -214,15 +230,8 @@ def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seed
     raw, history = minimax_train(cfg, mm, tuned, log=log)
     flights = [Flight("paper", "tsppc", paper_gains()), Flight("tuned", "tsppc", tuned),
                Flight("minimax", "tsppc", to_gains(raw))]
-    log(f"adversary: random-floor against {len(flights)} gain sets, {eval_seeds} seeds × {eval_budget} draws")
-    rates = adversary_rates(flights, cfg.spec(), mm.margin, mm.pool, eval_seeds, eval_budget, log=log)
-    log(f"held-out: {len(flights)} flights on {cfg.heldout} within-budget draws (seed {heldout_seed(cfg)})")
-    mc = run_montecarlo(cfg.heldout, heldout_seed(cfg), cfg.spec(), flights, within_budget=True)
-    stats = study_statistics(mc)
-    result = {"history": history, "adversary": rates, "margin": mm.margin,
-              "heldout": {"n": cfg.heldout, "seed": heldout_seed(cfg),
-                          "success": {k: v["within_budget"]["success"] for k, v in stats["flights"].items()},
-                          "paired": {k: v["within_budget"] for k, v in stats["paired"].items()}}}
+    result = {"history": history, "margin": mm.margin,
+              **judge(flights, cfg, mm.margin, mm.pool, eval_seeds, eval_budget, log=log)}
     with result_folder(out) as tmp:
         save_gains(tmp / "minimax_gains.json", to_gains(raw), command="uasnn minimax", start=str(tuned_path))
         write_history(tmp / "history.csv", history)
@@ -241,7 +250,6 @@ def _adversary_line(mm: MinimaxConfig) -> str:
 
 
 def _markdown(r, mm: MinimaxConfig) -> str:
-    a = r["adversary"]
     lines = ["# Min–max gains: TSPPC tuned against the falsifier", "",
              f"{mm.rounds} rounds; each: {_adversary_line(mm)} against the gains of the moment, its {mm.hard} hardest "
              f"draws added to the adversarial draws, then {mm.steps} tuner steps on fresh within-budget draws plus the "
@@ -252,14 +260,22 @@ def _markdown(r, mm: MinimaxConfig) -> str:
              "|---|---|---|---|"]
     lines += [f"| {h['round'] + 1} | {h['adversary_min_robustness']:.4f} | {h['adversary_lost_after_onset']} | "
               f"{h['loss_first']:.4f} → {h['loss_last']:.4f} |" for h in r["history"]]
-    lines += ["", f"## The adversary on the same draws ({a['seeds']} seeds × {a['budget_per_seed']} draws, "
-                  f"margin ≥ {a['margin']:+g})", "",
-              f"Random-floor search (the lowest-margin 1/{a['pool']} of the sampler's faulty draws within the margin; "
-              "every gain set flies the same draws, seed s from `fold_in(PRNGKey(s), 3)`, the draws of "
-              "`uasnn falsify`'s random-floor at the same seed and budget); every counterexample verified (LP margin, "
-              "fault-free twin kept, verdict at dt/5).", "",
-              "| gains | seeds falsified (95 % CI) | counterexamples | distinct | per draw (95 % CI) |",
-              "|---|---|---|---|---|"]
+    return "\n".join(lines + [""] + comparison_lines(r)) + "\n"
+
+
+def comparison_lines(r) -> list:
+    """The report's tables of gain sets judged by the adversary on the same draws (``r["adversary"]``,
+    ``adversary_rates``) and on held-out draws (``r["heldout"]``)."""
+    a = r["adversary"]
+    seeds = f"seeds {a['first_seed']}–{a['first_seed'] + a['seeds'] - 1}" if a.get("first_seed") else f"{a['seeds']} seeds"
+    lines = [f"## The adversary on the same draws ({seeds} × {a['budget_per_seed']} draws, "
+             f"margin ≥ {a['margin']:+g})", "",
+             f"Random-floor search (the lowest-margin 1/{a['pool']} of the sampler's faulty draws within the margin; "
+             "every gain set flies the same draws, seed s from `fold_in(PRNGKey(s), 3)`, the draws of "
+             "`uasnn falsify`'s random-floor at the same seed and budget); every counterexample verified (LP margin, "
+             "fault-free twin kept, verdict at dt/5).", "",
+             "| gains | seeds falsified (95 % CI) | counterexamples | distinct | per draw (95 % CI) |",
+             "|---|---|---|---|---|"]
     for label, m in a["summary"].items():
         lo, hi = m["falsified_interval_95"]
         d = m["per_draw"]
@@ -277,4 +293,4 @@ def _markdown(r, mm: MinimaxConfig) -> str:
     lines += ["", "| pair | both kept | only the first | only the second | neither | McNemar p |", "|---|---|---|---|---|---|"]
     lines += [f"| {k} | {p['both']} | {p['only_first']} | {p['only_second']} | {p['neither']} | {p['mcnemar_p']:.3g} |"
               for k, p in h["paired"].items()]
-    return "\n".join(lines) + "\n"
+    return lines
