@@ -79,7 +79,7 @@ def selection_study(source, out, gains_files, first_seed, seeds=10, budget=EVAL_
 def main(argv=None):
     import jax
 
-    from uasnn_jax.runtime import configure_compilation_cache
+    from uasnn_jax import configure_compilation_cache
 
     jax.config.update("jax_enable_x64", True)  # float64, as the uasnn command
     configure_compilation_cache()
