@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -29,14 +28,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from revisions import started_record  # noqa: E402
+from revisions import started_record, tree_environment  # noqa: E402
 from throughput import output_arguments, output_path  # noqa: E402
 
 
 def _montecarlo(tree: Path, out: Path) -> float:
     """Wall seconds of ``uasnn montecarlo --out out`` run from ``tree`` with no compilation cache."""
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {
-        "PYTHONPATH": str(tree), "UASNN_COMPILATION_CACHE": "off"}
+    env = tree_environment(tree)
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "-m", "uasnn_jax", "montecarlo", "--out", str(out)], env=env,
                          cwd=tree, capture_output=True, text=True, timeout=4 * 3600)

@@ -87,9 +87,15 @@ print("RESULT " + json.dumps(out))
 WORKLOADS = ("run_rollouts", "simulate_batch", "simulate", "tuning_gradient")
 
 
+def tree_environment(tree: Path, **extra) -> dict:
+    """This process's environment for a child that imports ``tree``'s package: no XLA_FLAGS of ours (the
+    tree sets its own), no compilation cache (compiling is part of what is measured), ``extra`` on top."""
+    return {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {
+        "PYTHONPATH": str(tree), "UASNN_COMPILATION_CACHE": "off", **extra}
+
+
 def _run(tree: Path, which: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {
-        "PYTHONPATH": str(tree), "UASNN_COMPILATION_CACHE": "off", "JAX_ENABLE_X64": "1"}
+    env = tree_environment(tree, JAX_ENABLE_X64="1")
     out = subprocess.run([sys.executable, "-c", WORKLOAD, which], capture_output=True, text=True, env=env,
                          cwd=tree, timeout=1800)
     lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]

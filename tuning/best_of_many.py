@@ -165,14 +165,24 @@ def lost_after_onset(data, config):
     return np.flatnonzero(np.any(list(lost.values()), axis=0)), lost
 
 
-def _source_draws(source):
+def _source_kind(source) -> str:
+    """"falsification" (a counterexamples.json) or "montecarlo" (a metrics.npz): what ``--from`` holds."""
+    if (source / "counterexamples.json").exists():
+        return "falsification"
+    if (source / "metrics.npz").exists():
+        return "montecarlo"
+    raise ValueError(f"--from {source}: neither a Monte Carlo folder (metrics.npz) nor a falsification folder "
+                     "(counterexamples.json)")
+
+
+def _source_draws(source, kind):
     """(spec, draw parameters, indices, {label: lost (n,)}, budget margins (n,), centres) of a Monte
     Carlo folder (the draws its TSPPC flights lost after a fault's onset; centres: those flights'
     gains) or of a falsification folder (its counterexamples; centre: the gains it searched)."""
     from uasnn_jax import paper_gains
     from uasnn_jax.output import load_gains
 
-    if (source / "counterexamples.json").exists():
+    if kind == "falsification":
         spec, params, found = read_falsification_folder(source)
         gains_file = json.loads((source / "config.json").read_text()).get("gains_file")
         label = "tsppc" if gains_file is None else f"tsppc@{Path(gains_file).stem}"
@@ -180,9 +190,6 @@ def _source_draws(source):
         n = len(found)
         return (spec, params, np.arange(n), {label: np.ones(n, bool)},
                 np.asarray([c["budget_margin"] for c in found], float), centres)
-    if not (source / "metrics.npz").exists():
-        raise ValueError(f"--from {source}: neither a Monte Carlo folder (metrics.npz) nor a falsification folder "
-                         "(counterexamples.json)")
     spec, config, data = read_montecarlo_folder(source)
     params = {k[len("param_"):]: data[k] for k in data if k.startswith("param_")}
     indices, lost = lost_after_onset(data, config)
@@ -201,7 +208,8 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
     from uasnn_jax.output import load_gains
 
     source = Path(source)
-    spec, params, indices, lost, budget_margin, centres = _source_draws(source)  # every input read before the output
+    kind = _source_kind(source)
+    spec, params, indices, lost, budget_margin, centres = _source_draws(source, kind)  # every input read before the output
     for path in extra_gains:
         centres[f"tsppc@{Path(path).stem}"] = load_gains(path)[0]
     out = prepare_output(out, force)
@@ -229,10 +237,9 @@ def run_best_of_many(source, out, per_centre=1024, force=False, confirm_cap=64, 
                                               progress)
         arrays.update(kept=kept, max_ratio_after_onset=after, kappa_min=kappa, saturation_fraction=saturation,
                       t_end=np.asarray(s.status.t_end).reshape(shape), confirmed_at_fine_dt=confirmed,
-                      gains=np.stack([np.stack([np.asarray(getattr(g, k)) for k in ("lam", "P", "K1", "K2", "K3", "K4")])
+                      gains=np.stack([np.stack([np.asarray(getattr(g, k)) for k in g.parameter_names()])
                                       for g in sets]))
         draws = _draw_records(indices, lost, params, budget_margin, s, arrays, labels, centres, confirm_cap)
-    kind = "falsification" if (source / "counterexamples.json").exists() else "montecarlo"
     result = {"source": str(source), "kind": kind, "gain_sets": len(sets), "centres": list(centres), "scales": list(SCALES),
               "per_centre": per_centre, "draws": draws, "seconds": time.perf_counter() - t0,
               "saved_by_some_set": int(sum(d["rescues_confirmed_at_fine_dt"] > 0 for d in draws))}

@@ -21,14 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uasnn_jax import make_gains, paper_gains
+from uasnn_jax import Gains, make_gains, paper_gains
 from uasnn_jax.studies import Flight
 
 from .minimax import EVAL_BUDGET, comparison_lines, judge
 from .train import TuneConfig
-
-GAIN_FIELDS = ("lam", "P", "K1", "K2", "K3", "K4")  # the order of best_of_many.npz's "gains" rows
-
 
 def select_gains(folder):
     """(Gains, its label in the family, counterexamples it keeps, counterexamples) from a best-of-many
@@ -38,7 +35,8 @@ def select_gains(folder):
         kept = z["kept"] & z["confirmed_at_fine_dt"] & (z["kappa_min"] > 0)
         labels, gains = z["gain_labels"], z["gains"]
     best = int(np.argmax(kept.sum(axis=0)))
-    chosen = make_gains(**{k: gains[best, i] for i, k in enumerate(GAIN_FIELDS)})
+    # best_of_many.npz's "gains" rows are in the order of Gains.parameter_names()
+    chosen = make_gains(**{k: gains[best, i] for i, k in enumerate(Gains.parameter_names())})
     return chosen, str(labels[best]), int(kept[:, best].sum()), int(kept.shape[0])
 
 
