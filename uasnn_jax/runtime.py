@@ -8,6 +8,9 @@ compiled again. The folder is ``UASNN_COMPILATION_CACHE``, or ``$XDG_CACHE_HOME/
 JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every entry on the program, the XLA flags, the
 devices and the jax/jaxlib versions, so a stale entry is never loaded; the folder can be deleted at
 any time.
+
+It also configures the program store (``program_store``) in the folder's ``programs/``: the traced and
+lowered programs themselves, so that a later process skips tracing too.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import threading
 import warnings
 
 CACHE_ENV = "UASNN_COMPILATION_CACHE"
+PROGRAMS = "programs"  # the program store's folder inside the compilation cache's (``program_store``)
 
 
 def default_cache_dir() -> str:
@@ -32,23 +36,29 @@ def configure_compilation_cache(path=None):
     (e.g. by ``JAX_COMPILATION_CACHE_DIR``) is kept."""
     import jax
 
+    from . import program_store
+
     current = jax.config.jax_compilation_cache_dir
     if current:
+        program_store.use_folder(os.path.join(current, PROGRAMS))
         return current
     path = path or os.environ.get(CACHE_ENV) or default_cache_dir()
     if path == "off":
+        program_store.use_folder(None)
         return None
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as err:
         warnings.warn(f"uasnn_jax.configure_compilation_cache: cannot create {path} ({err}); compiling without "
                       "a persistent cache", stacklevel=2)
+        program_store.use_folder(None)
         return None
     jax.config.update("jax_compilation_cache_dir", path)
     # every program, however small or quick to compile: a fresh process otherwise compiles again each of the
     # few hundred small programs that building a scenario and checking its inputs run eagerly
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    program_store.use_folder(os.path.join(path, PROGRAMS))
     return path
 
 

@@ -18,6 +18,7 @@ from jax.flatten_util import ravel_pytree
 
 from .._pytree import is_concrete, replace
 from ..backend import UNOPTIMISED
+from ..program_store import stored_jit
 from .batch import per_scenario_gains
 from .closed_loop import closed_loop_rhs, initial_state, loop_constants, transformed_error
 from .stepping import RK4_STABILITY_LIMIT
@@ -58,8 +59,8 @@ def _start_linearisation(sc, gains):
 # which level 0 halves, not for its one run. A larger batch runs the optimised program, whose run per
 # scenario is a fraction of level 0's (results/backend_measurements.json, "start_linearisation"), so
 # that the check stays a small part of a large batch's rollout. Their numbers agree to round-off.
-_linearise_few = jax.jit(_start_linearisation, compiler_options=UNOPTIMISED)
-_linearise_many = jax.jit(_start_linearisation)
+_linearise_few = stored_jit(_start_linearisation, compiler_options=UNOPTIMISED)
+_linearise_many = stored_jit(_start_linearisation)
 
 
 def check_step_size(sc, gains):

@@ -9,11 +9,11 @@ later steps hold the last valid state (``events``).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..control.lyapunov import MU2
+from ..program_store import stored_jit
 from .batch import batch_mesh, rollout_batch_on
 from .checks import check_batching, check_step_size, check_trace_memory
 from .closed_loop import loop_constants
@@ -58,8 +58,11 @@ def _rollout_one(sc, gains, cfg, options):
     return rollout(sc, gains, loop_constants(sc), cfg, options)
 
 
-_rollout_jit = jax.jit(_rollout_one, static_argnames=("options",))
-_rollout_batch_jit = jax.jit(rollout_batch_on, static_argnames=("options", "sharing", "mesh"))
+# compiled once per options and shapes; a fresh process loads the traced program (``program_store``)
+_rollout_jit = stored_jit(_rollout_one, static_argnames=("options",))
+# a batch split over several devices (``mesh``) runs the plain jit: the store holds single-device programs
+_rollout_batch_jit = stored_jit(rollout_batch_on, static_argnames=("options", "sharing", "mesh"),
+                                stored=lambda mesh, **_: mesh is None)
 
 
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="autodiff", checkpoint_every=None,
@@ -83,7 +86,7 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="auto
     cfg = metrics_config(scenario, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenario, gains, save_every, metrics_only)
     check_step_size(scenario, gains)
-    return _rollout_jit(scenario, gains, cfg, options)
+    return _rollout_jit(scenario, gains, cfg, options=options)
 
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoint="autodiff",
@@ -108,7 +111,7 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoin
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, gains, save_every, metrics_only)
     check_step_size(scenarios, gains)
-    return _rollout_batch_jit(scenarios, gains, cfg, options, sharing=Sharing.detect(scenarios),
+    return _rollout_batch_jit(scenarios, gains, cfg, options=options, sharing=Sharing.detect(scenarios),
                               mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
 
 
@@ -118,4 +121,5 @@ def rollout_batch_unchecked(scenarios, gains, *, sharing=Sharing(), mesh=None, m
     ``mesh`` (None: the batch's device), for callers that validated the whole batch once (the chunked
     runner): it only dispatches the compiled rollout, so the caller can queue the next chunk meanwhile."""
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
-    return _rollout_batch_jit(scenarios, gains, cfg, RolloutOptions(metrics_only=True), sharing=sharing, mesh=mesh)
+    return _rollout_batch_jit(scenarios, gains, cfg, options=RolloutOptions(metrics_only=True), sharing=sharing,
+                              mesh=mesh)

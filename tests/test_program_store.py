@@ -1,0 +1,119 @@
+"""The program store (``uasnn_jax.program_store``): a fresh process loads the traced program instead of
+tracing it, the loaded program's results equal the plain jit's bit for bit, and the store never
+serves a program to inputs, options or a source tree it was not traced for."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helpers import GAINS, short_scenario
+from uasnn_jax import program_store
+from uasnn_jax.program_store import StoredJit
+from uasnn_jax.sim import rollout as rollout_module
+from uasnn_jax.sim.scan import RolloutOptions
+
+
+@pytest.fixture
+def store(tmp_path):
+    before = program_store.folder()
+    program_store.use_folder(tmp_path / "programs")
+    yield tmp_path / "programs"
+    program_store.use_folder(before)
+
+
+def _entries(folder):
+    return sorted(folder.glob("*.program")) if folder.exists() else []
+
+
+def _counting(fn):
+    """``fn`` with a count of how often it is traced (a Python call happens only when tracing)."""
+    def traced(*args, **kw):
+        traced.count += 1
+        return fn(*args, **kw)
+    traced.count = 0
+    traced.__qualname__ = f"counting_{fn.__name__}"
+    return traced
+
+
+def _leaves_equal(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_fresh_process_loads_the_rollout_and_gets_the_same_bits(store):
+    """Two StoredJit objects over one function stand for two processes: the first traces and stores,
+    the second loads the entry without tracing; both equal the plain jit's result bit for bit."""
+    sc = short_scenario("spiral", "incipient")
+    cfg = rollout_module.metrics_config(sc)
+    options = RolloutOptions(metrics_only=True)
+    fn = _counting(rollout_module._rollout_one)
+    first = StoredJit(fn, static_argnames=("options",))(sc, GAINS, cfg, options=options)
+    assert fn.count == 1 and len(_entries(store)) == 1
+    second = StoredJit(fn, static_argnames=("options",))(sc, GAINS, cfg, options=options)
+    assert fn.count == 1, "the second process traced the rollout again"
+    plain = jax.jit(rollout_module._rollout_one, static_argnames=("options",))(sc, GAINS, cfg, options=options)
+    _leaves_equal(first, plain)
+    _leaves_equal(second, plain)
+    assert type(second) is type(plain)
+
+
+def _toy(x, scale, *, power):
+    return {"y": jnp.sum(x**power) * scale, "x": x}
+
+
+def test_every_input_the_program_depends_on_is_in_its_key(store, monkeypatch):
+    fn = _counting(_toy)
+    call = lambda *a, **k: StoredJit(fn, static_argnames=("power",))(*a, **k)
+    x = np.arange(4.0)
+    assert float(call(x, 2.0, power=2)["y"]) == 2.0 * 14.0
+    assert float(call(x, 3.0, power=2)["y"]) == 3.0 * 14.0 and fn.count == 1  # a new value, the same program
+    assert float(call(x, 2.0, power=3)["y"]) == 2.0 * 36.0  # a static argument
+    assert float(call(np.arange(5.0), 2.0, power=2)["y"]) == 2.0 * 30.0  # a shape
+    assert float(call(x.astype(np.float32), 2.0, power=2)["y"]) == 28.0  # a dtype
+    assert float(call(x, np.float64(2.0), power=2)["y"]) == 28.0  # a strong type where a weak one was
+    assert fn.count == 5 and len(_entries(store)) == 5
+    monkeypatch.setattr(program_store, "_source_digest", "an edited source tree")
+    assert float(call(x, 2.0, power=2)["y"]) == 28.0
+    assert fn.count == 6 and len(_entries(store)) == 6
+
+
+def test_a_damaged_entry_is_traced_again_and_replaced(store):
+    fn = _counting(_toy)
+    x = np.arange(3.0)
+    StoredJit(fn, static_argnames=("power",))(x, 1.0, power=2)
+    (entry,) = _entries(store)
+    entry.write_bytes(entry.read_bytes()[:100])  # a process killed while writing leaves no such file,
+    out = StoredJit(fn, static_argnames=("power",))(x, 1.0, power=2)  # but a disk can
+    assert float(out["y"]) == 5.0 and fn.count == 2
+    StoredJit(fn, static_argnames=("power",))(x, 1.0, power=2)
+    assert fn.count == 2, "the replaced entry was not loaded"
+
+
+def test_traced_calls_and_unstored_options_take_the_plain_jit(store):
+    fn = _counting(_toy)
+    stored = StoredJit(fn, static_argnames=("power",), stored=lambda power: power != 4)
+    x = jnp.arange(3.0)
+    grad = jax.grad(lambda s: stored(x, s, power=2)["y"])(1.0)
+    assert float(grad) == 5.0
+    assert float(jax.vmap(lambda s: stored(x, s, power=2)["y"])(jnp.ones(2))[1]) == 5.0
+    assert float(stored(x, 1.0, power=4)["y"]) == 17.0
+    assert _entries(store) == []
+
+
+def test_no_folder_no_store(tmp_path):
+    before = program_store.folder()
+    program_store.use_folder(None)
+    try:
+        assert float(StoredJit(_toy, static_argnames=("power",))(np.arange(3.0), 1.0, power=2)["y"]) == 5.0
+    finally:
+        program_store.use_folder(before)
+    assert not any(tmp_path.iterdir())
+
+
+def test_static_arguments_are_keywords(store):
+    with pytest.raises(TypeError, match="power"):
+        StoredJit(_toy, static_argnames=("power",))(np.arange(3.0), 1.0, powr=2)

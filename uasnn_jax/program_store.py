@@ -1,0 +1,173 @@
+"""Programs traced once per source tree: ``stored_jit``, a ``jax.jit`` whose concrete calls in a fresh
+process skip tracing and lowering.
+
+A fresh process pays three things for each program it runs: tracing the Python into a jaxpr,
+lowering the jaxpr to StableHLO, and compiling that. JAX's persistent compilation cache serves only
+the last: its key is a hash of the lowered module, so every process traces and lowers first. For the
+closed loop that is the better part of a second per program, most of what a warm ``uasnn simulate``
+waits for. The program store keeps the lowered module itself, serialised by ``jax.export``, under a
+key of everything the module can depend on:
+
+- this package's source (a digest of every ``.py`` file in it), so an edited tree never loads a
+  program of another;
+- the versions of Python, jax, jaxlib and numpy, the platform, the device count, and the JAX options
+  a trace reads (``jax_enable_x64``, ``jax_default_matmul_precision``);
+- the function, its static arguments, and the structure, shapes, dtypes and weak types of the array
+  arguments.
+
+A process that finds its entry deserialises it and compiles it, which the compilation cache then
+serves. Calls inside a trace (``jit``, ``vmap``, ``grad`` of a caller) and calls while no store is
+configured go to the plain ``jax.jit`` program, as does any program the store cannot hold (a
+sharded one, or one ``jax.export`` refuses). Both paths run the same StableHLO, so their results
+are equal bit for bit (a test checks it).
+
+``runtime.configure_compilation_cache`` configures the store in a folder inside the compilation
+cache's (deleting it at any time is safe); ``UASNN_COMPILATION_CACHE=off`` turns both off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ._pytree import is_concrete
+
+FORMAT = 1  # bumped when an entry's layout changes
+_folder: Path | None = None
+_source_digest: str | None = None
+
+
+def use_folder(path) -> Path | None:
+    """Keep stored programs in ``path`` (None: keep none). Returns the folder in use."""
+    global _folder
+    _folder = None if path is None else Path(path)
+    return _folder
+
+
+def folder() -> Path | None:
+    """The folder in use, or None when no store is configured."""
+    return _folder
+
+
+def source_digest() -> str:
+    """SHA-256 over the relative path and bytes of every ``.py`` file of this package."""
+    global _source_digest
+    if _source_digest is None:
+        root = Path(__file__).parent
+        h = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+        _source_digest = h.hexdigest()
+    return _source_digest
+
+
+def _environment() -> tuple:
+    import jaxlib
+
+    return (FORMAT, source_digest(), sys.version_info[:2], jax.__version__, jaxlib.__version__, np.__version__,
+            jax.default_backend(), jax.device_count(), bool(jax.config.jax_enable_x64),
+            str(jax.config.jax_default_matmul_precision))
+
+
+class StoredJit:
+    """``jax.jit(fun, static_argnames=..., compiler_options=...)`` whose concrete calls go through the
+    store. Static arguments are passed by keyword; ``stored`` says whether they may be stored
+    (``stored(**static) -> bool``; default: always)."""
+
+    def __init__(self, fun, *, static_argnames=(), compiler_options=None, stored=None):
+        self.fun = fun
+        self.static_argnames = tuple(static_argnames)
+        self.compiler_options = compiler_options
+        self.plain = jax.jit(fun, static_argnames=self.static_argnames, compiler_options=compiler_options)
+        self._stored = stored
+        self._programs = {}  # in-process key -> the jitted call of a deserialised program (or None: not storable)
+        self.name = f"{fun.__module__}.{fun.__qualname__}"
+
+    def __call__(self, *args, **static):
+        unknown = set(static) - set(self.static_argnames)
+        if unknown:
+            raise TypeError(f"{self.name}: pass only the static arguments {self.static_argnames} by keyword, "
+                            f"got {sorted(unknown)}")
+        if _folder is None or not is_concrete(args) or (self._stored is not None and not self._stored(**static)):
+            return self.plain(*args, **static)
+        leaves, in_tree = jax.tree_util.tree_flatten(args)
+        statics = tuple(sorted(static.items()))
+        key = (in_tree, tuple(str(jax.typeof(x)) for x in leaves), statics)
+        program = self._programs.get(key, ...)
+        if program is ...:
+            program = self._programs[key] = self._load_or_export(leaves, in_tree, key, static)
+        if program is None:
+            return self.plain(*args, **static)
+        call, out_tree = program
+        return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+
+    def _cache_size(self) -> int:
+        """Programs this process holds, stored or plain (for tests that a new input does not retrace)."""
+        return len([p for p in self._programs.values() if p is not None]) + self.plain._cache_size()
+
+    def _entry_path(self, key) -> Path | None:
+        try:
+            blob = pickle.dumps((_environment(), self.name, key), protocol=5)
+        except Exception:  # a static argument that does not pickle: not storable
+            return None
+        return _folder / f"{hashlib.sha256(blob).hexdigest()}.program"
+
+    def _load_or_export(self, leaves, in_tree, key, static):
+        path = self._entry_path(key)
+        if path is None:
+            return None
+        try:
+            exported, out_tree = pickle.loads(path.read_bytes())
+            exported = jax.export.deserialize(exported)
+        except Exception:  # absent, partly written by a killed process, or of a jax that changed format
+            try:
+                exported, out_tree = self._export(leaves, in_tree, static)
+                entry = pickle.dumps((exported.serialize(), out_tree), protocol=5)
+            except Exception:  # a program jax.export cannot hold (a sharded one, a callback): plain jit
+                return None
+            _write_atomically(path, entry)
+        call = jax.jit(exported.call, compiler_options=self.compiler_options)
+        return call, out_tree
+
+    def _export(self, leaves, in_tree, static):
+        out_tree = []
+
+        def flat(*leaves):
+            out = self.fun(*jax.tree_util.tree_unflatten(in_tree, leaves), **static)
+            flat_out, tree = jax.tree_util.tree_flatten(out)
+            out_tree.append(tree)
+            return flat_out
+
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+        return exported, out_tree[0]
+
+
+def stored_jit(fun=None, *, static_argnames=(), compiler_options=None, stored=None):
+    """``StoredJit(fun, ...)``; usable as a decorator with keywords."""
+    if fun is None:
+        return lambda f: StoredJit(f, static_argnames=static_argnames, compiler_options=compiler_options,
+                                   stored=stored)
+    return StoredJit(fun, static_argnames=static_argnames, compiler_options=compiler_options, stored=stored)
+
+
+def _write_atomically(path: Path, data: bytes):
+    """Write ``data`` to ``path`` through a temporary file in its folder; a failure leaves no entry."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError:
+        pass  # a read-only or full disk: the program runs, unstored
