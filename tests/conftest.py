@@ -1,6 +1,6 @@
 """Test-wide settings: float64, the CLI's XLA settings (a batch spreads over both cores), and one
-persistent compilation cache for this test session that the subprocesses (CLI and notebook runs)
-share, so a rollout compiled once is not compiled again in another process."""
+persistent compilation cache and program store for this test session that the subprocesses (CLI and
+notebook runs) share, so a rollout traced and compiled once is not compiled again in another process."""
 
 import os
 import tempfile
@@ -14,6 +14,9 @@ import uasnn_jax  # noqa: E402,F401  (sets XLA's flags, as for every user: one h
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# the program store beside that cache, as in the CLI: the tests' programs and the subprocesses' are then
+# the same stored modules, which the compilation cache serves to both
+uasnn_jax.configure_compilation_cache()
 
 
 def pytest_collection_modifyitems(config, items):

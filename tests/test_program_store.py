@@ -93,15 +93,42 @@ def test_a_damaged_entry_is_traced_again_and_replaced(store):
     assert fn.count == 2, "the replaced entry was not loaded"
 
 
-def test_traced_calls_and_unstored_options_take_the_plain_jit(store):
+def test_traced_calls_take_the_plain_jit(store):
     fn = _counting(_toy)
-    stored = StoredJit(fn, static_argnames=("power",), stored=lambda power: power != 4)
+    stored = StoredJit(fn, static_argnames=("power",))
     x = jnp.arange(3.0)
-    grad = jax.grad(lambda s: stored(x, s, power=2)["y"])(1.0)
-    assert float(grad) == 5.0
+    assert float(jax.grad(lambda s: stored(x, s, power=2)["y"])(1.0)) == 5.0
     assert float(jax.vmap(lambda s: stored(x, s, power=2)["y"])(jnp.ones(2))[1]) == 5.0
-    assert float(stored(x, 1.0, power=4)["y"]) == 17.0
     assert _entries(store) == []
+
+
+needs_two_devices = pytest.mark.skipif(jax.device_count() < 2 or program_store._SET_MESH is None,
+                                       reason="a split program needs two devices and jax.set_mesh")
+
+
+@pytest.mark.slow  # two compilations of a batch rollout; the CLI's Monte Carlo tests run this path too
+@needs_two_devices
+def test_a_batch_split_over_a_mesh_is_stored_and_keeps_its_sharding(store):
+    """The batch rollout split over two devices (shard_map) as a fresh process loads it: the same bits
+    and the same output sharding as the plain jit's."""
+    from uasnn_jax import stack_scenarios
+    from uasnn_jax.sim.batch import batch_mesh, rollout_batch_on
+    from uasnn_jax.sim.signals import Sharing
+
+    scenarios = stack_scenarios([short_scenario("straight", f, duration=1.0) for f in ("abrupt", "incipient")])
+    cfg = rollout_module.metrics_config(scenarios)
+    static = dict(options=RolloutOptions(metrics_only=True), sharing=Sharing.detect(scenarios),
+                  mesh=batch_mesh(2, scenarios.n_steps, jax.devices()[:2]))
+    assert static["mesh"] is not None
+    fn = _counting(rollout_batch_on)
+    make = lambda: StoredJit(fn, static_argnames=tuple(static), mesh_of=lambda mesh, **_: mesh)
+    first = make()(scenarios, GAINS, cfg, **static)
+    second = make()(scenarios, GAINS, cfg, **static)
+    assert fn.count == 1 and len(_entries(store)) == 1
+    plain = jax.jit(rollout_batch_on, static_argnames=tuple(static))(scenarios, GAINS, cfg, **static)
+    _leaves_equal(first, plain)
+    _leaves_equal(second, plain)
+    assert second.metrics.max_ratio.sharding == plain.metrics.max_ratio.sharding
 
 
 def test_no_folder_no_store(tmp_path):

@@ -17,9 +17,10 @@ key of everything the module can depend on:
 
 A process that finds its entry deserialises it and compiles it, which the compilation cache then
 serves. Calls inside a trace (``jit``, ``vmap``, ``grad`` of a caller) and calls while no store is
-configured go to the plain ``jax.jit`` program, as does any program the store cannot hold (a
-sharded one, or one ``jax.export`` refuses). Both paths run the same StableHLO, so their results
-are equal bit for bit (a test checks it).
+configured go to the plain ``jax.jit`` program, as does any program ``jax.export`` refuses. A
+program split over the devices of a mesh (``shard_map``) is called under that mesh
+(``jax.set_mesh``; where this jax has none, it runs the plain jit). Both paths run the same
+StableHLO, so their results are equal bit for bit (a test checks it).
 
 ``runtime.configure_compilation_cache`` configures the store in a folder inside the compilation
 cache's (deleting it at any time is safe); ``UASNN_COMPILATION_CACHE=off`` turns both off.
@@ -40,6 +41,7 @@ import numpy as np
 from ._pytree import is_concrete
 
 FORMAT = 1  # bumped when an entry's layout changes
+_SET_MESH = getattr(jax, "set_mesh", None)  # the mesh a split program is called under (newer jax)
 _folder: Path | None = None
 _source_digest: str | None = None
 
@@ -78,15 +80,15 @@ def _environment() -> tuple:
 
 class StoredJit:
     """``jax.jit(fun, static_argnames=..., compiler_options=...)`` whose concrete calls go through the
-    store. Static arguments are passed by keyword; ``stored`` says whether they may be stored
-    (``stored(**static) -> bool``; default: always)."""
+    store. Static arguments are passed by keyword; ``mesh_of(**static)`` names the mesh a program is
+    split over (None, or no ``mesh_of``: one device)."""
 
-    def __init__(self, fun, *, static_argnames=(), compiler_options=None, stored=None):
+    def __init__(self, fun, *, static_argnames=(), compiler_options=None, mesh_of=None):
         self.fun = fun
         self.static_argnames = tuple(static_argnames)
         self.compiler_options = compiler_options
         self.plain = jax.jit(fun, static_argnames=self.static_argnames, compiler_options=compiler_options)
-        self._stored = stored
+        self._mesh_of = mesh_of
         self._programs = {}  # in-process key -> the jitted call of a deserialised program (or None: not storable)
         self.name = f"{fun.__module__}.{fun.__qualname__}"
 
@@ -95,7 +97,8 @@ class StoredJit:
         if unknown:
             raise TypeError(f"{self.name}: pass only the static arguments {self.static_argnames} by keyword, "
                             f"got {sorted(unknown)}")
-        if _folder is None or not is_concrete(args) or (self._stored is not None and not self._stored(**static)):
+        mesh = self._mesh_of(**static) if self._mesh_of is not None else None
+        if _folder is None or not is_concrete(args) or (mesh is not None and _SET_MESH is None):
             return self.plain(*args, **static)
         leaves, in_tree = jax.tree_util.tree_flatten(args)
         statics = tuple(sorted(static.items()))
@@ -106,7 +109,10 @@ class StoredJit:
         if program is None:
             return self.plain(*args, **static)
         call, out_tree = program
-        return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+        if mesh is None:
+            return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+        with _SET_MESH(mesh):  # the devices the exported program was split over
+            return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
 
     def _cache_size(self) -> int:
         """Programs this process holds, stored or plain (for tests that a new input does not retrace)."""
@@ -114,7 +120,9 @@ class StoredJit:
 
     def _entry_path(self, key) -> Path | None:
         try:
-            blob = pickle.dumps((_environment(), self.name, key), protocol=5)
+            in_tree, avals, statics = key
+            statics = tuple((k, _describe(v)) for k, v in statics)
+            blob = pickle.dumps((_environment(), self.name, (in_tree, avals, statics)), protocol=5)
         except Exception:  # a static argument that does not pickle: not storable
             return None
         return _folder / f"{hashlib.sha256(blob).hexdigest()}.program"
@@ -149,12 +157,19 @@ class StoredJit:
         return exported, out_tree[0]
 
 
-def stored_jit(fun=None, *, static_argnames=(), compiler_options=None, stored=None):
+def stored_jit(fun=None, *, static_argnames=(), compiler_options=None, mesh_of=None):
     """``StoredJit(fun, ...)``; usable as a decorator with keywords."""
     if fun is None:
         return lambda f: StoredJit(f, static_argnames=static_argnames, compiler_options=compiler_options,
-                                   stored=stored)
-    return StoredJit(fun, static_argnames=static_argnames, compiler_options=compiler_options, stored=stored)
+                                   mesh_of=mesh_of)
+    return StoredJit(fun, static_argnames=static_argnames, compiler_options=compiler_options, mesh_of=mesh_of)
+
+
+def _describe(value):
+    """A static argument as its key part: a mesh by its axes and devices (a Mesh does not pickle)."""
+    if isinstance(value, jax.sharding.Mesh):
+        return ("Mesh", value.axis_names, value.devices.shape, tuple(d.id for d in value.devices.flat))
+    return value
 
 
 def _write_atomically(path: Path, data: bytes):

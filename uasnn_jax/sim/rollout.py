@@ -60,9 +60,8 @@ def _rollout_one(sc, gains, cfg, options):
 
 # compiled once per options and shapes; a fresh process loads the traced program (``program_store``)
 _rollout_jit = stored_jit(_rollout_one, static_argnames=("options",))
-# a batch split over several devices (``mesh``) runs the plain jit: the store holds single-device programs
 _rollout_batch_jit = stored_jit(rollout_batch_on, static_argnames=("options", "sharing", "mesh"),
-                                stored=lambda mesh, **_: mesh is None)
+                                mesh_of=lambda mesh, **_: mesh)
 
 
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="autodiff", checkpoint_every=None,
