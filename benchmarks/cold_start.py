@@ -1,7 +1,7 @@
 """Start-up: what a user waits for in a fresh process, for two source trees in one run.
 
     python benchmarks/cold_start.py --before /path/to/old/checkout [--after .] [--rounds 2]
-        [--out results/benchmarks_cold_start.json] [--force]
+        [--commands first_command reproduce] [--out results/benchmarks_cold_start.json] [--force]
 
 Two commands, each in a fresh process (``PYTHONPATH`` set to the tree), first with an empty
 compilation cache (``UASNN_COMPILATION_CACHE`` a new folder: what a fresh clone meets) and then again
@@ -62,14 +62,17 @@ def main():
     ap.add_argument("--before", type=Path, required=True)
     ap.add_argument("--after", type=Path, default=Path("."))
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--commands", nargs="+", choices=list(COMMANDS), default=list(COMMANDS),
+                    help="which commands to time (default both)")
     output_arguments(ap, "results/benchmarks_cold_start.json")
     args = ap.parse_args()
     out = output_path(args)
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
-    started = started_record(f"python benchmarks/cold_start.py --before {args.before} --rounds {args.rounds}", trees)
-    runs = {which: {side: [] for side in trees} for which in COMMANDS}
+    started = started_record(f"python benchmarks/cold_start.py --before {args.before} --rounds {args.rounds} "
+                             f"--commands {' '.join(args.commands)}", trees)
+    runs = {which: {side: [] for side in trees} for which in args.commands}
     for r in range(args.rounds):
-        for which in COMMANDS:
+        for which in args.commands:
             for side, tree in trees.items():
                 runs[which][side].append(measure(tree, which))
                 print(f"round {r + 1} {which} {side}: {runs[which][side][-1]}", flush=True)

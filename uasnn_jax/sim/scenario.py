@@ -6,14 +6,13 @@ directly and the Monte Carlo sampler calls it through ``jax.vmap``.
 
 from __future__ import annotations
 
-import functools
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import pytree_dataclass, replace, stack_trees, static_field
+from ..program_store import stored_jit
 from ..control.controller import CONTROLLERS, SIGMA
 from ..control.envelope import ENVELOPE_PRESETS, Envelope, paper_envelope
 from ..control.trajectory import PAPER_TRAJECTORIES, Trajectory, desired_pose, paper_trajectory
@@ -165,7 +164,7 @@ def paper_scenario(
     return scenario
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "n_steps", "dtype"))
+@stored_jit(static_argnames=("controller", "n_steps", "dtype"))
 def _assemble_paper_scenario(parts, numbers, *, controller, n_steps, dtype):
     """``paper_scenario``'s Scenario from its parts and numbers, as one compiled program: run eagerly, its
     few dozen jnp operations would each be dispatched (and, in a fresh process, compiled) as a program of

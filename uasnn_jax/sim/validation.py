@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from .._pytree import is_concrete
+from ..program_store import stored_jit
 from ..control.envelope import band, finite_time_coefficients
 from ..control.trajectory import desired_pose
 from ..physics.kinematics import AXES
@@ -95,7 +96,7 @@ def check_gains(gains, batch=None):
                "> 0" if strict else "≥ 0", value.ndim - 1, AXES)
 
 
-@jax.jit
+@stored_jit
 def _desired_pose_at_start(trajectory):
     """η_d(0) of a flat batch of trajectories, compiled: run eagerly, the vmap dispatches its
     operations one by one, the larger part of ``check_scenario``."""
