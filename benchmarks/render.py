@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 R = Path("results")
 OUT = Path("docs/performance.md")
 
@@ -67,14 +69,18 @@ def cold_start_section(b) -> list:
     lines = ["## Start-up: a fresh process, empty and warm compilation cache", "",
              f"{_source(b)}. Before `{b['revisions']['before']}`, after `{b['revisions']['after']}`; each command in a "
              "fresh process, first with an empty compilation cache and then with the cache it filled, the trees "
-             "alternating, best of the rounds (`benchmarks/cold_start.py`). Wall times include Python's start and "
-             "JAX's import.", "",
-             "| command | cache | before (s) | after (s) | after / before |", "|---|---|---|---|---|"]
+             "alternating, the best and the median of the rounds (`benchmarks/cold_start.py`). Wall times include "
+             "Python's start and JAX's import.", "",
+             "| command | cache | rounds | before, best (s) | after, best (s) | before, median (s) | after, median (s) "
+             "| after / before (medians) |", "|---|---|---|---|---|---|---|---|"]
     names = {"first_command": "`uasnn simulate --case straight --fault incipient`", "reproduce": "`uasnn reproduce --force`"}
     for which, best in b["best"].items():
         for key, label in (("empty_cache_s", "empty"), ("warm_cache_s", "warm")):
             lo, hi = best["before"][key], best["after"][key]
-            lines.append(f"| {names.get(which, which)} | {label} | {lo:.1f} | {hi:.1f} | {hi / lo:.2f} |")
+            runs = b["runs"][which]
+            med = {side: float(np.median([r[key] for r in runs[side]])) for side in ("before", "after")}
+            lines.append(f"| {names.get(which, which)} | {label} | {len(runs['after'])} | {lo:.1f} | {hi:.1f} | "
+                         f"{med['before']:.1f} | {med['after']:.1f} | {med['after'] / med['before']:.2f} |")
     return lines + [""]
 
 
