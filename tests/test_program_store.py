@@ -2,6 +2,9 @@
 tracing it, the loaded program's results equal the plain jit's bit for bit, and the store never
 serves a program to inputs, options or a source tree it was not traced for."""
 
+import hashlib
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,6 +82,18 @@ def test_every_input_the_program_depends_on_is_in_its_key(store, monkeypatch):
     monkeypatch.setattr(program_store, "_source_digest", "an edited source tree")
     assert float(call(x, 2.0, power=2)["y"]) == 28.0
     assert fn.count == 6 and len(_entries(store)) == 6
+
+
+def test_the_source_of_a_function_outside_the_package_is_in_its_key(store):
+    """A function of this package is covered by the package's digest, one defined elsewhere by its own
+    file's; one without a file (a notebook cell's, say) is never stored."""
+    assert StoredJit(rollout_module._rollout_one)._own_source == ""
+    assert StoredJit(_toy)._own_source == hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
+    namespace = {}
+    exec("def cell(x):\n    return x * 2\n", {"__name__": "cell"}, namespace)
+    cell = StoredJit(namespace["cell"])
+    assert cell._own_source is None
+    assert float(cell(np.float64(3.0))) == 6.0 and _entries(store) == []
 
 
 def test_a_damaged_entry_is_traced_again_and_replaced(store):

@@ -8,8 +8,8 @@ closed loop that is the better part of a second per program, most of what a warm
 waits for. The program store keeps the lowered module itself, serialised by ``jax.export``, under a
 key of everything the module can depend on:
 
-- this package's source (a digest of every ``.py`` file in it), so an edited tree never loads a
-  program of another;
+- this package's source (a digest of every ``.py`` file in it) and, for a function defined outside
+  it, its own file, so an edited tree never loads a program of another;
 - the versions of Python, jax, jaxlib and numpy, the platform, the device count, and the JAX options
   a trace reads (``jax_enable_x64``, ``jax_default_matmul_precision``);
 - the function, its static arguments, and the structure, shapes, dtypes and weak types of the array
@@ -29,6 +29,7 @@ cache's (deleting it at any time is safe); ``UASNN_COMPILATION_CACHE=off`` turns
 from __future__ import annotations
 
 import hashlib
+import inspect
 import os
 import pickle
 import sys
@@ -70,6 +71,19 @@ def source_digest() -> str:
     return _source_digest
 
 
+def _outside_source_digest(fun) -> str | None:
+    """SHA-256 of the file defining ``fun`` when it lies outside this package ("" inside it: the
+    package's digest covers it); None where there is no such file (a notebook cell's function, say),
+    whose programs are then never stored."""
+    try:
+        path = Path(inspect.getsourcefile(fun)).resolve()
+        if Path(__file__).parent.resolve() in path.parents:
+            return ""
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except (TypeError, OSError):
+        return None
+
+
 def _environment() -> tuple:
     import jaxlib
 
@@ -91,6 +105,7 @@ class StoredJit:
         self._mesh_of = mesh_of
         self._programs = {}  # in-process key -> the jitted call of a deserialised program (or None: not storable)
         self.name = f"{fun.__module__}.{fun.__qualname__}"
+        self._own_source = _outside_source_digest(fun)
 
     def __call__(self, *args, **static):
         unknown = set(static) - set(self.static_argnames)
@@ -119,10 +134,13 @@ class StoredJit:
         return len([p for p in self._programs.values() if p is not None]) + self.plain._cache_size()
 
     def _entry_path(self, key) -> Path | None:
+        if self._own_source is None:
+            return None
         try:
             in_tree, avals, statics = key
             statics = tuple((k, _describe(v)) for k, v in statics)
-            blob = pickle.dumps((_environment(), self.name, (in_tree, avals, statics)), protocol=5)
+            blob = pickle.dumps((_environment(), self._own_source, self.name, (in_tree, avals, statics)),
+                                protocol=5)
         except Exception:  # a static argument that does not pickle: not storable
             return None
         return _folder / f"{hashlib.sha256(blob).hexdigest()}.program"
@@ -138,7 +156,7 @@ class StoredJit:
             try:
                 exported, out_tree = self._export(leaves, in_tree, static)
                 entry = pickle.dumps((exported.serialize(), out_tree), protocol=5)
-            except Exception:  # a program jax.export cannot hold (a sharded one, a callback): plain jit
+            except Exception:  # a program jax.export cannot hold (a host callback, say): the plain jit
                 return None
             _write_atomically(path, entry)
         call = jax.jit(exported.call, compiler_options=self.compiler_options)
