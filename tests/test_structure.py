@@ -176,3 +176,17 @@ def test_the_top_level_api_is_small_and_complete():
     for name in uasnn_jax.__all__:
         assert hasattr(uasnn_jax, name), name
     assert not hasattr(uasnn_jax, "summarize")  # one summary API: Summary.of(rollout)
+
+
+def test_the_cli_and_records_do_not_import_the_plotting_stack():
+    """``uasnn simulate`` builds the parser and reads records; neither needs matplotlib (the figures
+    import it when they are drawn): checked in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    code = ("import sys, uasnn_jax.cli as cli; cli.build_parser(); "
+            "from uasnn_jax.output import load_gains, write_json; import tuning.train; from tuning import train; "
+            "assert callable(train) and not isinstance(train, type(sys)), train; "
+            "print(sorted(m for m in ('matplotlib', 'matplotlib.pyplot') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
