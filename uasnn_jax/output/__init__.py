@@ -1,7 +1,8 @@
 """Output: figures, records (atomic result folders, gains and spec files) and study writers.
 
 The names below load their module on first use (PEP 562), so that reading a gains file or writing a
-record does not import matplotlib, which only the figures need."""
+record does not import matplotlib, which only the figures need. No public name is also a submodule's
+(importing a submodule binds its name in the package, which would shadow such a name)."""
 
 import importlib
 
