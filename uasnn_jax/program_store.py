@@ -3,10 +3,10 @@ process skip tracing and lowering.
 
 A fresh process pays three things for each program it runs: tracing the Python into a jaxpr,
 lowering the jaxpr to StableHLO, and compiling that. JAX's persistent compilation cache serves only
-the last: its key is a hash of the lowered module, so every process traces and lowers first. For the
-closed loop that is the better part of a second per program, most of what a warm ``uasnn simulate``
-waits for. The program store keeps the lowered module itself, serialised by ``jax.export``, under a
-key of everything the module can depend on:
+the last: its key is a hash of the lowered module, so every process traces and lowers first, which
+for the closed loop is much of what a warm ``uasnn simulate`` waits for (results/backend_measurements.json,
+"program_store"). The program store keeps the lowered module itself, serialised by ``jax.export``, under
+a key of everything the module can depend on:
 
 - this package's source (a digest of every ``.py`` file in it) and, for a function defined outside
   it, its own file, so an edited tree never loads a program of another;
