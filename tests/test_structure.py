@@ -13,7 +13,8 @@ ROOT = Path(__file__).parent.parent
 PACKAGE = ROOT / "uasnn_jax"
 LAYERS = ("physics", "control", "sim", "analysis", "studies", "output")  # each may import only earlier ones
 # the foundation (containers, XLA's flags, process settings) sits below every layer
-RANK = ({name: i for i, name in enumerate(LAYERS)} | {"_pytree": -1, "backend": -1, "runtime": -1, "program_store": -1}
+RANK = ({name: i for i, name in enumerate(LAYERS)}
+        | {"_pytree": -1, "backend": -1, "runtime": -1, "program_store": -1}
         | {"cli": len(LAYERS), "__main__": len(LAYERS) + 1})
 MAX_FUNCTION_LINES = 60  # a function longer than this is split into named helpers
 PUBLIC_API_SIZE = 22  # the user's nouns and verbs; everything else from its layer

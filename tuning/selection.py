@@ -27,6 +27,7 @@ from uasnn_jax.studies import Flight
 from .minimax import EVAL_BUDGET, comparison_lines, judge
 from .train import TuneConfig
 
+
 def select_gains(folder):
     """(Gains, its label in the family, counterexamples it keeps, counterexamples) from a best-of-many
     folder: the set keeping the most draws at dt and dt/5 with κ > 0."""

@@ -175,12 +175,9 @@ class StoredJit:
         return exported, out_tree[0]
 
 
-def stored_jit(fun=None, *, static_argnames=(), compiler_options=None, mesh_of=None):
-    """``StoredJit(fun, ...)``; usable as a decorator with keywords."""
-    if fun is None:
-        return lambda f: StoredJit(f, static_argnames=static_argnames, compiler_options=compiler_options,
-                                   mesh_of=mesh_of)
-    return StoredJit(fun, static_argnames=static_argnames, compiler_options=compiler_options, mesh_of=mesh_of)
+def stored_jit(fun=None, **options):
+    """``StoredJit(fun, **options)``; with only keywords, a decorator."""
+    return (lambda f: StoredJit(f, **options)) if fun is None else StoredJit(fun, **options)
 
 
 def _describe(value):
