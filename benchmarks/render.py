@@ -192,6 +192,33 @@ def step_anatomy_section(b) -> list:
     return lines + [""]
 
 
+def float32_verdicts_section(b) -> list:
+    p = b["pooled"]
+    lines = ["## What float32's speed buys: its verdicts against float64's", "",
+             f"{_source(b)}. The draws of `uasnn falsify`'s random-floor search (the lowest-margin 1/{b['pool']} "
+             f"of the `{b['spec']}` spec's faulty draws within the thrust budget, {b['budget_per_seed']} per seed) "
+             "drawn in float64 and flown by TSPPC at Table 4's gains in float64 and, cast, in float32, in one "
+             "process (`benchmarks/float32_verdicts.py`). \"Lost\": the rollout left the envelope at or after the "
+             "first fault's onset; \"verified\": also lost at dt / 5, the numpy LP's margin ≥ 0 and the fault-free "
+             "twin kept, in the same precision.", "",
+             "| seed | draws | lost, float64 | lost, float32 | verified, float64 | verified, float32 | lost in float32 "
+             "only | lost in float64 only | McNemar p |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in b["seeds"]:
+        k = s["paired_kept"]
+        lines.append(f"| {s['seed']} | {s['draws']} | {s['lost_after_onset']['float64']} | "
+                     f"{s['lost_after_onset']['float32']} | {s['verified_counterexamples']['float64']} | "
+                     f"{s['verified_counterexamples']['float32']} | {k['only_first']} | {k['only_second']} | "
+                     f"{k['mcnemar_p']:.2g} |")
+    lines.append(f"| all | {p['draws']} | {p['lost_after_onset']['float64']} | {p['lost_after_onset']['float32']} | "
+                 f"{p['verified_counterexamples']['float64']} | {p['verified_counterexamples']['float32']} | "
+                 f"{p['kept_in_float64_only']} | {p['kept_in_float32_only']} | {p['mcnemar_p']:.2g} |")
+    kept = [d["robustness_where_kept"] for s in b["seeds"] for d in s["lost_in_one_only"] if d["lost_in"] == "float32"]
+    if kept:
+        lines += ["", f"Where float32 loses a draw that float64 keeps, float64's robustness R (docs/falsify.md) is "
+                      f"{min(kept):.3f}–{max(kept):.3f} (median {float(np.median(kept)):.3f})."]
+    return lines + [""]
+
+
 def backend_section(b) -> list:
     lines = ["## The measurements behind each XLA:CPU setting and structural choice", "", b["about"], "",
              f"Machine: {b['machine']}.", "", "| setting | commit | workload | result |", "|---|---|---|---|"]
@@ -213,6 +240,8 @@ def main():
         lines += montecarlo_section(b)
     if (b := _load("benchmarks_cold_start.json")) is not None:
         lines += cold_start_section(b)
+    if (b := _load("benchmarks_float32_verdicts.json")) is not None:
+        lines += float32_verdicts_section(b)
     if (b := _load("benchmarks_step_anatomy.json")) is not None:
         lines += step_anatomy_section(b)
     for path in sorted(R.glob("benchmarks_gradient_parts*.json")):

@@ -78,3 +78,17 @@ def test_the_search_commands_state_their_defaults_and_refuse_what_does_nothing(c
     assert "a --gains file names its own law" in capsys.readouterr().err
     assert main(["frontier", "--low", "0.1", "--high", "0.0", "--out", "/nonexistent/never"]) == 2
     assert "--low 0.1: must be below --high 0" in capsys.readouterr().err
+
+
+def test_the_searches_for_counterexamples_offer_no_float32():
+    """Near the thrust budget float32 rollouts lose draws that float64 keeps (docs/falsify.md,
+    "Precision"): the commands that hunt those draws run in float64 and do not offer --float32; the
+    others do."""
+    import argparse
+
+    from uasnn_jax.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    offers = {name: any("--float32" in a.option_strings for a in p._actions) for name, p in sub.choices.items()}
+    assert offers == {"simulate": True, "reproduce": True, "montecarlo": True, "tune": True, "falsify": False,
+                      "frontier": False, "minimax": False, "best-of-many": False}

@@ -189,11 +189,11 @@ def test_the_frontier_folder_reports_plots_and_replays(tmp_path):
 
 def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definition():
     """On a 3 s rollout with an abrupt fault at 1 s: R̃ from the running metric equals the log-mean-exp
-    of the recorded ratios after the onset computed from the trace (an independent reduction), lies
-    above R, and its derivative in the fault's severity is non-zero and matches central finite
-    differences."""
+    of the band ratios after the onset computed from the trace (an independent reduction: 1 − q is the
+    distance to the nearer bound of (4) in half-widths), lies above R, and its derivative in the fault's
+    severity is non-zero and matches central finite differences."""
     from uasnn_jax.control.envelope import band
-    from uasnn_jax.sim.metrics import SOFT_MAX_SHARPNESS, envelope_ratio
+    from uasnn_jax.sim.metrics import SOFT_MAX_SHARPNESS
 
     spec = u.SamplerSpec(duration=3.0, onset=(1.0, 1.0 + 1e-9), fault_types=("abrupt",), second_fault_probability=0.0,
                          current_amplitude=(0.5, 0.5 + 1e-9), trajectories=("straight",))
@@ -212,7 +212,8 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     (value, ro), (g, _) = at(0.7)
     tr = jax.device_get(ro.trace)
     lo, hi = band(scenario_of_draw(draw, spec).envelope, tr.e[0])
-    ratio = np.asarray(envelope_ratio(tr.e / tr.rho, lo, hi))
+    lo, hi, z = np.asarray(lo)[None], np.asarray(hi)[None], np.asarray(tr.e / tr.rho)
+    ratio = 1.0 - np.minimum(hi - z, z - lo) / (0.5 * (hi - lo))
     after = (np.asarray(tr.t) >= float(draw["fault_onset"])) & np.asarray(tr.alive, bool)
     b = SOFT_MAX_SHARPNESS
     x = b * ratio[after].ravel()
@@ -220,6 +221,8 @@ def test_the_soft_robustness_is_a_log_mean_exp_with_the_gradient_of_its_definiti
     # the metric counts the samples after the onset from t_last: equal up to one sample of the count
     assert abs(float(value) - expected) < np.log(1 + 1 / after.sum()) / b + 1e-9
     assert float(value) > 1.0 - ratio[after].max()
+    # the hard robustness's metric is the same reduction's maximum (the samples at the steps' starts)
+    assert float(ro.metrics.max_band_ratio_after_onset) == pytest.approx(ratio[after].max(), abs=1e-12)
     g = float(g)
     h = 1e-5
     fd = (float(at(0.7 + h)[0][0]) - float(at(0.7 - h)[0][0])) / (2 * h)
@@ -268,3 +271,17 @@ def test_the_projection_keeps_the_longest_step_within_the_margin():
     np.testing.assert_allclose(np.asarray(moved["fault_severity"]), np.asarray(z["fault_severity"]) + 3.0 * expected)
     landed = feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(F.draws_of(moved, starts, spec)))
     assert np.all(landed["budget_margin"] >= m - 1e-9), landed["budget_margin"]
+
+
+def test_the_band_ratio_measures_the_distance_to_the_nearer_bound_of_4():
+    """1 − band_ratio is the distance to the nearer bound in half-widths: on δ = 1's band (−1, 1) it is
+    1 − |z|; on δ = 0's one-sided bands (0, 1) and (−1, 0) it is 1 at the centre ±½ and 0 at both
+    bounds, where ``envelope_ratio`` sees only the bound away from zero."""
+    from uasnn_jax.sim.metrics import band_ratio, envelope_ratio
+
+    z = np.array([-0.9, -0.3, 0.0, 0.3, 0.9])
+    assert np.allclose(band_ratio(z, -1.0, 1.0), np.abs(z), rtol=0, atol=1e-15)
+    up = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    assert np.allclose(band_ratio(up, 0.0, 1.0), [1.0, 0.5, 0.0, 0.5, 1.0], rtol=0, atol=1e-15)
+    assert np.allclose(band_ratio(-up, -1.0, 0.0), [1.0, 0.5, 0.0, 0.5, 1.0], rtol=0, atol=1e-15)
+    assert float(envelope_ratio(np.array(0.01), np.array(0.0), np.array(1.0))) == pytest.approx(0.01)  # blind to 0

@@ -86,7 +86,8 @@ def _synthetic_summary(max_ratio, violated, last_unsettled, final, observer_sq, 
     vec = lambda v: np.broadcast_to(np.asarray(v, float), (n, 6)).copy()
     metrics = Metrics(
         n_valid=np.full(n, 10000.0), t_last=np.full(n, 99.99), max_ratio=np.asarray(max_ratio, float),
-        max_ratio_after_onset=np.asarray(max_ratio, float), soft_max_ratio_after_onset=np.asarray(max_ratio, float),
+        max_ratio_after_onset=np.asarray(max_ratio, float), max_band_ratio_after_onset=np.asarray(max_ratio, float),
+        soft_max_band_ratio_after_onset=np.asarray(max_ratio, float),
         min_signed_ratio=vec([[0.1]]), last_unsettled=vec(last_unsettled), int_unsettled2=np.zeros(n), final_abs_error=vec(final),
         saturated_steps=np.zeros(n), disturbance_sq=vec(disturbance_sq),
         observer_n=np.full(n, 8000.0), stiffness=np.full(n, 1.4), stiff_since=np.full(n, np.inf),

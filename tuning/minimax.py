@@ -97,7 +97,8 @@ def floor_round(flight: Flight, spec, key, mm: MinimaxConfig) -> dict:
     params, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
     s = fly_draws(flight, spec, params)
     onset = first_onset(params)
-    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float), np.inf)
+    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float),
+                          np.inf)
     lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
     order = np.lexsort((robustness, ~lost))[: mm.hard]  # lost first, then by R
     return {"hard": {k: np.asarray(v)[order] for k, v in params.items()}, "min_robustness": float(np.min(robustness)),

@@ -440,11 +440,15 @@ _non_negative_int = _int_at_least(0, "an integer ≥ 0")
 _positive_int = _int_at_least(1, "a positive integer")
 
 
-def _add_common(p, out=None):
+def _add_common(p, out=None, float32=True):
+    """--out and --force (with a result folder), and --float32 where a command offers it: the searches
+    for counterexamples run in float64 only, since near the thrust budget float32 rollouts lose draws
+    that float64 keeps (docs/falsify.md, "Precision")."""
     if out is not None:
         p.add_argument("--out", default=out, help=f"result folder (default {out})")
         p.add_argument("--force", action="store_true", help="replace an existing non-empty result folder")
-    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    if float32:
+        p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
 
 
 GAINS_HELP = "a gains file (the tuned_gains.json that `uasnn tune` writes)"
@@ -585,7 +589,7 @@ def _falsify_parser(sub):
                         "random search over the same screening (default 1: no screening)")
     f.add_argument("--cmaes", action="store_true",
                    help="also run CMA-ES at the same cost (needs the falsify extra: pip install -e '.[falsify]')")
-    _add_common(f, "results/falsify")
+    _add_common(f, "results/falsify", float32=False)
     f.set_defaults(func=cmd_falsify)
 
     fr = sub.add_parser("frontier", help="the largest budget margin at which a search breaks each controller, "
@@ -607,7 +611,7 @@ def _falsify_parser(sub):
     fr.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per probe (default 16)")
     fr.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per probe (default 8)")
     fr.add_argument("--pool", type=_positive_int, default=1, help="as falsify's --pool (default 1)")
-    _add_common(fr, "results/frontier")
+    _add_common(fr, "results/frontier", float32=False)
     fr.set_defaults(func=cmd_frontier)
 
 
@@ -634,7 +638,7 @@ def _minimax_parser(sub):
     x.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the training draws (default 0)")
     x.add_argument("--spec", default="fault_tolerance", choices=list(SPEC_PRESETS), help="sampler preset")
     x.add_argument("--duration", type=float, default=100.0, help="horizon in s (default 100)")
-    _add_common(x, "results/minimax")
+    _add_common(x, "results/minimax", float32=False)
     x.set_defaults(func=cmd_minimax)
 
 
@@ -651,7 +655,7 @@ def _best_of_many_parser(sub):
                    help="random gain sets around each centre: the folder's TSPPC gain sets and each --gains "
                         "(default 1024)")
     b.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the gain sets (default 0)")
-    _add_common(b, "results/best_of_many")
+    _add_common(b, "results/best_of_many", float32=False)
     b.set_defaults(func=cmd_best_of_many)
 
 

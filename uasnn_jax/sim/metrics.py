@@ -18,8 +18,8 @@ from .stepping import RK4_STABILITY_LIMIT, is_substepped
 SETTLE_TOL = 0.01  # the paper's steady-state requirement |e_i| < 0.01
 SETTLE_BY = 20.0  # s: the paper's convergence requirement, every axis settled within 20 s
 OBSERVER_T0 = 20.0  # s: observer error is measured after the transient
-# β of the soft maximum ``soft_max_ratio_after_onset``: samples and axes within about 1/β of the largest
-# ratio carry its gradient, so every moment after the onset steers a falsifier, not the arg-max alone
+# β of the soft maximum ``soft_max_band_ratio_after_onset``: samples and axes within about 1/β of the
+# largest ratio carry its gradient, so every moment after the onset steers a falsifier, not the arg-max alone
 SOFT_MAX_SHARPNESS = 20.0
 SOFT_MAX_CAP = 2.0  # ratios are clipped here inside the soft maximum (past the band: the rollout has ended)
 
@@ -43,7 +43,8 @@ class Metrics:
     t_last: jnp.ndarray  # last valid time
     max_ratio: jnp.ndarray  # max_t,i |e_i|/ρ_i on the bound's side
     max_ratio_after_onset: jnp.ndarray  # the same from the first fault's onset on (0: no fault, or never reached)
-    soft_max_ratio_after_onset: jnp.ndarray  # (1/β) log Σ_{t ≥ onset, i} exp(β |e_i|/ρ_i) (−inf: no sample)
+    max_band_ratio_after_onset: jnp.ndarray  # max_{t ≥ onset, i} of ``band_ratio`` (0: no fault, or never reached)
+    soft_max_band_ratio_after_onset: jnp.ndarray  # (1/β) log Σ_{t ≥ onset, i} exp(β band_ratio) (−inf: no sample)
     min_signed_ratio: jnp.ndarray  # (6,) min_t sgn(e_i(0)) e_i/ρ_i (> 0: never changed sign)
     last_unsettled: jnp.ndarray  # (6,) last t with |e_i| ≥ tol
     int_unsettled2: jnp.ndarray  # ∫_{t ≥ settle_by} Σ_i (|e_i| − tol)₊² dt: 0 iff settled by settle_by (smooth in the gains)
@@ -70,6 +71,14 @@ def envelope_ratio(z, lo, hi):
     return jnp.where(z >= 0, up, down)
 
 
+def band_ratio(z, lo, hi):
+    """|z − c|/h, the distance of z = e/ρ from the centre c of its band (lo, hi) of (4) in half-widths
+    h: < 1 inside the band, 1 on either bound. 1 − band_ratio is the robustness of "z stays in the
+    band" normalised to 1 at the centre; with δ = 1 (the band (−1, 1)) it is |e|/ρ, and with δ = 0
+    it also sees the bound at e = 0 that ``envelope_ratio`` does not (its ratio falls to 0 there)."""
+    return jnp.abs(2.0 * z - (hi + lo)) / (hi - lo)
+
+
 def at_start(sc):
     """η_d(0) and ρ(0) of a scenario (one or a batch-last batch)."""
     t0 = jnp.zeros_like(sc.dt)
@@ -90,8 +99,8 @@ def initial_metrics(like, controller):
     zero = jnp.zeros(like.shape, like.dtype)
     vec = lambda value: jnp.full((6,) + like.shape, value, like.dtype)
     return Metrics(
-        n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero,
-        soft_max_ratio_after_onset=jnp.full(like.shape, -jnp.inf, like.dtype),
+        n_valid=zero, t_last=zero, max_ratio=zero, max_ratio_after_onset=zero, max_band_ratio_after_onset=zero,
+        soft_max_band_ratio_after_onset=jnp.full(like.shape, -jnp.inf, like.dtype),
         min_signed_ratio=vec(jnp.inf), last_unsettled=vec(0.0), int_unsettled2=zero, final_abs_error=vec(0.0),
         saturated_steps=zero, disturbance_sq=vec(0.0), observer_n=zero,
         stiffness=zero, stiff_since=jnp.full(like.shape, jnp.inf, like.dtype),
@@ -106,13 +115,14 @@ def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff, con
     dt = sc.dt
     z = obs.e / obs.rho
     ratio = envelope_ratio(z, const.lo, const.hi)
+    to_bound = band_ratio(z, const.lo, const.hi)
     abs_e = jnp.abs(obs.e)
     saturated = jnp.any(jnp.abs(obs.u) > sc.u_max, axis=0)
     past_t0 = obs.t >= cfg.observer_t0
     first_stiff = valid & (stiff > RK4_STABILITY_LIMIT) & jnp.isinf(m.stiff_since)
     after_onset = valid & (obs.t >= const.first_onset)
     beta = jnp.asarray(SOFT_MAX_SHARPNESS, dt.dtype)
-    soft_step = jax.nn.logsumexp(beta * jnp.minimum(ratio, SOFT_MAX_CAP), axis=0)
+    soft_step = jax.nn.logsumexp(beta * jnp.minimum(to_bound, SOFT_MAX_CAP), axis=0)
     w = jnp.where(valid, 1.0, 0.0).astype(dt.dtype)
     keep = lambda new, old: jnp.where(valid, new, old)
     return Metrics(
@@ -121,9 +131,12 @@ def accumulate(m: Metrics, obs, sc, cfg: MetricsConfig, const, valid, stiff, con
         max_ratio=keep(jnp.maximum(m.max_ratio, jnp.max(ratio, axis=0)), m.max_ratio),
         max_ratio_after_onset=jnp.where(after_onset, jnp.maximum(m.max_ratio_after_onset, jnp.max(ratio, axis=0)),
                                         m.max_ratio_after_onset),
-        soft_max_ratio_after_onset=jnp.where(after_onset,
-                                             jnp.logaddexp(beta * m.soft_max_ratio_after_onset, soft_step) / beta,
-                                             m.soft_max_ratio_after_onset),
+        max_band_ratio_after_onset=jnp.where(after_onset, jnp.maximum(m.max_band_ratio_after_onset,
+                                                                      jnp.max(to_bound, axis=0)),
+                                             m.max_band_ratio_after_onset),
+        soft_max_band_ratio_after_onset=jnp.where(
+            after_onset, jnp.logaddexp(beta * m.soft_max_band_ratio_after_onset, soft_step) / beta,
+            m.soft_max_band_ratio_after_onset),
         min_signed_ratio=keep(jnp.minimum(m.min_signed_ratio, const.sign0 * z), m.min_signed_ratio),
         last_unsettled=jnp.where(valid & (abs_e >= cfg.settle_tol), obs.t, m.last_unsettled),
         int_unsettled2=m.int_unsettled2 + w * dt * (obs.t >= cfg.settle_by)

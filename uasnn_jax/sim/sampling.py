@@ -213,8 +213,9 @@ def draw_parameters(key, n, spec: SamplerSpec, dtype=None):
 
 
 def scenario_of_draw(p, spec: SamplerSpec, controller="tsppc", dtype=None):
-    """One Scenario from one draw of ``draw_parameters`` (unbatched; ``vmap`` batches it)."""
-    dtype = dtype or jnp.result_type(float)
+    """One Scenario from one draw of ``draw_parameters`` (unbatched; ``vmap`` batches it), in the draw's
+    float dtype unless ``dtype`` is given (float32 draws fly a float32 scenario)."""
+    dtype = dtype or jnp.result_type(p["fault_onset"])
     slot = lambda prefix: fault_slot(p[f"{prefix}type"], jnp.maximum(p[f"{prefix}thruster"], 0), p[f"{prefix}onset"],
                                      p[f"{prefix}severity"], p[f"{prefix}ramp"], p[f"{prefix}ripple"],
                                      p[f"{prefix}on_time"], p[f"{prefix}off_time"], dtype=dtype)

@@ -2,11 +2,14 @@
 budget (docs/falsify.md).
 
 The requirement is the paper's specification as a signal-temporal-logic formula: always, from the
-first fault's onset on, |e_i(t)| < ρ_i(t) on every axis. Its robustness is
-    R = 1 − max_{t ≥ onset, i} |e_i|/ρ_i      (``Metrics.max_ratio_after_onset``),
-≤ 0 exactly where the rollout leaves the envelope after the onset (it ends at the band: the
-recorded R, taken at the steps' starts, is then small and positive, the step that left the band
-being the end event).
+first fault's onset on, z_i = e_i/ρ_i stays in its band (lo_i, hi_i) of (4) on every axis (with δ = 1,
+|e_i(t)| < ρ_i(t)). Its robustness, the distance to the nearer bound in half-widths of the band, is
+    R = 1 − max_{t ≥ onset, i} |2 z_i − (hi_i + lo_i)| / (hi_i − lo_i)
+                                                   (``Metrics.max_band_ratio_after_onset``),
+1 at the band's centre and ≤ 0 exactly where the rollout leaves the envelope after the onset, by either
+bound (it ends at the band: the recorded R, taken at the steps' starts, is then small and positive,
+the step that left the band being the end event). With Table 3's δ = 0 the band is one-sided,
+(0, 1) for e_i(0) ≥ 0, and a loss through z_i = 0 counts as one through z_i = 1.
 
 A *counterexample* is a draw whose rollout leaves the envelope at or after the first fault's onset,
 whose budget margin (the numpy LP, docs/model.md §10) is at least the required margin, whose
@@ -141,13 +144,14 @@ def budget_margin(sc, n_grid):
 
 
 def soft_robustness(metrics, onset, dt):
-    """The search's smooth surrogate of R: 1 − the log-mean-exp of the envelope ratios after the onset,
-        R̃ = 1 − (1/β) log( (1 / 6N) Σ_{t ≥ onset, i} exp(β |e_i|/ρ_i) ),   N the samples after the onset,
-    from ``Metrics.soft_max_ratio_after_onset`` (β = ``SOFT_MAX_SHARPNESS``). R̃ ≥ R, and R̃ → R as β grows;
+    """The search's smooth surrogate of R: 1 − the log-mean-exp of the band ratios q_i (``band_ratio``:
+    1 − q_i is the distance to the nearer bound of (4)) after the onset,
+        R̃ = 1 − (1/β) log( (1 / 6N) Σ_{t ≥ onset, i} exp(β q_i) ),   N the samples after the onset,
+    from ``Metrics.soft_max_band_ratio_after_onset`` (β = ``SOFT_MAX_SHARPNESS``). R̃ ≥ R, and R̃ → R as β grows;
     its gradient is a softmax-weighted sum over every sample after the onset, so the fault's severity
     steers it even when the hard maximum is taken at the onset itself (where R does not depend on it).
     1 for a draw without a fault (nothing to falsify)."""
-    soft = metrics.soft_max_ratio_after_onset
+    soft = metrics.soft_max_band_ratio_after_onset
     after = jnp.isfinite(soft)
     samples = 6.0 * jnp.maximum((metrics.t_last - jnp.where(after, onset, 0.0)) / dt + 1.0, 1.0)
     mean_max = jnp.where(after, soft, 0.0) - jnp.log(samples) / SOFT_MAX_SHARPNESS
@@ -162,7 +166,7 @@ def _losses(z, starts, gains, spec, kind, n_grid):
     # under the discrete adjoint stalled on this 2-device CPU host)
     r = simulate_batch(scenarios, gains, metrics_only=True, adjoint="discrete", devices=jax.devices()[:1])
     onset = jnp.min(jnp.where(scenarios.fault.severity > 0, scenarios.fault.onset, jnp.inf), axis=-1)
-    robustness = 1.0 - r.metrics.max_ratio_after_onset
+    robustness = 1.0 - r.metrics.max_band_ratio_after_onset
     budget = _budget_margins(n_grid)(scenarios)
     surrogate = soft_robustness(r.metrics, onset, scenarios.dt)
     return surrogate, (robustness, budget, r.status.violated & (r.status.t_end >= onset))
@@ -391,7 +395,7 @@ def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, po
             records = _verify(params, f, spec, margin, np.flatnonzero(lost))
             found[f.label] += [{**r, "cost": done + r["index"] + 1} for r in records]
             falsified[f.label][[done + r["index"] for r in records]] = True
-            robustness = 1.0 - np.asarray(s.metrics.max_ratio_after_onset, float)
+            robustness = 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float)
             best[f.label] = min(best[f.label], float(np.min(robustness[began], initial=np.inf)))
             history[f.label].append({"cost": done + n, "min_robustness": best[f.label],
                                      "counterexamples": len(found[f.label])})
