@@ -65,6 +65,11 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
     tsppc = Flight("tsppc", "tsppc", u.paper_gains())
     g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, iterations=2, log=lambda *_: None)
     assert g["cost_ratio"] > 1 and g["history"][-1]["cost"] == pytest.approx(16 * g["cost_ratio"])
+    assert all(0 <= h["held_by_budget"] + h["shortened_by_budget"] <= 8 for h in g["history"])
+    # far below every draw's margin the constraint never binds: no step is held or shortened
+    free = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, iterations=2, margin=-10.0,
+                             cost_ratio=g["cost_ratio"], log=lambda *_: None)
+    assert all(h["held_by_budget"] == h["shortened_by_budget"] == 0 for h in free["history"])
     c = F.cmaes_search(tsppc, spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
                        log=lambda *_: None)
     r = F.random_search(tsppc, spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)

@@ -330,12 +330,17 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iteration
             seen.add(record["index"])
             found.append({**record, "cost": cost, "iteration": it})
         best = min(best, float(np.min(np.asarray(robustness)[within], initial=np.inf)))
-        history.append({"iteration": it, "cost": cost, "min_robustness": best, "counterexamples": len(found),
-                        "seconds": time.perf_counter() - t0})
-        log(f"  gradient [{it + 1}/{iterations}] min R {history[-1]['min_robustness']:.4f}, "
-            f"{len(found)} counterexamples, {cost:.0f} forward-equivalents")
         updates, state = opt.update(g, state, z)
-        z, _ = project(z, updates, start, m)
+        z, alpha = project(z, updates, start, m)
+        # how the margin constrained the step: starts held where they were (every backtracked step left
+        # the margin) and starts whose step was shortened
+        alpha = np.asarray(alpha)
+        history.append({"iteration": it, "cost": cost, "min_robustness": best, "counterexamples": len(found),
+                        "held_by_budget": int(np.sum(alpha == 0.0)),
+                        "shortened_by_budget": int(np.sum((alpha > 0.0) & (alpha < 1.0))),
+                        "seconds": time.perf_counter() - t0})
+        log(f"  gradient [{it + 1}/{iterations}] min R {best:.4f}, {len(found)} counterexamples, "
+            f"{cost:.0f} forward-equivalents; the margin held {history[-1]['held_by_budget']} of {starts} starts")
     final = jax.device_get(draws_of(z, start, spec))
     return {"method": "gradient", "cost_ratio": ratio, "screening_seconds": screening, "history": history,
             "counterexamples": found, "final_draws": {k: np.asarray(v).tolist() for k, v in final.items()},
