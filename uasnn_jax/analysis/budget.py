@@ -159,8 +159,9 @@ def minimax_share(B, tau):
     A = jnp.concatenate([Bf, t_col[..., None]], axis=-1)  # (..., K, m, m)
     bound = jnp.prod(jnp.linalg.norm(A, axis=-2), axis=-1)
     regular = jnp.abs(jnp.linalg.det(A)) > SINGULAR * jnp.maximum(bound, jnp.finfo(B.dtype).tiny)
-    A = jnp.where(regular[..., None, None], A, jnp.eye(m, dtype=B.dtype))
-    x = jnp.linalg.solve(A[..., None, :, :, :], tau[..., :, None, :, None])[..., 0]  # (..., T, K, m)
+    # each vertex's system is factorised once and applied to every τ (as ``minimax_thrust`` does)
+    A_inv = jnp.linalg.inv(jnp.where(regular[..., None, None], A, jnp.eye(m, dtype=B.dtype)))
+    x = jnp.einsum("...Kij,...Tj->...TKi", A_inv, tau)  # (..., T, K, m)
     w_free, t = x[..., :-1], x[..., -1]
     size = jnp.abs(t)
     ok = regular[..., None, :] & jnp.all(jnp.abs(w_free) <= size[..., None] * (1 + SLACK) + 1e-12, axis=-1)
