@@ -1,4 +1,5 @@
-"""backend's vectorised float64 sine, cosine and logarithm against numpy's (libm's), and their derivatives."""
+"""backend's vectorised float64 sine, cosine and logarithm against numpy's (libm's), and their derivatives;
+its small-matrix inverse against numpy's LAPACK."""
 
 import jax
 import jax.numpy as jnp
@@ -63,3 +64,25 @@ def test_float32_takes_jax_own_functions():
     s, c = sin_cos(x)
     assert np.array_equal(np.asarray(s), np.asarray(jnp.sin(x))) and np.array_equal(np.asarray(c), np.asarray(jnp.cos(x)))
     assert np.array_equal(np.asarray(log(x + 4)), np.asarray(jnp.log(x + 4)))
+
+
+def test_small_inverse_is_numpys_inverse_and_determinant():
+    """Gauss–Jordan with partial pivoting against numpy's LAPACK inverse and determinant on random 6×6
+    matrices, one needing a row exchange at every column (a permuted triangular matrix with a zero
+    leading entry); a singular matrix gives det 0 and a finite inverse; the gradient of a sum of the
+    inverse's entries is the closed form −A⁻ᵀ 1 1ᵀ A⁻ᵀ."""
+    from uasnn_jax.backend import small_inverse
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(64, 6, 6))
+    A[0] = np.triu(rng.normal(size=(6, 6)) + 3 * np.eye(6))[[5, 0, 1, 2, 3, 4]]  # zero pivot unless exchanged
+    inv, det = (np.asarray(x) for x in small_inverse(jnp.asarray(A)))
+    np.testing.assert_allclose(inv, np.linalg.inv(A), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(det, np.linalg.det(A), rtol=1e-10)
+    singular = A[1].copy()
+    singular[3] = singular[0] + 2 * singular[2]
+    s_inv, s_det = small_inverse(jnp.asarray(singular))
+    assert abs(float(s_det)) < 1e-12 * np.prod(np.linalg.norm(singular, axis=0)) and np.all(np.isfinite(s_inv))
+    g = np.asarray(jax.grad(lambda a: jnp.sum(small_inverse(a)[0]))(jnp.asarray(A[2])))
+    Ai = np.linalg.inv(A[2])
+    np.testing.assert_allclose(g, -Ai.T @ np.ones((6, 6)) @ Ai.T, rtol=1e-9, atol=1e-9)

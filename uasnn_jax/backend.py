@@ -32,6 +32,12 @@ backend each reduces to the plain operation:
 - ``select_column(whole, part, hit)``: put one gathered scenario back into its batch by a select,
   never a scatter (XLA:CPU's fusion emitter mis-compiles a scatter inside a ``cond`` with
   multi-output fusion on).
+- ``small_inverse(A)``: the inverses and determinants of a batch of small matrices by Gauss–Jordan
+  elimination with partial pivoting, as array arithmetic. XLA:CPU's LAPACK calls (``getrf``, behind
+  ``jnp.linalg.inv``, ``solve`` and ``det``) split their batch over the same thread pool that runs the
+  program's independent operations; two such calls running at once on a two-thread pool each wait for
+  work the other's thread holds, and the program never finishes (the falsifier's budget projection,
+  margins at several step lengths beside the margin's gradient, hung so).
 - ``sin_cos(x)`` and ``log(x)``: XLA:CPU evaluates float64 sines, cosines and logarithms by calling
   libm once per element (its float32 ones, and float64 ``exp``, are vectorised inline); these are
   fdlibm's kernels written as array arithmetic, so XLA vectorises them along the batch, with the
@@ -140,6 +146,31 @@ def select_column(whole, part, hit):
     since XLA:CPU mis-compiles a scatter inside a ``cond`` with multi-output fusion on. The argument
     order is ``sim.stepping.each_stiff``'s merge."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(hit, b, a), whole, part)
+
+
+def small_inverse(A):
+    """(A⁻¹, det A) of matrices A (..., m, m), m small and static. On CPU: Gauss–Jordan elimination
+    with partial pivoting, unrolled over the m columns, every step a select and a rank-one update (no
+    LAPACK call: see the module's note); a zero pivot is replaced by 1, so a singular A gives a finite
+    garbage inverse beside det = 0 (the caller tests the determinant). Elsewhere ``jnp.linalg``."""
+    if not _on_cpu():
+        return jnp.linalg.inv(A), jnp.linalg.det(A)
+    m = A.shape[-1]
+    rows = jnp.arange(m)
+    M = jnp.concatenate([A, jnp.broadcast_to(jnp.eye(m, dtype=A.dtype), A.shape)], axis=-1)  # (..., m, 2m)
+    det = jnp.ones(A.shape[:-2], A.dtype)
+    for j in range(m):
+        below = jnp.where(rows >= j, jnp.abs(M[..., :, j]), -1.0)
+        p = jnp.argmax(below, axis=-1)  # the pivot row, among rows j..m−1
+        at_p = rows == p[..., None]  # (..., m)
+        row_p = jnp.sum(jnp.where(at_p[..., None], M, 0.0), axis=-2)
+        row_j = M[..., j, :]
+        M = jnp.where((rows == j)[:, None], row_p[..., None, :], jnp.where(at_p[..., None], row_j[..., None, :], M))
+        pivot = M[..., j, j]
+        det = det * jnp.where(p == j, 1.0, -1.0) * pivot
+        row = M[..., j, :] / jnp.where(pivot == 0, 1.0, pivot)[..., None]
+        M = jnp.where((rows == j)[:, None], row[..., None, :], M - M[..., :, j, None] * row[..., None, :])
+    return M[..., m:], det
 
 
 # fdlibm (Sun Microsystems, 1993): k_sin.c, k_cos.c, the medium case of e_rem_pio2.c, e_log.c

@@ -152,15 +152,19 @@ def minimax_share(B, tau):
     The numpy ``minimax_thrust`` stays the arbiter of a study's numbers."""
     import jax.numpy as jnp
 
+    from ..backend import small_inverse
+
     m, n = B.shape[-2:]
     free, sat, sign = _candidates(n, m)
     Bf = jnp.moveaxis(B[..., :, free], -3, -2)  # (..., K, m, m − 1)
     t_col = jnp.einsum("...mKk,Kk->...Km", B[..., :, sat], jnp.asarray(sign, B.dtype))
     A = jnp.concatenate([Bf, t_col[..., None]], axis=-1)  # (..., K, m, m)
     bound = jnp.prod(jnp.linalg.norm(A, axis=-2), axis=-1)
-    regular = jnp.abs(jnp.linalg.det(A)) > SINGULAR * jnp.maximum(bound, jnp.finfo(B.dtype).tiny)
-    # each vertex's system is factorised once and applied to every τ (as ``minimax_thrust`` does)
-    A_inv = jnp.linalg.inv(jnp.where(regular[..., None, None], A, jnp.eye(m, dtype=B.dtype)))
+    # each vertex's system is inverted once and applied to every τ (as ``minimax_thrust`` does), without
+    # a LAPACK call (``backend.small_inverse``)
+    A_inv, det = small_inverse(A)
+    regular = jnp.abs(det) > SINGULAR * jnp.maximum(bound, jnp.finfo(B.dtype).tiny)
+    A_inv = jnp.where(regular[..., None, None], A_inv, jnp.eye(m, dtype=B.dtype))
     x = jnp.einsum("...Kij,...Tj->...TKi", A_inv, tau)  # (..., T, K, m)
     w_free, t = x[..., :-1], x[..., -1]
     size = jnp.abs(t)
