@@ -59,7 +59,7 @@ def seed_verdicts(seed, budget, pool, spec):
     draws, done, part = [], 0, 0
     while done < budget:
         n = min(CHUNK, budget - done)
-        params, _, _ = floor_draws(jax.random.fold_in(key, part), n, spec, 0.0, pool)
+        params, _, _, _ = floor_draws(jax.random.fold_in(key, part), n, spec, 0.0, pool)
         onset = first_onset(params)
         for name, flight in flights.items():
             cast = _cast(params, np.float64 if name == "float64" else np.float32)

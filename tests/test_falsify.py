@@ -63,13 +63,22 @@ def test_every_method_charges_its_budget_and_verifies_what_it_reports():
     pytest.importorskip("cmaes")
     spec = u.SamplerSpec(duration=20.0, onset=(5.0, 15.0), current_amplitude=(0.3, 0.7))
     tsppc = Flight("tsppc", "tsppc", u.paper_gains())
-    g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, iterations=2, log=lambda *_: None)
-    assert g["cost_ratio"] > 1 and g["history"][-1]["cost"] == pytest.approx(16 * g["cost_ratio"])
-    assert all(0 <= h["held_by_budget"] + h["shortened_by_budget"] <= 8 for h in g["history"])
-    # far below every draw's margin the constraint never binds: no step is held or shortened
-    free = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, iterations=2, margin=-10.0,
-                             cost_ratio=g["cost_ratio"], log=lambda *_: None)
-    assert all(h["held_by_budget"] == h["shortened_by_budget"] == 0 for h in free["history"])
+    g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, refine=4, iterations=2, log=lambda *_: None)
+    # the flight of the 8 descended starts, then 2 iterations of 4 gradients
+    assert g["cost_ratio"] > 1 and g["history"][0]["cost"] == 8
+    assert g["history"][-1]["cost"] == pytest.approx(8 + 8 * g["cost_ratio"])
+    ascent = g["history"][1:]
+    assert len(ascent) == 2 and all(0 <= h["held_by_budget"] + h["shortened_by_budget"] <= 4 for h in ascent)
+    assert all(c["phase"] in ("descent", "ascent") for c in g["counterexamples"])
+    # far below every draw's margin the constraint never binds: no step is held, shortened or projected
+    free = F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, descent=0, refine=4, iterations=2,
+                             margin=-10.0, cost_ratio=g["cost_ratio"], log=lambda *_: None)
+    assert all(h["held_by_budget"] == h["shortened_by_budget"] == h["along_the_floor"] == 0
+               for h in free["history"][1:])
+    with pytest.raises(ValueError, match="the ascent needs both or neither"):
+        F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, refine=0, iterations=2)
+    with pytest.raises(ValueError, match=r"refine: must be in \[0, starts = 8\]"):
+        F.gradient_search(tsppc, spec, jax.random.PRNGKey(1), starts=8, refine=9, iterations=2)
     c = F.cmaes_search(tsppc, spec, jax.random.PRNGKey(2), budget=64, starts=4, population=8,
                        log=lambda *_: None)
     r = F.random_search(tsppc, spec, jax.random.PRNGKey(3), budget=64, log=lambda *_: None)
@@ -115,7 +124,8 @@ def test_the_frontier_brackets_the_margin_where_counterexamples_stop(monkeypatch
     0.13, is no wider than the tolerance, and every probe's margin is inside [low, high]."""
     edge = 0.13
 
-    def oracle(flight, spec, seeds, starts, iterations, margin, pool=1, cost_ratio=None, first_seed=0, log=print):
+    def oracle(flight, spec, seeds, starts, descent, refine, iterations, margin, pool=1, cost_ratio=None, first_seed=0,
+               charge=True, log=print):
         found = [{"budget_margin": margin + 0.5 * (edge - margin)}] if margin <= edge else []
         return {"cost_ratio": 2.0, "budget_forward_equivalents": 10.0, "summary": {},
                 "runs": {"gradient": [{"counterexamples": found}]}}
@@ -134,11 +144,11 @@ def test_the_frontier_brackets_the_margin_where_counterexamples_stop(monkeypatch
 
 @pytest.mark.slow
 def test_a_planted_counterexample_is_found_from_a_distant_start():
-    """Planted: abrupt losses of thrusters 1 and 3 at 12 s on a 40 s straight line, lost after the onset
-    once both severities pass about 0.85 (beyond the thrust budget: the margin floor is lowered to −3).
-    From both severities at 0.5 (margin +0.5, R ≈ 0.42), the gradient method must reach a verified
-    counterexample — lost after the onset at dt and dt/5, its fault-free twin kept — within 8
-    iterations; the verdict is then replayed from the record alone."""
+    """Planted: abrupt losses of thrusters 1 and 3 at 12 s on a 40 s straight line in a 0.3 m/s current,
+    lost after the onset once both severities pass about 0.85 (beyond the thrust budget: the margin
+    floor is lowered to −3). From both severities at 0.5 (margin +0.5, R ≈ 0.42), the ascent must reach
+    a verified counterexample — lost after the onset at dt and dt/5, its fault-free twin kept — within 8
+    iterations, by whichever of its parameters (the severities, the current, the onset, …) it moves; the verdict is then replayed from the record alone."""
     spec = u.SamplerSpec(duration=40.0, onset=(10.0, 15.0), fault_types=("abrupt",), second_fault_probability=1.0,
                          current_amplitude=(0.0, 0.7), trajectories=("straight",))
     initial = jax.device_get(draw_parameters(jax.random.PRNGKey(5), 2, spec))
@@ -147,11 +157,13 @@ def test_a_planted_counterexample_is_found_from_a_distant_start():
                    fault_severity=np.full(2, 0.5), second_fault_severity=np.full(2, 0.5),
                    fault_onset=np.full(2, 12.0), second_fault_onset=np.full(2, 12.0), current_amplitude=np.full(2, 0.3))
     tsppc = Flight("tsppc", "tsppc", u.paper_gains())
-    g = F.gradient_search(tsppc, spec, jax.random.PRNGKey(0), starts=2, iterations=8, margin=-3.0, initial=initial,
-                          learning_rate=0.5, cost_ratio=3.0, log=lambda *_: None)
+    g = F.ascend(tsppc, spec, initial, iterations=8, margin=-3.0, learning_rate=0.5, cost_ratio=3.0,
+                 log=lambda *_: None)
     assert g["counterexamples"], [h["min_robustness"] for h in g["history"]]
     c = g["counterexamples"][0]
-    assert min(c["draw"]["fault_severity"], c["draw"]["second_fault_severity"]) > 0.5
+    start = np.array([0.5, 0.5, 0.3])
+    moved = np.array([c["draw"]["fault_severity"], c["draw"]["second_fault_severity"], c["draw"]["current_amplitude"]])
+    assert np.max(np.abs(moved - start)) > 0.05  # the counterexample is the ascent's, not the start
     assert c["t_end"] >= 12.0 and c["t_end_fine"] >= 12.0 and c["twin_max_ratio"] < 1
     replay = scenario_of_draw({k: jnp.asarray(v) for k, v in c["draw"].items()}, spec)
     status = u.simulate(replay, u.paper_gains(), metrics_only=True).status
@@ -239,12 +251,13 @@ def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws
     """floor_draws(key, 4, spec, m, pool=3) against a recount with the numpy LP: among the first 12
     sampler draws with a fault and an LP margin ≥ m, the 4 of the smallest margin, in draw order."""
     spec, m = u.SamplerSpec(duration=10.0), 0.2
-    draws, margins, _ = F.floor_draws(jax.random.PRNGKey(4), 4, spec, margin=m, pool=3, chunk=64)
+    draws, margins, _, examined = F.floor_draws(jax.random.PRNGKey(4), 4, spec, margin=m, pool=3, chunk=64)
     params = jax.device_get(draw_parameters(jax.random.fold_in(jax.random.PRNGKey(4), 0), 64, spec))
     sc = jax.vmap(lambda p: scenario_of_draw(p, spec))({k: jnp.asarray(v) for k, v in params.items()})
     lp = feasibility(sc)["budget_margin"]
     eligible = np.flatnonzero((lp >= m) & (np.asarray(params["fault_type"]) != 0))[:12]
     assert len(eligible) == 12  # the recount holds the screening's whole pool
+    assert examined == eligible[-1] + 1  # the draws a screening charged per margin had to examine
     expected = np.sort(eligible[np.argsort(lp[eligible], kind="stable")[:4]])
     np.testing.assert_allclose(margins, lp[expected], rtol=1e-10, atol=1e-10)
     for k in ("fault_type", "fault_thruster", "fault_onset", "fault_severity", "current_amplitude"):
@@ -256,13 +269,13 @@ def test_the_floor_draws_are_the_smallest_lp_margins_of_the_first_eligible_draws
 @pytest.mark.slow  # compiles the margin program of its own horizon
 def test_the_projection_keeps_the_longest_step_within_the_margin():
     """From within-margin starts, a step that pushes every severity and current up: the projected
-    iterate is z + α·step for the largest α of BACKTRACK whose numpy-LP margin is ≥ m (α = 0 when
-    none is), recounted α by α."""
+    iterate is z + α·step for the largest α of BACKTRACK whose numpy-LP margin is ≥ m, recounted α by α;
+    where none is, the step's tangent part (or nothing), and every iterate's LP margin is ≥ m."""
     spec, m = u.SamplerSpec(duration=10.0), 0.1
-    draws, _, _ = F.floor_draws(jax.random.PRNGKey(6), 4, spec, margin=m, pool=2, chunk=64)
+    draws, _, _, _ = F.floor_draws(jax.random.PRNGKey(6), 4, spec, margin=m, pool=2, chunk=64)
     starts, z = F.starts_of(draws, spec)
     push = {k: jnp.full_like(v, 3.0 if k in ("fault_severity", "current_amplitude") else 0.0) for k, v in z.items()}
-    moved, alpha = F._projection(F._program_spec(spec), F._n_grid(spec))(z, push, starts, jnp.asarray(m))
+    moved, alpha, beta = F._projection(F._program_spec(spec), F._n_grid(spec))(z, push, starts, jnp.asarray(m))
 
     def lp_at(a):
         x = jax.tree_util.tree_map(lambda v, d: v + a * d, z, push)
@@ -273,7 +286,11 @@ def test_the_projection_keeps_the_longest_step_within_the_margin():
     expected = np.where(within.any(axis=0), np.asarray(F.BACKTRACK)[np.argmax(within, axis=0)], 0.0)
     np.testing.assert_array_equal(np.asarray(alpha), expected)
     assert np.any(expected < 1.0)  # the push leaves the margin for some start: the projection acted
-    np.testing.assert_allclose(np.asarray(moved["fault_severity"]), np.asarray(z["fault_severity"]) + 3.0 * expected)
+    # a start the step moved took it alone; a held one took the tangent part, or stayed
+    beta = np.asarray(beta)
+    assert np.all(beta[expected > 0] == 0) and np.all(np.isin(beta, (0.0,) + F.BACKTRACK))
+    step = np.asarray(moved["fault_severity"]) - np.asarray(z["fault_severity"])
+    np.testing.assert_allclose(step[expected > 0], 3.0 * expected[expected > 0])
     landed = feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(F.draws_of(moved, starts, spec)))
     assert np.all(landed["budget_margin"] >= m - 1e-9), landed["budget_margin"]
 
@@ -290,3 +307,49 @@ def test_the_band_ratio_measures_the_distance_to_the_nearer_bound_of_4():
     assert np.allclose(band_ratio(up, 0.0, 1.0), [1.0, 0.5, 0.0, 0.5, 1.0], rtol=0, atol=1e-15)
     assert np.allclose(band_ratio(-up, -1.0, 0.0), [1.0, 0.5, 0.0, 0.5, 1.0], rtol=0, atol=1e-15)
     assert float(envelope_ratio(np.array(0.01), np.array(0.0), np.array(1.0))) == pytest.approx(0.01)  # blind to 0
+
+
+@pytest.mark.slow  # compiles the margin program of its own horizon
+def test_the_floor_descent_takes_the_longest_step_down_the_margin_that_stays_within():
+    """One step of ``_floor_descent`` from within-margin starts, recounted with the numpy LP: the step is
+    s·d with d a unit vector, the LP margin falls along d (a central difference of the LP), s is the
+    one of FLOOR_STEPS whose LP margin is the smallest ≥ m, and the landed margin is ≥ m and below the
+    start's."""
+    spec, m = u.SamplerSpec(duration=10.0), 0.1
+    draws, start_margins, _, _ = F.floor_draws(jax.random.PRNGKey(7), 6, spec, margin=m, chunk=64)
+    starts, z = F.starts_of(draws, spec)
+    moved, s, landed = F._floor_descent(F._program_spec(spec), F._n_grid(spec))(z, starts, jnp.asarray(m))
+    s = np.asarray(s)
+    assert np.all(s > 0)  # every start is well above the floor: some step fits
+
+    def lp_at(x):
+        return feasibility(jax.vmap(lambda p: scenario_of_draw(p, spec))(F.draws_of(x, starts, spec)))["budget_margin"]
+
+    d = jax.tree_util.tree_map(lambda a, b: (np.asarray(a) - np.asarray(b)) / s.reshape((-1,) + (1,) * (a.ndim - 1)),
+                               moved, z)
+    norm = np.sqrt(sum(np.sum(np.reshape(v, (len(s), -1)) ** 2, axis=1) for v in d.values()))
+    np.testing.assert_allclose(norm, 1.0, rtol=1e-9)
+    at = lambda h: lp_at(jax.tree_util.tree_map(lambda a, b: a + h * b, z, d))
+    assert np.all(at(1e-4) - at(-1e-4) < 0)  # the LP margin falls along d
+    lp = lp_at(moved)
+    for length in F.FLOOR_STEPS:  # no other length lands lower within the margin
+        other = at(length)
+        assert np.all((other < m) | (other >= lp - 1e-9)), (length, other, lp)
+    np.testing.assert_allclose(np.asarray(landed), lp, rtol=1e-9, atol=1e-9)
+    assert np.all(lp >= m - 1e-9) and np.all(lp < start_margins)
+
+
+def test_the_summary_charges_the_margin_work_at_its_measured_rate():
+    """``summarise`` on two hand-made seeds: per method the counterexamples, the forward equivalents per
+    counterexample (budget × seeds / found) and, charged, (that + examined × margin ratio + descent
+    seconds / rollout seconds) / found."""
+    draw = {"fault_type": 1, "fault_thruster": 0, "fault_onset": 30.0}
+    runs = {"gradient": [{"examined": 100, "descent_seconds": 2.0, "counterexamples": [{"cost": 5.0, "draw": draw}]},
+                         {"examined": 300, "descent_seconds": 4.0, "counterexamples": []}],
+            "random": [{"examined": 1000, "counterexamples": []}, {"examined": 1000, "counterexamples": []}]}
+    s = F.summarise(runs, budget=50.0, margin_ratio=0.1, rollout_seconds=0.02)
+    g = s["gradient"]
+    assert (g["counterexamples"], g["falsified"], g["per_counterexample"]) == (1, 1, 100.0)
+    assert g["margin_forward_equivalents"] == pytest.approx(400 * 0.1 + 6.0 / 0.02)
+    assert g["per_counterexample_charged"] == pytest.approx(100.0 + 40.0 + 300.0)
+    assert s["random"]["per_counterexample"] is None and s["random"]["margin_forward_equivalents"] == pytest.approx(200.0)

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import Flight, first_onset, floor_draws, fly_draws, gradient_search
+from uasnn_jax.studies import Flight, ascend, first_onset, floor_draws, fly_draws
 
 from .objective import OBJECTIVES
 from .params import Margins, from_gains, to_gains
@@ -94,7 +94,7 @@ def floor_round(flight: Flight, spec, key, mm: MinimaxConfig) -> dict:
     ``flight``; returns the ``mm.hard`` of lowest robustness among those whose fault began (the ones
     lost after the onset first: their R ≤ the envelope's), the smallest R and how many were lost after
     the onset (not verified: the round only chooses training draws)."""
-    params, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
+    params, _, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
     s = fly_draws(flight, spec, params)
     onset = first_onset(params)
     robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float),
@@ -111,8 +111,8 @@ def _adversary_round(flight: Flight, spec, key, mm: MinimaxConfig, ratio):
         r = floor_round(flight, spec, key, mm)
         return r["hard"], {"adversary_min_robustness": r["min_robustness"],
                            "adversary_lost_after_onset": r["lost_after_onset"]}, ratio
-    search = gradient_search(flight, spec, key, mm.starts, mm.iterations, mm.margin, pool=mm.pool, cost_ratio=ratio,
-                             log=lambda *_: None)
+    starts, _, _, _ = floor_draws(key, mm.starts, spec, mm.margin, mm.pool)
+    search = ascend(flight, spec, starts, mm.iterations, mm.margin, cost_ratio=ratio, log=lambda *_: None)
     return hardest(search, mm.hard), {"adversary_min_robustness": min(h["min_robustness"] for h in search["history"]),
                                       "adversary_lost_after_onset": len(search["counterexamples"])}, search["cost_ratio"]
 

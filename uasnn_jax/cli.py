@@ -335,10 +335,10 @@ def cmd_falsify(args) -> int:
     flight = _falsify_flight(args)
     prepare_output(args.out, args.force)
     metadata = run_metadata("uasnn falsify", label=flight.label, gains_file=args.gains, margin=args.margin,
-                            seeds=args.seeds, starts=args.starts, iterations=args.iterations, pool=args.pool,
-                            spec=spec.to_dict())
-    result = run_falsification(flight, spec, args.seeds, args.starts, args.iterations, args.margin, cmaes=args.cmaes,
-                               pool=args.pool)
+                            seeds=args.seeds, starts=args.starts, descent=args.descent, refine=args.refine,
+                            iterations=args.iterations, pool=args.pool, spec=spec.to_dict())
+    result = run_falsification(flight, spec, args.seeds, args.starts, args.descent, args.refine, args.iterations,
+                               args.margin, cmaes=args.cmaes, pool=args.pool, log=lambda text: print(text, flush=True))
     write_falsification(result, args.out, flight.label, metadata)
     for method, m in result["summary"].items():
         print(f"{method}: {m['falsified']}/{m['seeds']} seeds falsified, {m['counterexamples']} counterexamples "
@@ -371,10 +371,10 @@ def cmd_frontier(args) -> int:
     prepare_output(args.out, args.force)
     metadata = run_metadata("uasnn frontier", flights=[f.label for f in flights], gains_files=args.gains,
                             fault_types=list(args.fault_types), low=args.low, high=args.high, probes=args.probes,
-                            tolerance=args.tolerance, seeds=args.seeds, starts=args.starts,
-                            iterations=args.iterations, pool=args.pool, spec=spec.to_dict())
+                            tolerance=args.tolerance, seeds=args.seeds, starts=args.starts, descent=args.descent,
+                            refine=args.refine, iterations=args.iterations, pool=args.pool, spec=spec.to_dict())
     result = run_frontier(flights, spec, tuple(args.fault_types), args.low, args.high, args.probes, args.tolerance,
-                          args.seeds, args.starts, args.iterations, args.pool,
+                          args.seeds, args.starts, args.descent, args.refine, args.iterations, args.pool,
                           log=lambda text: print(text, flush=True))
     write_frontier(result, args.out, metadata)
     for r in result["frontiers"]:
@@ -571,6 +571,18 @@ def _tune_parser(sub):
     t.set_defaults(func=cmd_tune)
 
 
+def _gradient_arguments(p, starts, refine, iterations):
+    """The gradient method's sizes (``studies.falsify.gradient_search``), per seed."""
+    p.add_argument("--starts", type=_positive_int, default=starts,
+                   help=f"draws moved down the budget margin's gradient and flown (default {starts})")
+    p.add_argument("--descent", type=_non_negative_int, default=3,
+                   help="line searches down the margin's gradient per start (default 3)")
+    p.add_argument("--refine", type=_non_negative_int, default=refine,
+                   help=f"nearest misses moved up the robustness's gradient (default {refine}; 0 with --iterations 0)")
+    p.add_argument("--iterations", type=_non_negative_int, default=iterations,
+                   help=f"ascent iterations of the nearest misses (default {iterations})")
+
+
 def _falsify_parser(sub):
     f = sub.add_parser("falsify", help="search for the fault that breaks the controller within the thrust budget")
     f.add_argument("--controller", default="tsppc", choices=[*CONTROLLERS, *BASELINES],
@@ -582,8 +594,7 @@ def _falsify_parser(sub):
                    help="sampler ranges searched: a preset or a JSON/TOML file of SamplerSpec fields")
     f.add_argument("--margin", type=float, default=0.0, help="required thrust-budget margin (docs/model.md §10)")
     f.add_argument("--seeds", type=_positive_int, default=3, help="independent searches per method (default 3)")
-    f.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per seed, one batch (default 16)")
-    f.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per seed (default 8)")
+    _gradient_arguments(f, starts=256, refine=16, iterations=4)
     f.add_argument("--pool", type=_positive_int, default=1,
                    help="screen the starts from this many times as many draws for the smallest margin, and add "
                         "random search over the same screening (default 1: no screening)")
@@ -608,8 +619,7 @@ def _falsify_parser(sub):
     fr.add_argument("--probes", type=_positive_int, default=5, help="searches per flight and fault type (default 5)")
     fr.add_argument("--tolerance", type=float, default=0.02, help="stop when the bracket is this narrow (default 0.02)")
     fr.add_argument("--seeds", type=_positive_int, default=1, help="seeds per probe and method (default 1)")
-    fr.add_argument("--starts", type=_positive_int, default=16, help="gradient starts per probe (default 16)")
-    fr.add_argument("--iterations", type=_positive_int, default=8, help="gradient iterations per probe (default 8)")
+    _gradient_arguments(fr, starts=64, refine=8, iterations=2)
     fr.add_argument("--pool", type=_positive_int, default=1, help="as falsify's --pool (default 1)")
     _add_common(fr, "results/frontier", float32=False)
     fr.set_defaults(func=cmd_frontier)

@@ -9,24 +9,46 @@ from .records import result_folder, with_provenance, write_json, write_text_atom
 def render_report(result: dict, label: str) -> str:
     s, budget = result["summary"], result["budget_forward_equivalents"]
     pool = result.get("pool", 1)
-    starts = (f"{result['starts']} starts, the lowest-margin faulty draws ≥ the margin among {pool}× as many "
-              "sampler draws" if pool > 1 else f"{result['starts']} sampler draws with a fault and a margin ≥ the margin")
+    drawn = (f"the lowest-margin faulty draws ≥ the margin among {pool}× as many sampler draws" if pool > 1
+             else "sampler draws with a fault and a margin ≥ the margin")
+    ratio = result["cost_ratio"]
+    ascent = ("" if not result["refine"] else
+              f", then its {result['refine']} nearest misses × {result['iterations']} Adam iterations up the "
+              f"robustness's gradient (every iterate within the margin; a gradient costing {ratio:.1f} forward "
+              "rollouts, measured)")
+    charged = result.get("margin_ratio") is not None
     lines = [f"# Falsification of {label}: margin ≥ {result['margin']:g}", "",
-             f"Per seed: the gradient method from {starts}, × {result['iterations']} iterations (every iterate "
-             f"within the margin), its gradient costing {result['cost_ratio']:.1f} forward rollouts (measured), "
-             f"{budget:.0f} forward-equivalents in all; random search with as many draws with a fault and a margin "
-             "≥ the margin" + (f"; random-floor: as many draws screened as the gradient's starts (pool {pool})"
-                               if pool > 1 else "") + "; CMA-ES (when run) from the gradient's kind of starts. "
-             "Screening by the margin flies no rollout and is not charged.", "",
+             f"Per seed, the gradient method: {result['starts']} starts ({drawn}), each moved {result['descent']} times down "
+             f"the budget margin's gradient to the longest step still within the margin and flown once{ascent}; "
+             f"{budget:.0f} forward-equivalents of rollouts and gradients in all. Random search flies as many draws "
+             "with a fault and a margin ≥ the margin" + (f"; random-floor as many draws screened like the "
+                                                         f"gradient's starts (pool {pool})" if pool > 1 else "")
+             + f"; CMA-ES (when run) {result.get('cmaes_starts', result['starts'])} independent searches from such "
+             "starts, at the same cost.",
+             "",
+             ("The margin work (a JAX budget LP per draw the screening examined, and the gradient's descent) flies "
+              f"no rollout; the last column charges it too: a margin costs {result['margin_ratio']:.3f} forward "
+              f"rollouts (measured: {1e3 * result['margin_seconds']:.2f} ms against "
+              f"{1e3 * result['rollout_seconds']:.1f} ms), the descent its measured seconds."
+              if charged else "The margin work (screening, the gradient's descent) flies no rollout and is not "
+              "charged."), "",
              "| method | seeds falsified (95 % interval) | median cost to the first | counterexamples | distinct | "
-             "forward-equivalents per counterexample |",
-             "|---|---|---|---|---|---|"]
+             "forward-equivalents per counterexample |" + (" … with the margin work charged |" if charged else ""),
+             "|---|---|---|---|---|---|" + ("---|" if charged else "")]
     for method, m in s.items():
         first = "—" if m["median_cost_to_first"] is None else f"{m['median_cost_to_first']:.0f}"
         lo, hi = m["falsified_interval_95"]
-        per = "—" if not m["counterexamples"] else f"{budget * m['seeds'] / m['counterexamples']:.0f}"
-        lines.append(f"| {method} | {m['falsified']}/{m['seeds']} ({lo:.2f}–{hi:.2f}) | {first} | {m['counterexamples']} | "
-                     f"{m['distinct']} | {per} |")
+        per = "—" if not m["counterexamples"] else f"{m['per_counterexample']:.0f}"
+        row = (f"| {method} | {m['falsified']}/{m['seeds']} ({lo:.2f}–{hi:.2f}) | {first} | {m['counterexamples']} | "
+               f"{m['distinct']} | {per} |")
+        if charged:
+            row += " — |" if not m["counterexamples"] else f" {m['per_counterexample_charged']:.0f} |"
+        lines.append(row)
+    phases = [c.get("phase") for r in result["runs"]["gradient"] for c in r["counterexamples"]]
+    if phases:
+        lines += ["", f"The gradient method's counterexamples by phase: {phases.count('descent')} from the flight of "
+                      f"the descended starts ({result['starts']} forward rollouts per seed), {phases.count('ascent')} "
+                      f"from the ascent ({budget - result['starts']:.0f} forward-equivalents per seed)."]
     found = [c for runs in result["runs"].values() for r in runs for c in r["counterexamples"]]
     if not found:
         lines += ["", f"None found at margin ≥ {result['margin']:g} in {budget:.0f} forward-equivalents × "

@@ -58,6 +58,8 @@ from .montecarlo import RESOLVE_FACTOR, Flight, fault_free, first_onset
 # a step that would leave the budget is cut to the longest of these fractions of it that stays within
 # (none: the iterate stays where it is)
 BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0625)
+# lengths (in z, the logit of the box) tried by a step down the margin's gradient towards the floor
+FLOOR_STEPS = (32.0, 16.0, 8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
 INFEASIBLE_RANK = 10.0  # CMA-ES ranks a candidate below the margin at this + its shortfall (R̃ ≤ 1 within)
 ONSET_WINDOW = 10.0  # s: counterexamples are distinct by fault type, thruster and onset window
 
@@ -205,16 +207,70 @@ def _forward(spec: SamplerSpec, kind: str, n_grid: int):
 @functools.lru_cache(maxsize=8)
 def _projection(spec: SamplerSpec, n_grid: int):
     """``f(z, update, starts, margin)``: per start, z + α·update for the largest α of ``BACKTRACK`` whose
-    JAX margin is ≥ ``margin``, α = 0 (z kept) when none is. The required margin is an argument, so a
-    bisection over it compiles once."""
+    JAX margin is ≥ ``margin``. Where none is (the start sits on the margin's floor and the update
+    lowers it), the update's component down the margin's gradient g is removed,
+        update_t = update − min(g·update, 0) g / ‖g‖²
+    (the step along the floor's tangent plane: onsets, ramps, phases and trades between the faults'
+    severities and the current move, the margin to first order does not), and that is backtracked the
+    same way; z is kept when neither fits. Returns (z moved, α of the update, α of the tangent step:
+    0 where it was not needed or did not fit). The required margin is an argument, so a bisection over
+    it compiles once."""
+    alphas = jnp.asarray(BACKTRACK)
+
+    def longest(z, update, starts, margin):
+        ok = jax.vmap(lambda a: _margins_of(_along(z, update, jnp.full(starts.sign.shape[:1], a)), starts, spec,
+                                            n_grid))(alphas) >= margin  # (A, n)
+        return jnp.where(ok.any(axis=0), alphas[jnp.argmax(ok, axis=0)], 0.0)
+
     def project(z, update, starts, margin):
-        alphas = jnp.asarray(BACKTRACK)
-        moved = lambda a: jax.tree_util.tree_map(lambda x, d: x + a * d, z, update)
-        ok = jax.vmap(lambda a: _margins_of(moved(a), starts, spec, n_grid))(alphas) >= margin  # (A, n)
-        alpha = jnp.where(ok.any(axis=0), alphas[jnp.argmax(ok, axis=0)], 0.0)  # the longest step within
-        along = lambda x, d: x + jnp.reshape(alpha, alpha.shape + (1,) * (d.ndim - 1)) * d
-        return jax.tree_util.tree_map(along, z, update), alpha
+        alpha = longest(z, update, starts, margin)
+        g = jax.grad(lambda z: jnp.sum(_margins_of(z, starts, spec, n_grid)))(z)
+        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        dot = _per_start(jax.tree_util.tree_map(jnp.multiply, g, update))
+        norm2 = _per_start(jax.tree_util.tree_map(jnp.square, g))
+        c = jnp.where(norm2 > 0, jnp.minimum(dot, 0.0) / jnp.maximum(norm2, 1e-300), 0.0)
+        tangent = jax.tree_util.tree_map(lambda u, x: u - jnp.reshape(c, c.shape + (1,) * (u.ndim - 1)) * x, update, g)
+        beta = jnp.where(alpha > 0, 0.0, longest(z, tangent, starts, margin))
+        return _along(_along(z, update, alpha), tangent, beta), alpha, beta
     return jax.jit(project)
+
+
+def _per_start(tree):
+    """Σ over every axis but the first (the starts) of each leaf, summed over the leaves."""
+    return sum(jnp.sum(jnp.reshape(x, (x.shape[0], -1)), axis=1) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _along(z, direction, s):
+    """z + s·direction, ``s`` (n,) one length per start."""
+    return jax.tree_util.tree_map(lambda x, d: x + jnp.reshape(s, s.shape + (1,) * (d.ndim - 1)) * d, z, direction)
+
+
+@functools.lru_cache(maxsize=8)
+def _floor_descent(spec: SamplerSpec, n_grid: int):
+    """``f(z, starts, margin)``: per start, one step down the JAX margin m(z) towards the required
+    ``margin``: along the unit direction of steepest descent d = −∇m/‖∇m‖ (in z), the length of
+    ``FLOOR_STEPS`` whose margin is the smallest still ≥ ``margin`` (none below the start's: z kept).
+    Returns (z moved, the length taken, the margin there). No rollout: the margin is the budget LP's, differentiable almost
+    everywhere (``analysis.budget.minimax_share``)."""
+    def descend(z, starts, margin):
+        def total(z):
+            m = _margins_of(z, starts, spec, n_grid)
+            return jnp.sum(m), m
+        (_, m0), g = jax.value_and_grad(total, has_aux=True)(z)
+        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        norm = jnp.sqrt(_per_start(jax.tree_util.tree_map(jnp.square, g)))
+        d = jax.tree_util.tree_map(lambda x: -x / jnp.reshape(jnp.maximum(norm, 1e-30), (-1,) + (1,) * (x.ndim - 1)), g)
+        lengths = jnp.asarray(FLOOR_STEPS)
+        n = norm.shape[0]
+        m = jax.vmap(lambda s: _margins_of(_along(z, d, jnp.full((n,), s)), starts, spec, n_grid))(lengths)  # (S, n)
+        # the length of the lowest margin still ≥ the required one (the margin need not fall monotonically
+        # along d: a long step may land higher); none lower than where the start is: it stays
+        m = jnp.where((m >= margin) & (norm > 0) & (m < m0), m, jnp.inf)
+        pick = jnp.argmin(m, axis=0)
+        better = jnp.isfinite(jnp.min(m, axis=0))
+        s = jnp.where(better, lengths[pick], 0.0)
+        return _along(z, d, s), s, jnp.where(better, jnp.min(m, axis=0), m0)
+    return jax.jit(descend)
 
 
 def _n_grid(spec: SamplerSpec) -> int:
@@ -274,11 +330,12 @@ def floor_draws(key, n, spec: SamplerSpec, margin=0.0, pool=1, chunk=4096):
     ``pool · n`` such draws, the ``n`` of the smallest margin (``pool`` = 1: the first ``n``), in the
     sampler's order (a random search's cost to its first counterexample counts draws in that order).
     Screened by the JAX margin (equal to the numpy LP, docs/model.md §10), no rollout flown.
-    Returns (draws, their margins, the seconds the screening took)."""
+    Returns (draws, their margins, the seconds the screening took, the draws it examined: the
+    sampler's draws up to the last of the pool, the margins a search is charged for)."""
     if pool < 1:
         raise ValueError(f"pool: must be ≥ 1, got {pool}")
     margins_of = _budget_margins(_n_grid(spec))
-    t0, kept, margins, part = time.perf_counter(), [], [], 0
+    t0, kept, margins, position, part = time.perf_counter(), [], [], [], 0
     while sum(len(m) for m in margins) < pool * n:
         params = jax.device_get(draw_parameters(jax.random.fold_in(key, part), chunk, spec))
         sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
@@ -286,31 +343,101 @@ def floor_draws(key, n, spec: SamplerSpec, margin=0.0, pool=1, chunk=4096):
         ok = np.flatnonzero((m >= margin) & (np.asarray(params["fault_type"]) != FAULT_TYPES.index("none")))
         kept.append({k: np.asarray(v)[ok] for k, v in params.items()})
         margins.append(m[ok])
+        position.append(part * chunk + ok)
         part += 1
         if part > 64:
             raise ValueError(f"margin: fewer than {pool * n} draws with a fault and a margin ≥ {margin} in "
                              f"{part * chunk} draws of the spec")
     m = np.concatenate(margins)[:pool * n]
+    examined = int(np.concatenate(position)[pool * n - 1]) + 1
     order = np.sort(np.argsort(m, kind="stable")[:n])
     draws = {k: np.concatenate([d[k] for d in kept])[:pool * n][order] for k in kept[0]}
-    return draws, m[order], time.perf_counter() - t0
+    return draws, m[order], time.perf_counter() - t0, examined
 
 
-def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iterations=15, margin=0.0, learning_rate=0.1,
-                    pool=1, cost_ratio=None, initial=None, log=print):
-    """The gradient method from ``starts`` draws of ``floor_draws(key, starts, spec, margin, pool)`` (or
-    from the host draw dict ``initial``, ``starts`` of them, each within the margin); returns a record with
-    every candidate's verification, the history (per iteration: the cost in forward equivalents and the
-    smallest R so far, every iterate being within the margin), the counterexamples found (with the cost
-    at which each was first seen) and the final draws with their R."""
-    if initial is None:
-        params, _, screening = floor_draws(key, starts, spec, margin, pool)
-    else:
-        params, screening = {k: np.asarray(v) for k, v in initial.items() if k != "budget_margin"}, 0.0
-        if len(params["fault_type"]) != starts:
-            raise ValueError(f"initial: holds {len(params['fault_type'])} draws, starts is {starts}")
+def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=256, descent=3, refine=16, iterations=4,
+                    margin=0.0, learning_rate=0.1, pool=1, cost_ratio=None, log=print):
+    """The gradient method, two gradients in turn (docs/falsify.md):
+
+    1. *down the margin*: ``starts`` draws of ``floor_draws(key, starts, spec, margin, pool)``, each moved
+       ``descent`` times down the JAX budget margin's gradient to the longest step still ≥ ``margin``
+       (``_floor_descent``): no rollout, the draw pushed to where the thrust budget is tightest;
+    2. *fly*: every start flown forward once (``starts`` forward rollouts), its losses verified;
+    3. *up R̃*: the ``refine`` nearest misses (the smallest R among the starts kept) moved by ``ascend``
+       for ``iterations`` Adam steps on R̃, each costing ``refine`` gradients.
+
+    Returns a record with the counterexamples (each with the cost, in forward equivalents, at which it
+    was first seen and the ``phase`` that found it), the history (the cost and the smallest R so far
+    after the flight and after each ascent iteration), the gradient's cost ratio, and what the margin
+    work took: ``screening_seconds``, ``examined`` (draws the screening examined) and
+    ``descent_seconds`` (charged by ``run_falsification`` at the measured cost of a margin)."""
+    if refine < 0 or refine > starts:
+        raise ValueError(f"refine: must be in [0, starts = {starts}], got {refine}")
+    if (refine == 0) != (iterations == 0):
+        raise ValueError(f"refine {refine}, iterations {iterations}: the ascent needs both or neither")
+    if descent < 0:
+        raise ValueError(f"descent: must be ≥ 0, got {descent}")
     if flight.envelope is not None:
         raise ValueError(f"flight {flight.label}: the search flies the spec's envelope, not a tuned one")
+    params, _, screening, examined = floor_draws(key, starts, spec, margin, pool)
+    draws, descent_seconds = _descended(params, spec, descent, margin)
+    s = fly_draws(flight, spec, draws)
+    onset = first_onset(draws)
+    lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
+    found = [{**r, "cost": float(starts), "phase": "descent", "iteration": -1}
+             for r in _verify(draws, flight, spec, margin, np.flatnonzero(lost))]
+    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float), np.inf)
+    best = float(np.min(robustness))
+    history = [{"iteration": -1, "cost": float(starts), "min_robustness": best, "counterexamples": len(found)}]
+    log(f"  gradient: {starts} starts down the margin ({descent_seconds:.0f} s) and flown: min R {best:.4f}, "
+        f"{len(found)} counterexamples")
+    record = {"method": "gradient", "cost_ratio": cost_ratio, "screening_seconds": screening, "examined": examined,
+              "descent_seconds": descent_seconds, "history": history, "counterexamples": found}
+    if refine == 0:
+        return record
+    kept = np.flatnonzero(~lost & np.isfinite(robustness))
+    near = kept[np.argsort(robustness[kept], kind="stable")[:refine]]
+    if len(near) < refine:  # fewer misses than asked: the nearest are repeated (each its own start)
+        near = np.resize(near, refine) if len(near) else np.resize(np.arange(starts), refine)
+    up = ascend(flight, spec, {k: v[near] for k, v in draws.items()}, iterations, margin, learning_rate, cost_ratio,
+                log)
+    offset = float(starts)
+    for c in up["counterexamples"]:
+        found.append({**c, "index": int(near[c["index"]]), "cost": offset + c["cost"], "phase": "ascent"})
+    for h in up["history"]:
+        history.append({**h, "cost": offset + h["cost"], "min_robustness": min(best, h["min_robustness"]),
+                        "counterexamples": sum(1 for c in found if c["cost"] <= offset + h["cost"])})
+    record.update(cost_ratio=up["cost_ratio"], refined=near.tolist(), final_draws=up["final_draws"],
+                  final_robustness=up["final_robustness"])
+    return record
+
+
+def _descended(params, spec: SamplerSpec, descent, margin):
+    """(the host draws ``params`` moved ``descent`` times by ``_floor_descent``, the seconds it took,
+    its compilation excluded)."""
+    start, z = starts_of(params, spec)
+    m = jnp.asarray(float(margin))
+    down = _floor_descent(_program_spec(spec), _n_grid(spec)).lower(z, start, m).compile()
+    t0 = time.perf_counter()
+    for _ in range(descent):
+        z, _, _ = down(z, start, m)
+    jax.block_until_ready(z)
+    seconds = time.perf_counter() - t0
+    return {k: np.asarray(v) for k, v in jax.device_get(draws_of(z, start, spec)).items()}, seconds
+
+
+def ascend(flight: Flight, spec: SamplerSpec, initial: dict, iterations=8, margin=0.0, learning_rate=0.1,
+           cost_ratio=None, log=print):
+    """R̃'s ascent alone, the gradient method's third phase: from the host draw dict ``initial`` (each
+    draw within the margin), ``iterations`` Adam steps on R̃ with every iterate projected into the
+    margin (``_projection``). Returns a record with every candidate's verification, the history (per
+    iteration: the cost in forward equivalents, the smallest R so far and how the margin constrained
+    the steps), the counterexamples (with the cost at which each was first seen) and the final draws
+    with their R."""
+    if flight.envelope is not None:
+        raise ValueError(f"flight {flight.label}: the search flies the spec's envelope, not a tuned one")
+    params = {k: np.asarray(v) for k, v in initial.items() if k != "budget_margin"}
+    starts = len(params["fault_type"])
     start, z = starts_of(params, spec)
     step, forward, project = _programs(spec, flight.controller)
     gains, m = flight.gains, jnp.asarray(float(margin))
@@ -331,18 +458,19 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=32, iteration
             found.append({**record, "cost": cost, "iteration": it})
         best = min(best, float(np.min(np.asarray(robustness)[within], initial=np.inf)))
         updates, state = opt.update(g, state, z)
-        z, alpha = project(z, updates, start, m)
-        # how the margin constrained the step: starts held where they were (every backtracked step left
-        # the margin) and starts whose step was shortened
-        alpha = np.asarray(alpha)
+        z, alpha, beta = project(z, updates, start, m)
+        # how the margin constrained the step: starts held where they were (neither the step nor its
+        # tangent part fitted), starts whose step was shortened, starts moved along the floor's tangent
+        alpha, beta = np.asarray(alpha), np.asarray(beta)
         history.append({"iteration": it, "cost": cost, "min_robustness": best, "counterexamples": len(found),
-                        "held_by_budget": int(np.sum(alpha == 0.0)),
+                        "held_by_budget": int(np.sum((alpha == 0.0) & (beta == 0.0))),
+                        "along_the_floor": int(np.sum(beta > 0.0)),
                         "shortened_by_budget": int(np.sum((alpha > 0.0) & (alpha < 1.0))),
                         "seconds": time.perf_counter() - t0})
-        log(f"  gradient [{it + 1}/{iterations}] min R {best:.4f}, {len(found)} counterexamples, "
+        log(f"  ascent [{it + 1}/{iterations}] min R {best:.4f}, {len(found)} counterexamples, "
             f"{cost:.0f} forward-equivalents; the margin held {history[-1]['held_by_budget']} of {starts} starts")
     final = jax.device_get(draws_of(z, start, spec))
-    return {"method": "gradient", "cost_ratio": ratio, "screening_seconds": screening, "history": history,
+    return {"method": "ascent", "cost_ratio": ratio, "history": history,
             "counterexamples": found, "final_draws": {k: np.asarray(v).tolist() for k, v in final.items()},
             "final_robustness": np.asarray(robustness).tolist()}
 
@@ -388,11 +516,11 @@ def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, po
     found, history = {label: [] for label in labels}, {label: [] for label in labels}
     best = {label: np.inf for label in labels}
     falsified = {label: np.zeros(int(budget), bool) for label in labels}
-    done, part, screening = 0, 0, 0.0
+    done, part, screening, examined = 0, 0, 0.0, 0
     while done < budget:
         n = int(min(chunk, budget - done))
-        params, _, seconds = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
-        screening += seconds
+        params, _, seconds, looked = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
+        screening, examined = screening + seconds, examined + looked
         began = first_onset(params) <= spec.duration
         for f in flights:
             s = fly_draws(f, spec, params)
@@ -408,6 +536,7 @@ def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, po
         log(f"  random {done}/{budget}: " + ", ".join(f"{k} {len(v)} counterexamples" for k, v in found.items()))
     method = "random" if pool == 1 else "random-floor"
     runs = {label: {"method": method, "cost_ratio": 1.0, "pool": pool, "screening_seconds": screening,
+                    "examined": examined,
                     "history": history[label], "counterexamples": found[label]} for label in labels}
     return {"runs": runs, "falsified": falsified}
 
@@ -443,7 +572,7 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
     (``INFEASIBLE_RANK`` + its shortfall)."""
     from cmaes import CMA
 
-    params, _, screening = floor_draws(key, starts, spec, margin, pool)
+    params, _, screening, examined = floor_draws(key, starts, spec, margin, pool)
     start, z = starts_of(params, spec)
     flat, unflat = _flat(z)
     _, forward, _ = _programs(spec, flight.controller)
@@ -472,44 +601,75 @@ def cmaes_search(flight: Flight, spec: SamplerSpec, key, budget, starts=32, popu
         history.append({"iteration": generation - 1, "cost": cost, "min_robustness": best,
                         "counterexamples": len(found)})
         log(f"  cma-es generation {generation}: min R {best:.4f}, {len(found)} counterexamples, {cost} forward rollouts")
-    return {"method": "cma-es", "cost_ratio": 1.0, "screening_seconds": screening, "history": history,
+    return {"method": "cma-es", "cost_ratio": 1.0, "screening_seconds": screening, "examined": examined,
+            "history": history,
             "counterexamples": found}
 
 
-def summarise(runs: dict) -> dict:
-    """Per method (``runs``: {method: [one search record per seed]}): the falsification rate over seeds
-    with its Wilson interval, the median cost to the first counterexample, the counterexamples and the
-    distinct ones."""
+def summarise(runs: dict, budget: float, margin_ratio=None, rollout_seconds=None) -> dict:
+    """Per method (``runs``: {method: [one search record per seed]}, each seed at ``budget`` forward
+    equivalents of rollouts and gradients): the falsification rate over seeds with its Wilson interval,
+    the median cost to the first counterexample, the counterexamples, the distinct ones, and the forward
+    equivalents per counterexample. With ``margin_ratio`` (a JAX margin's seconds over a forward
+    rollout's) and ``rollout_seconds``, the margin work is charged too: the screening's examined draws at
+    ``margin_ratio`` each and the gradient's descent at its seconds over ``rollout_seconds``."""
     from ..analysis.statistics import wilson_interval
 
     summary = {}
     for method, results in runs.items():
         firsts = [min(c["cost"] for c in r["counterexamples"]) for r in results if r["counterexamples"]]
         every = [c for r in results for c in r["counterexamples"]]
-        summary[method] = {"seeds": len(results), "falsified": len(firsts),
-                           "falsified_interval_95": list(wilson_interval(len(firsts), len(results))),
-                           "median_cost_to_first": float(np.median(firsts)) if firsts else None,
-                           "counterexamples": len(every), "distinct": distinct(every)}
+        spent = budget * len(results)
+        row = {"seeds": len(results), "falsified": len(firsts),
+               "falsified_interval_95": list(wilson_interval(len(firsts), len(results))),
+               "median_cost_to_first": float(np.median(firsts)) if firsts else None,
+               "counterexamples": len(every), "distinct": distinct(every), "forward_equivalents": spent,
+               "per_counterexample": spent / len(every) if every else None}
+        if margin_ratio is not None:
+            margins = sum(r.get("examined", 0) * margin_ratio + r.get("descent_seconds", 0.0) / rollout_seconds
+                          for r in results)
+            row.update(margin_forward_equivalents=margins,
+                       per_counterexample_charged=(spent + margins) / len(every) if every else None)
+        summary[method] = row
     return summary
 
 
-def run_falsification(flight: Flight, spec: SamplerSpec, seeds=3, starts=32, iterations=15, margin=0.0, cmaes=False,
-                      pool=1, cost_ratio=None, first_seed=0, log=print):
-    """Every method for each seed at the same cost in forward equivalents (the gradient run's, its
-    measured ratio included; ``cost_ratio`` fixes it instead): per method, ``summarise``'s numbers.
-    ``pool`` > 1 screens the gradient's and CMA-ES's starts for the floor (``floor_draws``) and adds
-    ``random-floor``, random search over the same screening."""
+def charge_rates(flight: Flight, spec: SamplerSpec, key=jax.random.PRNGKey(0), rollouts=512, margins=4096,
+                 repeats=2):
+    """(seconds of one forward rollout, seconds of one JAX margin), each the best of ``repeats`` warm
+    timings on sampler draws: ``rollouts`` flown by ``fly_draws`` (how every method flies its draws) and
+    ``margins`` screened by ``floor_draws``'s program (the chunk it screens in)."""
+    params = jax.device_get(draw_parameters(key, margins, spec))
+    sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
+    margins_of = _budget_margins(_n_grid(spec))
+    fly = {k: np.asarray(v)[:rollouts] for k, v in params.items()}
+    fly_draws(flight, spec, fly)
+    jax.block_until_ready(margins_of(sc))
+    timed = lambda f: min(_seconds(f) for _ in range(repeats))
+    return (timed(lambda: fly_draws(flight, spec, fly).success) / rollouts, timed(lambda: margins_of(sc)) / margins)
+
+
+def run_falsification(flight: Flight, spec: SamplerSpec, seeds=3, starts=256, descent=3, refine=16, iterations=4,
+                      margin=0.0, cmaes=False, cmaes_starts=16, pool=1, cost_ratio=None, first_seed=0, charge=True,
+                      log=print):
+    """Every method for each seed at the same cost in forward equivalents of rollouts and gradients (the
+    gradient method's, ``starts`` + ``refine`` · ``iterations`` · its measured gradient ratio;
+    ``cost_ratio`` fixes the ratio instead): per method, ``summarise``'s numbers. ``charge`` measures
+    what a rollout and a margin cost (``charge_rates``) and charges the margin work as well. ``pool`` > 1
+    screens the gradient's and CMA-ES's starts for the floor (``floor_draws``) and adds ``random-floor``,
+    random search over the same screening."""
     if pool < 1:
         raise ValueError(f"pool: must be ≥ 1, got {pool}")
     runs = {"gradient": [], "random": [], **({"random-floor": []} if pool > 1 else {})}
     ratio = cost_ratio
     for seed in range(first_seed, first_seed + seeds):
         key = jax.random.PRNGKey(seed)
-        log(f"seed {seed}: gradient search, {starts} starts × {iterations} iterations")
-        g = gradient_search(flight, spec, jax.random.fold_in(key, 0), starts, iterations, margin, pool=pool,
-                            cost_ratio=ratio, log=log)
-        ratio = g["cost_ratio"]  # measured once, on the first seed's batch
-        budget = int(round(starts * iterations * ratio))
+        log(f"seed {seed}: gradient search, {starts} starts down the margin, the {refine} nearest misses × "
+            f"{iterations} ascent iterations")
+        g = gradient_search(flight, spec, jax.random.fold_in(key, 0), starts, descent, refine, iterations, margin,
+                            pool=pool, cost_ratio=ratio, log=log)
+        ratio = g["cost_ratio"] if g["cost_ratio"] is not None else ratio  # measured once, on the first ascent
+        budget = int(round(starts + refine * iterations * (ratio or 0.0)))
         log(f"seed {seed}: random search, {budget} draws (the gradient run's cost)")
         runs["gradient"].append(g)
         runs["random"].append(random_search(flight, spec, jax.random.fold_in(key, 1), budget, margin, log=log))
@@ -518,12 +678,18 @@ def run_falsification(flight: Flight, spec: SamplerSpec, seeds=3, starts=32, ite
             runs["random-floor"].append(random_search(flight, spec, jax.random.fold_in(key, 3), budget, margin, pool,
                                                       log=log))
         if cmaes:
-            log(f"seed {seed}: CMA-ES, {budget} forward rollouts")
+            log(f"seed {seed}: CMA-ES from {cmaes_starts} starts, {budget} forward rollouts")
             runs.setdefault("cma-es", []).append(cmaes_search(flight, spec, jax.random.fold_in(key, 2), budget,
-                                                              starts, margin=margin, pool=pool, log=log))
-    budget = starts * iterations * ratio
-    return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "iterations": iterations, "pool": pool,
-            "cost_ratio": ratio, "budget_forward_equivalents": budget, "summary": summarise(runs), "runs": runs}
+                                                              cmaes_starts, margin=margin, pool=pool, log=log))
+    budget = starts + refine * iterations * (ratio or 0.0)
+    rates = charge_rates(flight, spec) if charge else (None, None)
+    return {"spec": spec.to_dict(), "margin": margin, "starts": starts, "descent": descent, "refine": refine,
+            "iterations": iterations, "cmaes_starts": cmaes_starts, "pool": pool, "cost_ratio": ratio,
+            "rollout_seconds": rates[0], "margin_seconds": rates[1],
+            "margin_ratio": None if rates[1] is None else rates[1] / rates[0],
+            "budget_forward_equivalents": budget,
+            "summary": summarise(runs, budget, None if rates[1] is None else rates[1] / rates[0], rates[0]),
+            "runs": runs}
 
 
 def fault_type_spec(spec: SamplerSpec, fault_type: str) -> SamplerSpec:
@@ -535,7 +701,7 @@ def fault_type_spec(spec: SamplerSpec, fault_type: str) -> SamplerSpec:
 
 
 def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=0.1, probes=5, tolerance=0.02,
-             seeds=1, starts=16, iterations=8, pool=1, cost_ratio=None, log=print):
+             seeds=1, starts=64, descent=3, refine=8, iterations=2, pool=1, cost_ratio=None, log=print):
     """The fault-tolerance frontier of ``flight`` for one fault type: the largest budget margin at which a
     search (gradient and random at the same cost, ``run_falsification``) finds a counterexample, by
     bisection over the required margin in [``low``, ``high``]; ``pool`` screens the starts
@@ -553,9 +719,9 @@ def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=
 
     def probe(margin):
         log(f"{flight.label} / {fault_type}: probe at margin ≥ {margin:+.4f}")
-        r = run_falsification(flight, typed, seeds, starts, iterations, margin, pool=pool,
+        r = run_falsification(flight, typed, seeds, starts, descent, refine, iterations, margin, pool=pool,
                               cost_ratio=record.get("cost_ratio"), first_seed=len(record["probes"]) * seeds,
-                              log=lambda *_: None)
+                              charge=False, log=lambda *_: None)
         record["cost_ratio"], record["budget_forward_equivalents"] = r["cost_ratio"], r["budget_forward_equivalents"]
         found = [{"method": method, "probe_margin": margin, **c} for method, runs in r["runs"].items()
                  for run in runs for c in run["counterexamples"]]
@@ -583,7 +749,7 @@ def frontier(flight: Flight, spec: SamplerSpec, fault_type: str, low=-0.4, high=
         else:
             lo = max(lo, found_high)
     record.update({"found": lo, "none_found_above": hi if lo is not None else low, "seeds": seeds,
-                   "starts": starts, "iterations": iterations, "pool": pool})
+                   "starts": starts, "descent": descent, "refine": refine, "iterations": iterations, "pool": pool})
     return record
 
 
@@ -603,14 +769,14 @@ def cross_flights(records, flights, spec: SamplerSpec):
 
 
 def run_frontier(flights, spec: SamplerSpec, fault_types=FAULT_TYPES[1:], low=-0.4, high=0.1, probes=5,
-                 tolerance=0.02, seeds=1, starts=16, iterations=8, pool=1, log=print):
+                 tolerance=0.02, seeds=1, starts=64, descent=3, refine=8, iterations=2, pool=1, log=print):
     """``frontier`` for every flight and fault type (one cost ratio, measured on the first search, for
     all), then every counterexample flown by every flight (``cross_flights``)."""
     records, ratio = [], None
     for flight in flights:
         for fault_type in fault_types:
-            r = frontier(flight, spec, fault_type, low, high, probes, tolerance, seeds, starts, iterations, pool,
-                         cost_ratio=ratio, log=log)
+            r = frontier(flight, spec, fault_type, low, high, probes, tolerance, seeds, starts, descent, refine,
+                         iterations, pool, cost_ratio=ratio, log=log)
             ratio = r["cost_ratio"]
             records.append(r)
     traces = {}
