@@ -15,18 +15,21 @@ A *counterexample* is a draw whose rollout leaves the envelope at or after the f
 whose budget margin (the numpy LP, docs/model.md §10) is at least the required margin, whose
 fault-free twin keeps the envelope (so the fault caused the loss), and whose verdict holds at dt / 5.
 
-``gradient_search``: many starts in one batch, each the discrete choices of a sampler draw (fault
-types, thrusters, trajectory, signs) with its continuous parameters in the spec's box, moved by Adam on
-R̃ (the smooth surrogate of R, ``soft_robustness``). The box holds by construction
-(x = lo + (hi − lo) sigmoid(z)); the budget by projection: each step is cut back along its own line
-(``BACKTRACK``) to the longest one whose margin, the differentiable LP of
-``analysis.budget.minimax_share`` in JAX, is still ≥ m, so every iterate is a candidate.
+``gradient_search``, the gradient method, follows two gradients in turn. Each start, the discrete
+choices of a sampler draw (fault types, thrusters, trajectory, signs) with its continuous parameters in
+the spec's box (x = lo + (hi − lo) sigmoid(z), so the box holds by construction), first moves down the
+budget margin, the differentiable LP of ``analysis.budget.minimax_share`` in JAX, to the lowest margin
+still ≥ m (``_floor_descent``): counterexamples live at the floor, where the envelope has the least
+thrust to spare, and the margin's gradient flies no rollout. Every start is then flown once; its
+nearest misses move up R̃ (the smooth surrogate of R, ``soft_robustness``) by Adam (``ascend``), each
+step cut back along its own line (``BACKTRACK``) to the longest one whose margin is still ≥ m, or, where
+none is, taken along the floor's tangent; every iterate is a candidate.
 ``random_search``: the Monte Carlo sampler's draws with a fault and a margin ≥ m; ``cmaes_search``:
-CMA-ES around the same starts as the gradient's. Starts (and, for the ``random-floor`` ablation,
-random draws) may be screened from a ``pool`` of draws for the smallest margin ≥ m (``floor_draws``):
-counterexamples live near the floor, where the envelope has the least thrust to spare.
+CMA-ES around starts of the same kind. Starts (and, for the ``random-floor`` ablation, random draws)
+may be screened from a ``pool`` of draws for the smallest margin ≥ m (``floor_draws``).
 All are charged in forward-rollout equivalents: a gradient costs its measured ratio to the forward
-pass; screening by the margin computes no rollout and is reported in seconds.
+pass; the margin work (screening, descent) computes no rollout, and ``summarise`` charges it beside at
+its measured cost (``charge_rates``).
 ``frontier`` bisects over the required margin m for one fault type; ``cross_flights`` flies every
 counterexample by every controller; ``random_search_paired`` flies the same screened draws by several
 controllers or gain sets, so that their counterexamples pair draw by draw.
@@ -360,7 +363,7 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=256, descent=
     """The gradient method, two gradients in turn (docs/falsify.md):
 
     1. *down the margin*: ``starts`` draws of ``floor_draws(key, starts, spec, margin, pool)``, each moved
-       ``descent`` times down the JAX budget margin's gradient to the longest step still ≥ ``margin``
+       ``descent`` times down the JAX budget margin's gradient to the lowest margin still ≥ ``margin``
        (``_floor_descent``): no rollout, the draw pushed to where the thrust budget is tightest;
     2. *fly*: every start flown forward once (``starts`` forward rollouts), its losses verified;
     3. *up R̃*: the ``refine`` nearest misses (the smallest R among the starts kept) moved by ``ascend``
@@ -370,7 +373,7 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=256, descent=
     was first seen and the ``phase`` that found it), the history (the cost and the smallest R so far
     after the flight and after each ascent iteration), the gradient's cost ratio, and what the margin
     work took: ``screening_seconds``, ``examined`` (draws the screening examined) and
-    ``descent_seconds`` (charged by ``run_falsification`` at the measured cost of a margin)."""
+    ``descent_seconds`` (charged by ``summarise`` against a rollout's measured seconds)."""
     if refine < 0 or refine > starts:
         raise ValueError(f"refine: must be in [0, starts = {starts}], got {refine}")
     if (refine == 0) != (iterations == 0):
@@ -634,12 +637,11 @@ def summarise(runs: dict, budget: float, margin_ratio=None, rollout_seconds=None
     return summary
 
 
-def charge_rates(flight: Flight, spec: SamplerSpec, key=jax.random.PRNGKey(0), rollouts=512, margins=4096,
-                 repeats=2):
+def charge_rates(flight: Flight, spec: SamplerSpec, seed=0, rollouts=512, margins=4096, repeats=2):
     """(seconds of one forward rollout, seconds of one JAX margin), each the best of ``repeats`` warm
     timings on sampler draws: ``rollouts`` flown by ``fly_draws`` (how every method flies its draws) and
-    ``margins`` screened by ``floor_draws``'s program (the chunk it screens in)."""
-    params = jax.device_get(draw_parameters(key, margins, spec))
+    ``margins`` screened by ``floor_draws``'s program (the chunk it screens in), drawn from ``seed``."""
+    params = jax.device_get(draw_parameters(jax.random.PRNGKey(seed), margins, spec))
     sc = jax.vmap(functools.partial(scenario_of_draw, spec=spec))({k: jnp.asarray(v) for k, v in params.items()})
     margins_of = _budget_margins(_n_grid(spec))
     fly = {k: np.asarray(v)[:rollouts] for k, v in params.items()}
