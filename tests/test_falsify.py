@@ -162,7 +162,7 @@ def test_a_planted_counterexample_is_found_from_a_distant_start():
     assert g["counterexamples"], [h["min_robustness"] for h in g["history"]]
     c = g["counterexamples"][0]
     start = np.array([0.5, 0.5, 0.3])
-    moved = np.array([c["draw"]["fault_severity"], c["draw"]["second_fault_severity"], c["draw"]["current_amplitude"]])
+    moved = np.array([c["draw"][k] for k in ("fault_severity", "second_fault_severity", "current_amplitude")])
     assert np.max(np.abs(moved - start)) > 0.05  # the counterexample is the ascent's, not the start
     assert c["t_end"] >= 12.0 and c["t_end_fine"] >= 12.0 and c["twin_max_ratio"] < 1
     replay = scenario_of_draw({k: jnp.asarray(v) for k, v in c["draw"].items()}, spec)

@@ -253,8 +253,8 @@ def _floor_descent(spec: SamplerSpec, n_grid: int):
     """``f(z, starts, margin)``: per start, one step down the JAX margin m(z) towards the required
     ``margin``: along the unit direction of steepest descent d = −∇m/‖∇m‖ (in z), the length of
     ``FLOOR_STEPS`` whose margin is the smallest still ≥ ``margin`` (none below the start's: z kept).
-    Returns (z moved, the length taken, the margin there). No rollout: the margin is the budget LP's, differentiable almost
-    everywhere (``analysis.budget.minimax_share``)."""
+    Returns (z moved, the length taken, the margin there). No rollout: the margin is the budget LP's,
+    differentiable almost everywhere (``analysis.budget.minimax_share``)."""
     def descend(z, starts, margin):
         def total(z):
             m = _margins_of(z, starts, spec, n_grid)
