@@ -19,7 +19,8 @@ def render_report(result: dict, label: str) -> str:
     charged = result.get("margin_ratio") is not None
     lines = [f"# Falsification of {label}: margin ≥ {result['margin']:g}", "",
              f"Per seed, the gradient method: {result['starts']} starts ({drawn}), each moved {result['descent']} "
-             f"times down the budget margin's gradient to the lowest margin still within the required one and flown once{ascent}; "
+             f"times down the budget margin's gradient to the lowest margin still within the required one and "
+             f"flown once{ascent}; "
              f"{budget:.0f} forward-equivalents of rollouts and gradients in all. Random search flies as many draws "
              "with a fault and a margin ≥ the margin" + (f"; random-floor as many draws screened like the "
                                                          f"gradient's starts (pool {pool})" if pool > 1 else "")
