@@ -76,13 +76,15 @@ def test_small_inverse_is_numpys_inverse_and_determinant():
     rng = np.random.default_rng(0)
     A = rng.normal(size=(64, 6, 6))
     A[0] = np.triu(rng.normal(size=(6, 6)) + 3 * np.eye(6))[[5, 0, 1, 2, 3, 4]]  # zero pivot unless exchanged
-    inv, det = (np.asarray(x) for x in small_inverse(jnp.asarray(A)))
+    inverse = jax.jit(small_inverse)  # one program for every call below (op by op, each step dispatches)
+    inv, det = (np.asarray(x) for x in inverse(jnp.asarray(A)))
     np.testing.assert_allclose(inv, np.linalg.inv(A), rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(det, np.linalg.det(A), rtol=1e-10)
     singular = A[1].copy()
     singular[3] = singular[0] + 2 * singular[2]
-    s_inv, s_det = small_inverse(jnp.asarray(singular))
+    s_inv, s_det = inverse(jnp.asarray(np.stack([singular] * 64)))
+    s_inv, s_det = s_inv[0], s_det[0]
     assert abs(float(s_det)) < 1e-12 * np.prod(np.linalg.norm(singular, axis=0)) and np.all(np.isfinite(s_inv))
-    g = np.asarray(jax.grad(lambda a: jnp.sum(small_inverse(a)[0]))(jnp.asarray(A[2])))
+    g = np.asarray(jax.jit(jax.grad(lambda a: jnp.sum(small_inverse(a)[0])))(jnp.asarray(A[2])))
     Ai = np.linalg.inv(A[2])
     np.testing.assert_allclose(g, -Ai.T @ np.ones((6, 6)) @ Ai.T, rtol=1e-9, atol=1e-9)
