@@ -148,7 +148,8 @@ def test_a_planted_counterexample_is_found_from_a_distant_start():
     lost after the onset once both severities pass about 0.85 (beyond the thrust budget: the margin
     floor is lowered to −3). From both severities at 0.5 (margin +0.5, R ≈ 0.42), the ascent must reach
     a verified counterexample — lost after the onset at dt and dt/5, its fault-free twin kept — within 8
-    iterations, by whichever of its parameters (the severities, the current, the onset, …) it moves; the verdict is then replayed from the record alone."""
+    iterations, by whichever of its parameters (the severities, the current, the onset, …) it moves; the
+    verdict is then replayed from the record alone."""
     spec = u.SamplerSpec(duration=40.0, onset=(10.0, 15.0), fault_types=("abrupt",), second_fault_probability=1.0,
                          current_amplitude=(0.0, 0.7), trajectories=("straight",))
     initial = jax.device_get(draw_parameters(jax.random.PRNGKey(5), 2, spec))
