@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import Flight, ascend, first_onset, floor_draws, fly_draws
+from uasnn_jax.studies import Flight, ascend, first_onset, floor_draws, flown_verdicts, fly_draws
 
 from .objective import OBJECTIVES
 from .params import Margins, from_gains, to_gains
@@ -97,9 +97,7 @@ def floor_round(flight: Flight, spec, key, mm: MinimaxConfig) -> dict:
     params, _, _, _ = floor_draws(key, mm.draws, spec, mm.margin, mm.pool)
     s = fly_draws(flight, spec, params)
     onset = first_onset(params)
-    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float),
-                          np.inf)
-    lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
+    lost, robustness = flown_verdicts(s, onset, spec.duration)
     order = np.lexsort((robustness, ~lost))[: mm.hard]  # lost first, then by R
     return {"hard": {k: np.asarray(v)[order] for k, v in params.items()}, "min_robustness": float(np.min(robustness)),
             "lost_after_onset": int(lost.sum())}

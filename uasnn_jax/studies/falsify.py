@@ -221,14 +221,13 @@ def _projection(spec: SamplerSpec, n_grid: int):
     alphas = jnp.asarray(BACKTRACK)
 
     def longest(z, update, starts, margin):
-        ok = jax.vmap(lambda a: _margins_of(_along(z, update, jnp.full(starts.sign.shape[:1], a)), starts, spec,
-                                            n_grid))(alphas) >= margin  # (A, n)
+        ok = _margins_along(z, update, alphas, starts, spec, n_grid) >= margin  # (A, n)
         return jnp.where(ok.any(axis=0), alphas[jnp.argmax(ok, axis=0)], 0.0)
 
     def project(z, update, starts, margin):
         alpha = longest(z, update, starts, margin)
         g = jax.grad(lambda z: jnp.sum(_margins_of(z, starts, spec, n_grid)))(z)
-        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        g = _finite(g)
         dot = _per_start(jax.tree_util.tree_map(jnp.multiply, g, update))
         norm2 = _per_start(jax.tree_util.tree_map(jnp.square, g))
         c = jnp.where(norm2 > 0, jnp.minimum(dot, 0.0) / jnp.maximum(norm2, 1e-300), 0.0)
@@ -248,6 +247,26 @@ def _along(z, direction, s):
     return jax.tree_util.tree_map(lambda x, d: x + jnp.reshape(s, s.shape + (1,) * (d.ndim - 1)) * d, z, direction)
 
 
+def _margins_along(z, direction, lengths, starts, spec, n_grid):
+    """(S, n): the JAX margin of every start at z + s·direction, for each of the S ``lengths``."""
+    n = starts.sign.shape[0]
+    return jax.vmap(lambda s: _margins_of(_along(z, direction, jnp.full((n,), s)), starts, spec, n_grid))(lengths)
+
+
+def _finite(g):
+    """``g`` with every non-finite entry 0: a start whose rollout or margin has no finite gradient (a
+    rollout held at an event, a margin at infinity) is not moved by it."""
+    return jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+
+
+def flown_verdicts(s, onset, duration):
+    """(lost after the first onset, R to either bound of (4)) of flown draws (``Summary`` ``s``, their
+    first onsets): R is ∞ for a draw whose fault never began within ``duration`` (nothing to judge)."""
+    lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
+    robustness = 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float)
+    return lost, np.where(onset <= duration, robustness, np.inf)
+
+
 @functools.lru_cache(maxsize=8)
 def _floor_descent(spec: SamplerSpec, n_grid: int):
     """``f(z, starts, margin)``: per start, one step down the JAX margin m(z) towards the required
@@ -260,12 +279,11 @@ def _floor_descent(spec: SamplerSpec, n_grid: int):
             m = _margins_of(z, starts, spec, n_grid)
             return jnp.sum(m), m
         (_, m0), g = jax.value_and_grad(total, has_aux=True)(z)
-        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        g = _finite(g)
         norm = jnp.sqrt(_per_start(jax.tree_util.tree_map(jnp.square, g)))
         d = jax.tree_util.tree_map(lambda x: -x / jnp.reshape(jnp.maximum(norm, 1e-30), (-1,) + (1,) * (x.ndim - 1)), g)
         lengths = jnp.asarray(FLOOR_STEPS)
-        n = norm.shape[0]
-        m = jax.vmap(lambda s: _margins_of(_along(z, d, jnp.full((n,), s)), starts, spec, n_grid))(lengths)  # (S, n)
+        m = _margins_along(z, d, lengths, starts, spec, n_grid)  # (S, n)
         # the length of the lowest margin still ≥ the required one (the margin need not fall monotonically
         # along d: a long step may land higher); none lower than where the start is: it stays
         m = jnp.where((m >= margin) & (norm > 0) & (m < m0), m, jnp.inf)
@@ -386,10 +404,9 @@ def gradient_search(flight: Flight, spec: SamplerSpec, key, starts=256, descent=
     draws, descent_seconds = _descended(params, spec, descent, margin)
     s = fly_draws(flight, spec, draws)
     onset = first_onset(draws)
-    lost = ~np.asarray(s.success) & (np.asarray(s.status.t_end, float) >= onset)
+    lost, robustness = flown_verdicts(s, onset, spec.duration)
     found = [{**r, "cost": float(starts), "phase": "descent", "iteration": -1}
              for r in _verify(draws, flight, spec, margin, np.flatnonzero(lost))]
-    robustness = np.where(onset <= spec.duration, 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float), np.inf)
     best = float(np.min(robustness))
     history = [{"iteration": -1, "cost": float(starts), "min_robustness": best, "counterexamples": len(found)}]
     log(f"  gradient: {starts} starts down the margin ({descent_seconds:.0f} s) and flown: min R {best:.4f}, "
@@ -451,7 +468,7 @@ def ascend(flight: Flight, spec: SamplerSpec, initial: dict, iterations=8, margi
     for it in range(iterations):
         (value, (robustness, budget, lost_after)), g = step(z, start, gains)
         # a start whose surrogate has no finite gradient (a rollout held at an event) stays where it is
-        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        g = _finite(g)
         draws = jax.device_get(draws_of(z, start, spec))
         cost = (it + 1) * starts * ratio
         within = np.asarray(budget) >= margin
@@ -524,15 +541,13 @@ def random_search_paired(flights, spec: SamplerSpec, key, budget, margin=0.0, po
         n = int(min(chunk, budget - done))
         params, _, seconds, looked = floor_draws(jax.random.fold_in(key, part), n, spec, margin, pool)
         screening, examined = screening + seconds, examined + looked
-        began = first_onset(params) <= spec.duration
+        onset = first_onset(params)
         for f in flights:
-            s = fly_draws(f, spec, params)
-            lost = ~s.success & (np.asarray(s.status.t_end, float) >= first_onset(params))
+            lost, robustness = flown_verdicts(fly_draws(f, spec, params), onset, spec.duration)
             records = _verify(params, f, spec, margin, np.flatnonzero(lost))
             found[f.label] += [{**r, "cost": done + r["index"] + 1} for r in records]
             falsified[f.label][[done + r["index"] for r in records]] = True
-            robustness = 1.0 - np.asarray(s.metrics.max_band_ratio_after_onset, float)
-            best[f.label] = min(best[f.label], float(np.min(robustness[began], initial=np.inf)))
+            best[f.label] = min(best[f.label], float(np.min(robustness, initial=np.inf)))
             history[f.label].append({"cost": done + n, "min_robustness": best[f.label],
                                      "counterexamples": len(found[f.label])})
         done, part = done + n, part + 1
