@@ -354,3 +354,34 @@ def test_the_summary_charges_the_margin_work_at_its_measured_rate():
     assert g["margin_forward_equivalents"] == pytest.approx(400 * 0.1 + 6.0 / 0.02)
     assert g["per_counterexample_charged"] == pytest.approx(100.0 + 40.0 + 300.0)
     assert s["random"]["per_counterexample"] is None and s["random"]["margin_forward_equivalents"] == pytest.approx(200.0)
+
+
+def test_the_minimax_rounds_take_the_counterexamples_first_then_the_lowest_robustness():
+    """``tuning.minimax.hardest`` on a hand-made search record: its verified counterexamples in the order
+    found, then the ascent's final draws by increasing R, as many as asked."""
+    from tuning.minimax import hardest
+
+    final = {"fault_severity": [0.1, 0.2, 0.3, 0.4], "fault_onset": [21.0, 22.0, 23.0, 24.0]}
+    search = {"final_draws": final, "final_robustness": [0.30, 0.05, 0.60, 0.10],
+              "counterexamples": [{"draw": {"fault_severity": 0.9, "fault_onset": 50.0}}]}
+    rows = hardest(search, 3)
+    np.testing.assert_array_equal(rows["fault_severity"], [0.9, 0.2, 0.4])
+    np.testing.assert_array_equal(rows["fault_onset"], [50.0, 22.0, 24.0])
+
+
+@pytest.mark.slow  # compiles the gradient method's programs of its own horizon
+def test_the_gradient_adversary_round_returns_within_margin_draws():
+    """One round of min–max's gradient adversary (``gradient_search`` against the gains of the moment):
+    ``hard`` draws, each with a numpy-LP margin ≥ m, a measured gradient cost ratio, and as many losses
+    recorded as the search verified."""
+    from tuning.minimax import MinimaxConfig, _adversary_round
+
+    spec, m = u.SamplerSpec(duration=10.0, onset=(2.0, 8.0), current_amplitude=(0.3, 0.7)), 0.05
+    mm = MinimaxConfig(starts=8, descent=1, refine=4, iterations=1, hard=4, adversarial=4, pool=2, margin=m)
+    hard, record, ratio = _adversary_round(Flight("paper", "tsppc", u.paper_gains()), spec, jax.random.PRNGKey(2),
+                                           mm, None)
+    assert all(len(v) == mm.hard for v in hard.values())
+    sc = jax.vmap(lambda p: scenario_of_draw(p, spec))({k: jnp.asarray(v) for k, v in hard.items()})
+    assert np.all(feasibility(sc)["budget_margin"] >= m - 1e-9)
+    assert ratio > 0 and record["adversary_lost_after_onset"] >= 0
+    assert record["adversary_min_robustness"] <= 1.0

@@ -103,6 +103,28 @@ def test_barrier_is_measured_from_the_starting_ratio():
     assert float(at_start["barrier"][1]) == pytest.approx(-np.log1p(-float(metrics.max_ratio[1])), rel=1e-12)
 
 
+
+def test_band_barrier_sees_the_bound_at_zero():
+    """On Table 3's one-sided band (0, 1), an error near z = 0 has |e|/ρ ≈ 0 but band ratio ≈ 1: the
+    fault barrier reads it as safe, the band barrier as nearly lost; "band_tolerance" swaps the one for
+    the other (closed forms −log(1 − y/(1 + 10⁻³)))."""
+    from tuning.objective import scenario_losses
+
+    sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=SHORT)
+    _, _, metrics = _objective_and_gradient(u.stack_scenarios([sc, sc, sc]))
+    y, q = jnp.array([0.02, 0.5, 0.9]), jnp.array([0.96, 0.0, 0.9])
+    metrics = dataclasses.replace(metrics, max_ratio_after_onset=y, max_band_ratio_after_onset=q)
+    reference = {"int_epsilon2": 1.0, "int_uc2": 1.0, "int_unsettled2": 1.0}
+    start = jnp.zeros(3)
+    terms, fault_total = scenario_losses(metrics, reference, start, OBJECTIVES["fault_tolerance"])
+    _, band_total = scenario_losses(metrics, reference, start, OBJECTIVES["band_tolerance"])
+    closed = lambda r: -np.log1p(-np.asarray(r) / 1.001)
+    np.testing.assert_allclose(np.asarray(terms["fault"]), closed([0.02, 0.5, 0.9]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(terms["band"]), closed([0.96, 0.0, 0.9]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(band_total - fault_total), closed([0.96, 0.0, 0.9]) - closed([0.02, 0.5, 0.9]),
+                               rtol=1e-9, atol=1e-12)
+    assert float(terms["band"][0]) > 3.0 > 0.03 > float(terms["fault"][0])
+
 # --- gradients of the objective through the rollout (the shared tiny program) ---
 def _objective_and_gradient(scenarios):
     """Value and gradient of the tuning objective (raw gain parameters) through the batched

@@ -5,10 +5,15 @@
 The outer minimisation is ``uasnn tune``'s: its objective (``tuning.objective``), its gradient
 (``tuning.train.gradient_fn``) and its parameterisation, so the static conditions of (26) hold by
 construction (``tuning.params``). The inner maximisation is one of the falsifier's methods against the
-gains of the moment (``adversary``): ``"random-floor"``, the sampler's faulty draws screened for the
-lowest budget margin ≥ m (``studies.falsify.floor_draws``) and flown, the method that finds the most
-counterexamples per rollout (results/falsify_floor); or ``"gradient"``, the projected gradient search
-from such draws (``studies.falsify.gradient_search``). Rounds alternate:
+gains of the moment (``adversary``): ``"gradient"``, ``uasnn falsify``'s gradient method
+(``studies.falsify.gradient_search``: floor draws moved down the budget margin, flown, their nearest
+misses moved up R̃), the method that finds the most counterexamples per forward-equivalent
+(results/falsify_descent); or ``"random-floor"``, the sampler's faulty draws screened for the lowest
+budget margin ≥ m (``studies.falsify.floor_draws``) and flown. The tuner's objective is by default
+``"band_tolerance"`` (``tuning.objective``): its after-onset barrier is on the distance to the nearer
+bound of the band, the falsifier's robustness R, so the minimisation and the maximisation are over the
+same quantity (the ``"fault_tolerance"`` barrier, on |e|/ρ, cannot see the bound z = 0 that a third of
+the counterexamples cross). Rounds alternate:
 
 1. the adversary searches against the current gains at the required margin ``margin``;
 2. its hardest draws (lowest robustness R, every loss first) join the adversarial draws, of which the
@@ -33,7 +38,7 @@ import numpy as np
 import optax
 
 from uasnn_jax.sim import scenario_of_draw
-from uasnn_jax.studies import Flight, ascend, first_onset, floor_draws, flown_verdicts, fly_draws
+from uasnn_jax.studies import Flight, first_onset, floor_draws, flown_verdicts, fly_draws, gradient_search
 
 from .objective import OBJECTIVES
 from .params import Margins, from_gains, to_gains
@@ -43,6 +48,7 @@ ADVERSARIES = ("random-floor", "gradient")
 # the evaluation's draws per seed: the forward-equivalents per seed of results/falsify_floor (16 starts × 8
 # iterations × its measured gradient cost ratio), so that the paper's gains there and here meet the same draws
 EVAL_BUDGET = 782
+OBJECTIVE = "band_tolerance"  # the tuner's objective unless told: the adversary's robustness (module docstring)
 EVAL_KEY = 3  # the evaluation seed's fold, ``run_falsification``'s for random-floor (the same draws)
 
 
@@ -52,27 +58,32 @@ class MinimaxConfig:
     steps: int = 10  # tuner steps per round
     learning_rate: float = 0.02
     clip: float = 1.0
-    adversary: str = "random-floor"  # one of ADVERSARIES
+    adversary: str = "gradient"  # one of ADVERSARIES
     margin: float = 0.0  # the adversary's required budget margin
     pool: int = 16  # the floor screening: the lowest-margin draws of pool × as many faulty draws
     draws: int = 256  # random-floor: screened draws flown per round
-    starts: int = 16  # gradient: starts per round
-    iterations: int = 6  # gradient: iterations per round
+    starts: int = 256  # gradient: starts per round, each moved down the margin and flown
+    descent: int = 3  # gradient: line searches down the margin per start
+    refine: int = 16  # gradient: nearest misses moved up R̃
+    iterations: int = 4  # gradient: ascent iterations per round
     hard: int = 4  # the adversary's draws a round adds
     adversarial: int = 8  # adversarial draws in every tuning batch (the last ones added)
 
     def __post_init__(self):
         if self.adversary not in ADVERSARIES:
             raise ValueError(f"adversary: must be one of {', '.join(ADVERSARIES)}, got {self.adversary!r}")
-        for name in ("rounds", "steps", "pool", "draws", "starts", "iterations", "hard", "adversarial"):
+        for name in ("rounds", "steps", "pool", "draws", "starts", "descent", "refine", "iterations", "hard",
+                     "adversarial"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
         if self.hard > self.adversarial:
             raise ValueError(f"hard: must be ≤ adversarial ({self.adversarial}), got {self.hard}")
-        searched = self.draws if self.adversary == "random-floor" else self.starts
+        searched = self.draws if self.adversary == "random-floor" else self.refine
         if self.hard > searched:
-            raise ValueError(f"hard: must be ≤ the adversary's {'draws' if self.adversary == 'random-floor' else 'starts'}"
+            raise ValueError(f"hard: must be ≤ the adversary's {'draws' if self.adversary == 'random-floor' else 'refine'}"
                              f" ({searched}), got {self.hard}")
+        if self.refine > self.starts:
+            raise ValueError(f"refine: must be ≤ starts ({self.starts}), got {self.refine}")
         for name in ("learning_rate", "clip"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
@@ -80,7 +91,7 @@ class MinimaxConfig:
 
 def hardest(search: dict, n: int) -> dict:
     """The ``n`` hardest draws of a gradient search (host draw dict): its verified counterexamples
-    first, then its final draws by increasing robustness."""
+    first, then its ascent's final draws by increasing robustness."""
     final = {k: np.asarray(v) for k, v in search["final_draws"].items()}
     order = list(np.argsort(np.asarray(search["final_robustness"])))
     found = [c["draw"] for c in search["counterexamples"]]
@@ -109,8 +120,8 @@ def _adversary_round(flight: Flight, spec, key, mm: MinimaxConfig, ratio):
         r = floor_round(flight, spec, key, mm)
         return r["hard"], {"adversary_min_robustness": r["min_robustness"],
                            "adversary_lost_after_onset": r["lost_after_onset"]}, ratio
-    starts, _, _, _ = floor_draws(key, mm.starts, spec, mm.margin, mm.pool)
-    search = ascend(flight, spec, starts, mm.iterations, mm.margin, cost_ratio=ratio, log=lambda *_: None)
+    search = gradient_search(flight, spec, key, mm.starts, mm.descent, mm.refine, mm.iterations, mm.margin,
+                             pool=mm.pool, cost_ratio=ratio, log=lambda *_: None)
     return hardest(search, mm.hard), {"adversary_min_robustness": min(h["min_robustness"] for h in search["history"]),
                                       "adversary_lost_after_onset": len(search["counterexamples"])}, search["cost_ratio"]
 
@@ -229,7 +240,7 @@ def minimax_study(cfg: TuneConfig, mm: MinimaxConfig, out, tuned_path, eval_seed
     raw, history = minimax_train(cfg, mm, tuned, log=log)
     flights = [Flight("paper", "tsppc", paper_gains()), Flight("tuned", "tsppc", tuned),
                Flight("minimax", "tsppc", to_gains(raw))]
-    result = {"history": history, "margin": mm.margin,
+    result = {"history": history, "margin": mm.margin, "objective": cfg.objective,
               **judge(flights, cfg, mm.margin, mm.pool, eval_seeds, eval_budget, log=log)}
     with result_folder(out) as tmp:
         save_gains(tmp / "minimax_gains.json", to_gains(raw), command="uasnn minimax", start=str(tuned_path))
@@ -244,15 +255,17 @@ def _adversary_line(mm: MinimaxConfig) -> str:
     if mm.adversary == "random-floor":
         return (f"the random-floor adversary ({mm.draws} draws, the lowest-margin of {mm.pool}× as many faulty draws "
                 f"with margin ≥ {mm.margin:+g})")
-    return (f"the gradient adversary ({mm.starts} starts × {mm.iterations} iterations from the floor screening, pool "
-            f"{mm.pool}, margin ≥ {mm.margin:+g})")
+    return (f"the gradient adversary ({mm.starts} floor draws of pool {mm.pool} moved {mm.descent} times down the "
+            f"margin and flown, their {mm.refine} nearest misses × {mm.iterations} ascent iterations, margin ≥ "
+            f"{mm.margin:+g})")
 
 
 def _markdown(r, mm: MinimaxConfig) -> str:
     lines = ["# Min–max gains: TSPPC tuned against the falsifier", "",
              f"{mm.rounds} rounds; each: {_adversary_line(mm)} against the gains of the moment, its {mm.hard} hardest "
              f"draws added to the adversarial draws, then {mm.steps} tuner steps on fresh within-budget draws plus the "
-             f"last {mm.adversarial} adversarial draws. (26)'s static conditions hold by construction (tuning/params.py).",
+             f"last {mm.adversarial} adversarial draws, on the objective `{r['objective']}`. (26)'s static conditions "
+             "hold by construction (tuning/params.py).",
              "", "## Rounds", "",
              f"| round | adversary's min R | lost after the onset ({'not verified' if mm.adversary == 'random-floor' else 'verified'}) "
              "| tuner loss (first → last) |",

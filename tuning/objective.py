@@ -6,10 +6,16 @@ Per scenario j:
         + w_barrier (−log(1 − x)),  x = (max|e|/ρ − r₀)₊/(1 − r₀)     the envelope barrier
         + w_fault (−log(1 − y/(1 + 10⁻³))),  y = max|e|/ρ from the first fault's onset on
                                                                   the fault-tolerance barrier
+        + w_band (−log(1 − q/(1 + 10⁻³))),   q = max band ratio from the onset on  the falsifier's 1 − R
         + w_settle ∫_{t ≥ 20 s} Σ_i (|e_i| − 0.01)₊² dt/ref           settled within the paper's 20 s
         + w_kappa [relu(m − κ₁,min)² + relu(m − κ₂,min)²]      the dynamic parts of (26)
         + w_stiff relu(dt · (2/ρ_∞) · max(K₁, K₂, λ) − s_max)²     keeps RK4 at dt stable
 Aggregation: mean_j L_j + w_cvar · CVaR_α(L)  (the mean of the worst α share).
+
+The two after-onset barriers differ on a one-sided band (Table 3's δ = 0, the band (0, 1) of z = e/ρ):
+y = |e|/ρ on the bound's side falls to 0 as z → 0, so its barrier rewards an error that heads for the
+bound z = 0; q = |2z − (lo + hi)|/(hi − lo) (``sim.metrics.band_ratio``) is the distance to the nearer
+bound, the robustness R = 1 − q the falsifier minimises (docs/falsify.md). With δ = 1 they coincide.
 
 r₀ = |e(0)|/ρ(0) is where the error starts: the barrier measures how much of the remaining
 margin 1 − r₀ the rollout uses up, so it is 0 for a rollout that never comes closer to the
@@ -35,6 +41,7 @@ class ObjectiveWeights:
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
     barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
     fault: float = 1.0  # −log(1 − max|e|/ρ after the first fault's onset): keep the envelope after a fault
+    band: float = 0.0  # −log(1 − max band ratio after the onset): keep z inside both bounds of (4) after a fault
     settle: float = 0.0  # ∫ after 20 s of the error above 0.01 (the "settling" objective, with --tune-envelope)
     kappa: float = 100.0  # dynamic parts of (26)
     kappa_margin: float = 0.01
@@ -53,6 +60,9 @@ OBJECTIVES = {
     # fault tolerance and the paper's "settles within 20 s": for envelope co-tuning (--tune-envelope),
     # where without it nothing asks for a faster envelope and a wider, slower one only lowers ∫‖ε‖²
     "settling": ObjectiveWeights(settle=1.0),
+    # the falsifier's robustness after the onset in place of max|e|/ρ: what min–max gains minimise, the
+    # quantity their adversary maximises (tuning/minimax.py)
+    "band_tolerance": ObjectiveWeights(fault=0.0, band=1.0),
 }
 
 
@@ -93,6 +103,13 @@ def _kappa_penalty(metrics, w: ObjectiveWeights):
     return jax.nn.relu(w.kappa_margin - law.kappa1_min) ** 2 + jax.nn.relu(w.kappa_margin - law.kappa2_min) ** 2
 
 
+def _after_onset_barrier(ratio):
+    """−log(1 − y/(1 + 10⁻³)) of an after-onset ratio y (0 without a fault): smooth up to y = 1 (a
+    rollout ends at the band, so its valid part has y < 1), so its gradient reaches the draws lost after
+    a fault, where a barrier clipped short of the band would be flat."""
+    return -jnp.log1p(-jnp.clip(ratio, 0.0, 1.0) / (1.0 + FAULT_EPS))
+
+
 def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = ObjectiveWeights(), stiffness=None):
     """Per-scenario loss terms (a dict of (n,) arrays) and their weighted sum.
 
@@ -106,16 +123,15 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
         # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit
         "saturation": jnp.log1p(metrics.int_du2 / reference["int_uc2"]),
         "barrier": -jnp.log1p(-excess),
-        # smooth up to y = 1 (a rollout ends at the band, so its valid part has y < 1): its gradient
-        # reaches the draws that are lost after a fault, where a clipped barrier would be flat
-        "fault": -jnp.log1p(-jnp.clip(metrics.max_ratio_after_onset, 0.0, 1.0) / (1.0 + FAULT_EPS)),
+        "fault": _after_onset_barrier(metrics.max_ratio_after_onset),
+        "band": _after_onset_barrier(metrics.max_band_ratio_after_onset),
         "settle": metrics.int_unsettled2 / reference["int_unsettled2"],
         "kappa": _kappa_penalty(metrics, w),
         "stiffness": jax.nn.relu(stiffness - w.stiffness_max) ** 2,
     }
     total = (w.track * terms["track"] + w.effort * terms["effort"] + w.saturation * terms["saturation"]
-             + w.barrier * terms["barrier"] + w.fault * terms["fault"] + w.settle * terms["settle"]
-             + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
+             + w.barrier * terms["barrier"] + w.fault * terms["fault"] + w.band * terms["band"]
+             + w.settle * terms["settle"] + w.kappa * terms["kappa"] + w.stiffness * terms["stiffness"])
     return terms, total
 
 

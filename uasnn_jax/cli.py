@@ -397,17 +397,17 @@ def _fault_types(text):
 
 
 def cmd_minimax(args) -> int:
-    from tuning.minimax import EVAL_BUDGET, MinimaxConfig, minimax_study
+    from tuning.minimax import EVAL_BUDGET, OBJECTIVE, MinimaxConfig, minimax_study
     from tuning.train import TuneConfig
 
     adversary = args.adversary or MinimaxConfig().adversary
-    unused = ("starts", "iterations") if adversary == "random-floor" else ("draws",)
+    unused = ("starts", "descent", "refine", "iterations") if adversary == "random-floor" else ("draws",)
     given = [f"--{k}" for k in unused if getattr(args, k) is not None]
     if given:
         raise ValueError(f"{', '.join(given)}: do nothing with --adversary {adversary}")
     cfg = TuneConfig(batch=args.batch, heldout=args.heldout, seed=args.seed, spec_preset=args.spec,
-                     duration=args.duration)
-    fields = ("rounds", "steps", "adversary", "margin", "pool", "draws", "starts", "iterations")
+                     duration=args.duration, objective=args.objective or OBJECTIVE)
+    fields = ("rounds", "steps", "adversary", "margin", "pool", "draws", "starts", "descent", "refine", "iterations")
     mm = MinimaxConfig(**{k: getattr(args, k) for k in fields if getattr(args, k) is not None})
     minimax_study(cfg, mm, args.out, args.start, eval_seeds=args.eval_seeds,
                   eval_budget=args.eval_budget or EVAL_BUDGET, force=args.force, log=lambda text: print(text, flush=True))
@@ -551,8 +551,9 @@ def _tune_parser(sub):
     t.add_argument("--heldout", type=_positive_int, default=4096,
                    help="held-out draws, within the thrust budget unless --all-draws (default 4096)")
     t.add_argument("--objective", default=None, choices=sorted(OBJECTIVES),
-                   help="fault_tolerance (with the after-onset barrier), tracking (the earlier objective) or "
-                        "settling (fault_tolerance and the error settled within 20 s); default settling with "
+                   help="fault_tolerance (with the after-onset barrier), band_tolerance (that barrier on the "
+                        "distance to the nearer bound), tracking (the earlier objective) or settling "
+                        "(fault_tolerance and the error settled within 20 s); default settling with "
                         "--tune-envelope, fault_tolerance otherwise")
     t.add_argument("--spec", default="fault_tolerance", choices=sorted(SPEC_PRESETS),
                    help="sampler preset of the training and held-out draws (default fault_tolerance)")
@@ -626,19 +627,26 @@ def _falsify_parser(sub):
 
 
 def _minimax_parser(sub):
-    # defaults None: ``tuning.minimax.MinimaxConfig``'s own (the parser does not import tuning/)
+    from tuning.objective import OBJECTIVES
+
+    # defaults None: ``tuning.minimax.MinimaxConfig``'s own and ``tuning.minimax.OBJECTIVE``
     x = sub.add_parser("minimax", help="tune TSPPC's gains against the falsifier (rounds of search and tuning)")
     x.add_argument("--start", default="results/tuning/tuned_gains.json",
                    help="the TSPPC gains file to start from (default results/tuning/tuned_gains.json)")
     x.add_argument("--rounds", type=_positive_int, help="adversary/tuner rounds (default 8)")
     x.add_argument("--steps", type=_positive_int, help="tuner steps per round (default 10)")
-    x.add_argument("--adversary", choices=["random-floor", "gradient"],
-                   help="the falsifier's method in the rounds (default random-floor)")
+    x.add_argument("--adversary", choices=["gradient", "random-floor"],
+                   help="the falsifier's method in the rounds (default gradient)")
+    x.add_argument("--objective", choices=sorted(OBJECTIVES),
+                   help="the tuner's objective (default band_tolerance: the after-onset barrier on the falsifier's "
+                        "robustness, the distance to the nearer bound)")
     x.add_argument("--margin", type=float, help="the adversary's required budget margin (default 0)")
     x.add_argument("--pool", type=_positive_int, help="the floor screening, as falsify's --pool (default 16)")
     x.add_argument("--draws", type=_positive_int, help="random-floor: screened draws flown per round (default 256)")
-    x.add_argument("--starts", type=_positive_int, help="gradient: starts per round (default 16)")
-    x.add_argument("--iterations", type=_positive_int, help="gradient: iterations per round (default 6)")
+    x.add_argument("--starts", type=_positive_int, help="gradient: floor draws per round (default 256)")
+    x.add_argument("--descent", type=_positive_int, help="gradient: line searches down the margin (default 3)")
+    x.add_argument("--refine", type=_positive_int, help="gradient: nearest misses moved up R̃ (default 16)")
+    x.add_argument("--iterations", type=_positive_int, help="gradient: ascent iterations per round (default 4)")
     x.add_argument("--batch", type=_positive_int, default=8, help="fresh training draws per step (default 8)")
     x.add_argument("--eval-seeds", type=_positive_int, default=10,
                    help="random-floor seeds against every gain set afterwards, on the same draws (default 10)")
