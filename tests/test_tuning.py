@@ -107,22 +107,27 @@ def test_barrier_is_measured_from_the_starting_ratio():
 def test_band_barrier_sees_the_bound_at_zero():
     """On Table 3's one-sided band (0, 1), an error near z = 0 has |e|/ρ ≈ 0 but band ratio ≈ 1: the
     fault barrier reads it as safe, the band barrier as nearly lost; "band_tolerance" swaps the one for
-    the other (closed forms −log(1 − y/(1 + 10⁻³)))."""
+    the other (closed forms −log(1 − y/(1 + 10⁻³))) and caps the saturation term."""
     from tuning.objective import scenario_losses
 
     sc = u.paper_scenario("straight", "abrupt", current_amplitude=0.25, duration=SHORT)
     _, _, metrics = _objective_and_gradient(u.stack_scenarios([sc, sc, sc]))
     y, q = jnp.array([0.02, 0.5, 0.9]), jnp.array([0.96, 0.0, 0.9])
-    metrics = dataclasses.replace(metrics, max_ratio_after_onset=y, max_band_ratio_after_onset=q)
+    metrics = dataclasses.replace(metrics, max_ratio_after_onset=y, max_band_ratio_after_onset=q,
+                                  int_du2=jnp.array([1e100, 1.0, 0.0]))
     reference = {"int_epsilon2": 1.0, "int_uc2": 1.0, "int_unsettled2": 1.0}
     start = jnp.zeros(3)
     terms, fault_total = scenario_losses(metrics, reference, start, OBJECTIVES["fault_tolerance"])
-    _, band_total = scenario_losses(metrics, reference, start, OBJECTIVES["band_tolerance"])
+    band_terms, band_total = scenario_losses(metrics, reference, start, OBJECTIVES["band_tolerance"])
     closed = lambda r: -np.log1p(-np.asarray(r) / 1.001)
     np.testing.assert_allclose(np.asarray(terms["fault"]), closed([0.02, 0.5, 0.9]), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(terms["band"]), closed([0.96, 0.0, 0.9]), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(band_total - fault_total), closed([0.96, 0.0, 0.9]) - closed([0.02, 0.5, 0.9]),
-                               rtol=1e-9, atol=1e-12)
+    # band_tolerance caps the saturation term at the barrier's ceiling log(1001): log1p(10¹⁰⁰) = 230 is not
+    np.testing.assert_allclose(np.asarray(terms["saturation"]), np.log1p([1e100, 1.0, 0.0]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(band_terms["saturation"]), [np.log(1001.0), np.log(2.0), 0.0], rtol=1e-12)
+    saturation = 0.1 * (np.asarray(band_terms["saturation"]) - np.asarray(terms["saturation"]))
+    np.testing.assert_allclose(np.asarray(band_total - fault_total),
+                               closed([0.96, 0.0, 0.9]) - closed([0.02, 0.5, 0.9]) + saturation, rtol=1e-9, atol=1e-12)
     assert float(terms["band"][0]) > 3.0 > 0.03 > float(terms["fault"][0])
 
 # --- gradients of the objective through the rollout (the shared tiny program) ---

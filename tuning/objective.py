@@ -2,7 +2,7 @@
 the paper's gains, so the weights are dimensionless).
 
 Per scenario j:
-  L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat log(1 + ∫‖u − u_c‖²/ref)
+  L_j = w_track ∫‖ε‖²/ref + w_effort ∫‖u_c‖²/ref + w_sat min(log(1 + ∫‖u − u_c‖²/ref), cap)
         + w_barrier (−log(1 − x)),  x = (max|e|/ρ − r₀)₊/(1 − r₀)     the envelope barrier
         + w_fault (−log(1 − y/(1 + 10⁻³))),  y = max|e|/ρ from the first fault's onset on
                                                                   the fault-tolerance barrier
@@ -26,6 +26,7 @@ by r₀, up to 0.85 for the sampled starts, whatever the gains.)
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +40,7 @@ class ObjectiveWeights:
     track: float = 1.0  # ∫‖ε‖² dt (the transformed error: what the controller sees)
     effort: float = 0.3  # ∫‖u_c‖² dt
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
+    saturation_cap: float = math.inf  # the saturation term's ceiling (before its weight)
     barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
     fault: float = 1.0  # −log(1 − max|e|/ρ after the first fault's onset): keep the envelope after a fault
     band: float = 0.0  # −log(1 − max band ratio after the onset): keep z inside both bounds of (4) after a fault
@@ -53,6 +55,7 @@ class ObjectiveWeights:
 
 
 FAULT_EPS = 1e-3  # the fault barrier is −log(10⁻³/(1 + 10⁻³)) ≈ 6.9 at the band
+BARRIER_CEILING = math.log((1.0 + FAULT_EPS) / FAULT_EPS)  # that value: an after-onset barrier's largest
 
 OBJECTIVES = {
     "fault_tolerance": ObjectiveWeights(),  # issue 13: the envelope kept after a fault's onset counts
@@ -61,8 +64,10 @@ OBJECTIVES = {
     # where without it nothing asks for a faster envelope and a wider, slower one only lowers ∫‖ε‖²
     "settling": ObjectiveWeights(settle=1.0),
     # the falsifier's robustness after the onset in place of max|e|/ρ: what min–max gains minimise, the
-    # quantity their adversary maximises (tuning/minimax.py)
-    "band_tolerance": ObjectiveWeights(fault=0.0, band=1.0),
+    # quantity their adversary maximises (tuning/minimax.py). The saturation term is capped at the
+    # barrier's ceiling: on a draw at the band's edge the command of ε → ∞ makes ∫‖u − u_c‖² reach
+    # 10⁹⁸ and its log 226, which would outweigh every other term of the adversary's draws
+    "band_tolerance": ObjectiveWeights(fault=0.0, band=1.0, saturation_cap=BARRIER_CEILING),
 }
 
 
@@ -120,8 +125,8 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
     terms = {
         "track": metrics.int_epsilon2 / reference["int_epsilon2"],
         "effort": metrics.int_uc2 / reference["int_uc2"],
-        # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit
-        "saturation": jnp.log1p(metrics.int_du2 / reference["int_uc2"]),
+        # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit or the band
+        "saturation": jnp.minimum(jnp.log1p(metrics.int_du2 / reference["int_uc2"]), w.saturation_cap),
         "barrier": -jnp.log1p(-excess),
         "fault": _after_onset_barrier(metrics.max_ratio_after_onset),
         "band": _after_onset_barrier(metrics.max_band_ratio_after_onset),
