@@ -126,6 +126,13 @@ def _adversary_round(flight: Flight, spec, key, mm: MinimaxConfig, ratio):
                                       "adversary_lost_after_onset": len(search["counterexamples"])}, search["cost_ratio"]
 
 
+def _weighted_terms(terms: dict, weights, fresh: int) -> dict:
+    """The objective's weighted terms (``scenario_losses``), each averaged over the batch's adversarial
+    rows (those after the first ``fresh``): what the tuner's loss on the adversary's draws is made of."""
+    return {k: float(getattr(weights, k) * np.mean(np.asarray(v)[fresh:])) for k, v in terms.items()
+            if getattr(weights, k) != 0.0}
+
+
 def _repeated(rows: list, size: int) -> dict:
     """The last ``size`` rows, repeated from the oldest until there are ``size``."""
     rows = rows[-size:]
@@ -157,19 +164,23 @@ def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), 
         hard, record, ratio = _adversary_round(flight, spec, jax.random.fold_in(adversary_key, rnd), mm, ratio)
         found += [{k: v[i] for k, v in hard.items()} for i in range(mm.hard)]
         adversarial = build({k: jnp.asarray(v) for k, v in _repeated(found, mm.adversarial).items()})
-        losses = []
+        losses, parts = [], []
         for step in range(mm.steps):
             fresh, _ = cfg.draw(jax.random.fold_in(train_key, 10_000 + rnd * mm.steps + step), cfg.batch)
-            (value, _), g = grad(raw, _concat(fresh, adversarial), reference)
+            (value, (terms, _, _)), g = grad(raw, _concat(fresh, adversarial), reference)
             updates, state = opt.update(g, state, raw)
             raw = jax.tree_util.tree_map(np.asarray, optax.apply_updates(raw, updates))
             losses.append(float(value))
+            parts.append(_weighted_terms(terms, weights, cfg.batch))
         record = {"round": rnd, **record, "loss_first": losses[0], "loss_last": losses[-1],
+                  **{f"adversarial_{k}_{when}": parts[i][k] for when, i in (("first", 0), ("last", -1))
+                     for k in parts[i]},
                   "seconds": time.perf_counter() - t0}
         history.append(record)
         log(f"[round {rnd + 1}/{mm.rounds}] adversary: min R {record['adversary_min_robustness']:.4f}, "
             f"{record['adversary_lost_after_onset']} lost after onset; tuner loss {losses[0]:.4f} → {losses[-1]:.4f} "
-            f"({record['seconds']:.0f} s)")
+            f"({record['seconds']:.0f} s); on the adversarial draws, first → last step: "
+            + ", ".join(f"{k} {parts[0][k]:.3g} → {parts[-1][k]:.3g}" for k in parts[0]))
     return raw, history
 
 
