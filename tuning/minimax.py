@@ -56,7 +56,9 @@ EVAL_KEY = 3  # the evaluation seed's fold, ``run_falsification``'s for random-f
 class MinimaxConfig:
     rounds: int = 8
     steps: int = 10  # tuner steps per round
-    learning_rate: float = 0.02
+    # the tuned gains sit at the stiffness limit of docs/model.md §4: at 0.02 Adam's momentum carried K past
+    # it within a round against the gradient adversary's draws (the penalty from 7e-6 to 19.6)
+    learning_rate: float = 0.005
     clip: float = 1.0
     adversary: str = "gradient"  # one of ADVERSARIES
     margin: float = 0.0  # the adversary's required budget margin
