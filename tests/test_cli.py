@@ -66,9 +66,11 @@ def test_the_search_commands_state_their_defaults_and_refuse_what_does_nothing(c
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     helps = {a.dest: a.help for a in sub.choices["minimax"]._actions}
-    for name in ("rounds", "steps", "margin", "pool", "draws", "starts", "descent", "refine", "iterations"):
+    for name in ("rounds", "steps", "sigma", "learning_rate", "margin", "pool", "draws", "starts", "descent", "refine",
+                 "iterations"):
         assert f"(default {getattr(MinimaxConfig(), name):g})" in helps[name], name
     assert f"(default {MinimaxConfig().adversary})" in helps["adversary"]
+    assert f"(default {MinimaxConfig().tuner})" in helps["tuner"]
     from tuning.minimax import EVAL_BUDGET, OBJECTIVE
     assert f"(default {EVAL_BUDGET}," in helps["eval_budget"]
     assert f"(default {OBJECTIVE}:" in helps["objective"]
@@ -76,6 +78,8 @@ def test_the_search_commands_state_their_defaults_and_refuse_what_does_nothing(c
     assert "--draws: do nothing with --adversary gradient" in capsys.readouterr().err
     assert main(["minimax", "--adversary", "random-floor", "--refine", "8", "--out", "/nonexistent/never"]) == 2
     assert "--refine: do nothing with --adversary random-floor" in capsys.readouterr().err
+    assert main(["minimax", "--tuner", "gradient", "--sigma", "0.2", "--out", "/nonexistent/never"]) == 2
+    assert "--sigma: does nothing with --tuner gradient" in capsys.readouterr().err
     assert main(["falsify", "--controller", "ppc", "--gains", "results/tuning/tuned_gains.json", "--out",
                  "/nonexistent/never"]) == 2
     assert "a --gains file names its own law" in capsys.readouterr().err

@@ -2,9 +2,13 @@
 
     min_gains  E_random[loss] + E_adversary[loss]
 
-The outer minimisation is ``uasnn tune``'s: its objective (``tuning.objective``), its gradient
-(``tuning.train.gradient_fn``) and its parameterisation, so the static conditions of (26) hold by
-construction (``tuning.params``). The inner maximisation is one of the falsifier's methods against the
+The outer minimisation is over ``uasnn tune``'s parameterisation, so the static conditions of (26) hold
+by construction (``tuning.params``), with Adam on one of two directions (``tuner``): ``"es"``, the
+antithetic evolution strategy of ``tuning.es``, the gradient of the loss smoothed at ``sigma``; or
+``"gradient"``, the objective's own gradient (``tuning.train.gradient_fn``). On the adversary's draws
+the loss is rough at a scale far below an optimiser's step: the gradient is right at 10⁻⁴ in the raw
+parameters and a step of 10⁻³ down it raises the loss (docs/falsify.md, "Min–max gains"), which is why
+the smoothed direction is the default. The inner maximisation is one of the falsifier's methods against the
 gains of the moment (``adversary``): ``"gradient"``, ``uasnn falsify``'s gradient method
 (``studies.falsify.gradient_search``: floor draws moved down the budget margin, flown, their nearest
 misses moved up R̃), the method that finds the most counterexamples per forward-equivalent
@@ -22,7 +26,7 @@ the counterexamples cross). Rounds alternate:
    training key plus those adversarial draws.
 
 The batch's shape never changes (the adversarial draws are repeated until there are enough), so the
-gradient compiles once. The gains are then judged by the same adversary at the same budget on new
+tuner's program compiles once. The gains are then judged by the same adversary at the same budget on new
 draws (``adversary_rates``: every gain set flies the same screened draws, so their counterexamples are
 paired draw by draw) and on held-out random draws.
 """
@@ -30,21 +34,25 @@ paired draw by draw) and on held-out random draws.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 from uasnn_jax.sim import scenario_of_draw
 from uasnn_jax.studies import Flight, first_onset, floor_draws, flown_verdicts, fly_draws, gradient_search
 
-from .objective import OBJECTIVES
+from .es import centred_ranks
+from .objective import OBJECTIVES, objective
 from .params import Margins, from_gains, to_gains
 from .train import TuneConfig, gradient_fn, keys, training_reference
 
 ADVERSARIES = ("random-floor", "gradient")
+TUNERS = ("es", "gradient")
 # the evaluation's draws per seed: the forward-equivalents per seed of results/falsify_floor (16 starts × 8
 # iterations × its measured gradient cost ratio), so that the paper's gains there and here meet the same draws
 EVAL_BUDGET = 782
@@ -56,9 +64,10 @@ EVAL_KEY = 3  # the evaluation seed's fold, ``run_falsification``'s for random-f
 class MinimaxConfig:
     rounds: int = 8
     steps: int = 10  # tuner steps per round
-    # the tuned gains sit at the stiffness limit of docs/model.md §4: at 0.02 Adam's momentum carried K past
-    # it within a round against the gradient adversary's draws (the penalty from 7e-6 to 19.6)
-    learning_rate: float = 0.005
+    tuner: str = "es"  # one of TUNERS: the direction of a tuner step (module docstring)
+    population: int = 8  # es: antithetic perturbations per step
+    sigma: float = 0.1  # es: perturbation scale in raw-parameter units, the scale the loss is smoothed at
+    learning_rate: float = 0.02
     clip: float = 1.0
     adversary: str = "gradient"  # one of ADVERSARIES
     margin: float = 0.0  # the adversary's required budget margin
@@ -74,6 +83,10 @@ class MinimaxConfig:
     def __post_init__(self):
         if self.adversary not in ADVERSARIES:
             raise ValueError(f"adversary: must be one of {', '.join(ADVERSARIES)}, got {self.adversary!r}")
+        if self.tuner not in TUNERS:
+            raise ValueError(f"tuner: must be one of {', '.join(TUNERS)}, got {self.tuner!r}")
+        if self.population < 2 or self.population % 2:
+            raise ValueError(f"population: must be an even number ≥ 2, got {self.population}")
         for name in ("rounds", "steps", "pool", "draws", "starts", "descent", "refine", "iterations", "hard",
                      "adversarial"):
             if int(getattr(self, name)) < 1:
@@ -86,7 +99,7 @@ class MinimaxConfig:
                              f" ({searched}), got {self.hard}")
         if self.refine > self.starts:
             raise ValueError(f"refine: must be ≤ starts ({self.starts}), got {self.refine}")
-        for name in ("learning_rate", "clip"):
+        for name in ("learning_rate", "clip", "sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
 
@@ -128,6 +141,42 @@ def _adversary_round(flight: Flight, spec, key, mm: MinimaxConfig, ratio):
                                       "adversary_lost_after_onset": len(search["counterexamples"])}, search["cost_ratio"]
 
 
+def _tuner_step(cfg: TuneConfig, mm: MinimaxConfig, weights, margins):
+    """``f(raw, scenarios, reference, key) -> (value, terms, direction)``: the objective on the batch, its
+    terms, and the direction Adam takes — its gradient (``"gradient"``), or the antithetic evolution
+    strategy's estimate of the gradient of the loss smoothed at ``mm.sigma`` (``"es"``, ``tuning.es``'s
+    estimator: ``mm.population`` perturbations, centred ranks)."""
+    if mm.tuner == "gradient":
+        grad = gradient_fn(cfg, weights, margins)
+
+        def gradient_step(raw, scenarios, reference, key):
+            (value, (terms, _, _)), g = grad(raw, scenarios, reference)
+            return value, terms, g
+        return gradient_step
+    value_fn = _value_and_terms(weights, margins)
+
+    def es_step(raw, scenarios, reference, key):
+        flat, unravel = ravel_pytree(raw)
+        half = jax.random.normal(key, (mm.population // 2, flat.size), flat.dtype)
+        eps = jnp.concatenate([half, -half])
+        value, terms = value_fn(raw, scenarios, reference)
+        scores = np.array([float(value_fn(unravel(flat + mm.sigma * e), scenarios, reference)[0]) for e in eps])
+        direction = jnp.asarray(centred_ranks(scores)) @ eps / (mm.population * mm.sigma)
+        return value, terms, unravel(direction)
+    return es_step
+
+
+@functools.lru_cache(maxsize=4)
+def _value_and_terms(weights, margins):
+    """The objective and its per-scenario terms, forward only (compiled once per weights and margins)."""
+    gains_of = lambda raw: to_gains(raw, margins)
+
+    def value(raw, scenarios, reference):
+        v, (terms, _, _) = objective(raw, scenarios, reference, gains_of, weights)
+        return v, terms
+    return jax.jit(value)
+
+
 def _weighted_terms(terms: dict, weights, fresh: int) -> dict:
     """The objective's weighted terms (``scenario_losses``), each averaged over the batch's adversarial
     rows (those after the first ``fresh``): what the tuner's loss on the adversary's draws is made of."""
@@ -153,12 +202,12 @@ def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), 
     weights = OBJECTIVES[cfg.objective] if weights is None else weights
     spec = cfg.spec()
     train_key, _ = keys(cfg)
-    adversary_key = jax.random.fold_in(train_key, 7)
+    adversary_key, noise_key = jax.random.fold_in(train_key, 7), jax.random.fold_in(train_key, 8)
     raw = jax.tree_util.tree_map(np.asarray, from_gains(start, margins))
     opt = optax.chain(optax.clip_by_global_norm(mm.clip), optax.adam(mm.learning_rate))
     state = opt.init(raw)
     reference = training_reference(cfg)
-    grad = gradient_fn(cfg, weights, margins)
+    step = _tuner_step(cfg, mm, weights, margins)
     build = jax.vmap(lambda p: scenario_of_draw(p, spec))
     found, history, ratio, t0 = [], [], None, time.perf_counter()
     for rnd in range(mm.rounds):
@@ -167,9 +216,10 @@ def minimax_train(cfg: TuneConfig, mm: MinimaxConfig, start, margins=Margins(), 
         found += [{k: v[i] for k, v in hard.items()} for i in range(mm.hard)]
         adversarial = build({k: jnp.asarray(v) for k, v in _repeated(found, mm.adversarial).items()})
         losses, parts = [], []
-        for step in range(mm.steps):
-            fresh, _ = cfg.draw(jax.random.fold_in(train_key, 10_000 + rnd * mm.steps + step), cfg.batch)
-            (value, (terms, _, _)), g = grad(raw, _concat(fresh, adversarial), reference)
+        for step_index in range(mm.steps):
+            fresh, _ = cfg.draw(jax.random.fold_in(train_key, 10_000 + rnd * mm.steps + step_index), cfg.batch)
+            value, terms, g = step(raw, _concat(fresh, adversarial), reference,
+                                   jax.random.fold_in(noise_key, rnd * mm.steps + step_index))
             updates, state = opt.update(g, state, raw)
             raw = jax.tree_util.tree_map(np.asarray, optax.apply_updates(raw, updates))
             losses.append(float(value))
@@ -273,10 +323,18 @@ def _adversary_line(mm: MinimaxConfig) -> str:
             f"{mm.margin:+g})")
 
 
+def _tuner_line(mm: MinimaxConfig) -> str:
+    if mm.tuner == "es":
+        return (f"Adam {mm.learning_rate:g} on the evolution strategy's estimate, {mm.population} antithetic "
+                f"perturbations of σ = {mm.sigma:g}")
+    return f"Adam {mm.learning_rate:g} on the objective's gradient"
+
+
 def _markdown(r, mm: MinimaxConfig) -> str:
     lines = ["# Min–max gains: TSPPC tuned against the falsifier", "",
              f"{mm.rounds} rounds; each: {_adversary_line(mm)} against the gains of the moment, its {mm.hard} hardest "
-             f"draws added to the adversarial draws, then {mm.steps} tuner steps on fresh within-budget draws plus the "
+             f"draws added to the adversarial draws, then {mm.steps} tuner steps ({_tuner_line(mm)}) on fresh "
+             "within-budget draws plus the "
              f"last {mm.adversarial} adversarial draws, on the objective `{r['objective']}`. (26)'s static conditions "
              "hold by construction (tuning/params.py).",
              "", "## Rounds", "",

@@ -405,9 +405,12 @@ def cmd_minimax(args) -> int:
     given = [f"--{k}" for k in unused if getattr(args, k) is not None]
     if given:
         raise ValueError(f"{', '.join(given)}: do nothing with --adversary {adversary}")
+    if (args.tuner or MinimaxConfig().tuner) == "gradient" and args.sigma is not None:
+        raise ValueError("--sigma: does nothing with --tuner gradient")
     cfg = TuneConfig(batch=args.batch, heldout=args.heldout, seed=args.seed, spec_preset=args.spec,
                      duration=args.duration, objective=args.objective or OBJECTIVE)
-    fields = ("rounds", "steps", "adversary", "margin", "pool", "draws", "starts", "descent", "refine", "iterations")
+    fields = ("rounds", "steps", "tuner", "sigma", "learning_rate", "adversary", "margin", "pool", "draws", "starts",
+              "descent", "refine", "iterations")
     mm = MinimaxConfig(**{k: getattr(args, k) for k in fields if getattr(args, k) is not None})
     minimax_study(cfg, mm, args.out, args.start, eval_seeds=args.eval_seeds,
                   eval_budget=args.eval_budget or EVAL_BUDGET, force=args.force, log=lambda text: print(text, flush=True))
@@ -637,6 +640,10 @@ def _minimax_parser(sub):
     x.add_argument("--steps", type=_positive_int, help="tuner steps per round (default 10)")
     x.add_argument("--adversary", choices=["gradient", "random-floor"],
                    help="the falsifier's method in the rounds (default gradient)")
+    x.add_argument("--tuner", choices=["es", "gradient"],
+                   help="the direction of a tuner step: es (the loss smoothed at --sigma) or gradient (default es)")
+    x.add_argument("--sigma", type=float, help="es: perturbation scale in raw-parameter units (default 0.1)")
+    x.add_argument("--learning-rate", type=float, help="the tuner's Adam rate (default 0.02)")
     x.add_argument("--objective", choices=sorted(OBJECTIVES),
                    help="the tuner's objective (default band_tolerance: the after-onset barrier on the falsifier's "
                         "robustness, the distance to the nearer bound)")
