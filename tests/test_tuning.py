@@ -266,3 +266,19 @@ def test_training_compiles_the_split_gradient_once(tmp_path, monkeypatch):
     assert float(split[0][0]) == pytest.approx(float(one[0][0]), rel=1e-12)
     for a, b in zip(jax.tree_util.tree_leaves(split[1]), jax.tree_util.tree_leaves(one[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-14)
+
+
+def test_the_directional_check_against_a_quadratic():
+    """``tuning.directional.directional`` on L(θ) = ½‖θ‖² (gradient θ): the predicted L at θ − hθ/‖θ‖ is
+    ½‖θ‖² − h‖θ‖, the actual ½(‖θ‖ − h)², and ‖g‖ = ‖θ‖ = 5 for θ = (3, 4)."""
+    from tuning.directional import directional
+
+    def grad(theta, scenarios, reference):
+        value = 0.5 * sum(float(jnp.sum(x ** 2)) for x in jax.tree_util.tree_leaves(theta))
+        return (value, (None, jnp.array([value]), None)), theta
+
+    r = directional(grad, {"a": jnp.array([3.0]), "b": jnp.array([4.0])}, None, None, steps=(0.5, 2.0))
+    assert r["value"] == pytest.approx(12.5) and r["gradient_norm"] == pytest.approx(5.0)
+    for row in r["steps"]:
+        assert row["predicted"] == pytest.approx(12.5 - 5.0 * row["h"])
+        assert row["actual"] == pytest.approx(0.5 * (5.0 - row["h"]) ** 2)
