@@ -256,7 +256,7 @@ def adversary_rates(flights, spec, margin, pool, seeds, budget=EVAL_BUDGET, firs
             falsified[k].append(r["falsified"][k])
         screening += r["runs"][labels[0]]["screening_seconds"]
         log(f"adversary seed {seed}: " + ", ".join(f"{k} {len(r['runs'][k]['counterexamples'])}" for k in labels))
-    summary = summarise(runs)
+    summary = summarise(runs, budget)
     hit = {k: np.concatenate(v) for k, v in falsified.items()}
     for k in labels:
         summary[k]["per_draw"] = rate(hit[k])
