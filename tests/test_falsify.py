@@ -385,3 +385,37 @@ def test_the_gradient_adversary_round_returns_within_margin_draws():
     assert np.all(feasibility(sc)["budget_margin"] >= m - 1e-9)
     assert ratio > 0 and record["adversary_lost_after_onset"] >= 0
     assert record["adversary_min_robustness"] <= 1.0
+
+
+def test_the_minimax_judge_counts_and_pairs_the_verified_counterexamples(monkeypatch):
+    """``tuning.minimax.adversary_rates`` over two seeds of a stand-in paired search (four draws each; a
+    draw's verified counterexample per flight written out by hand): the counts, seeds falsified and
+    per-draw rates per flight, and the McNemar table of the pair, recounted from the same table."""
+    import uasnn_jax.studies as studies
+    from tuning.minimax import adversary_rates
+
+    lost = {0: {"a": [1, 0, 0, 1], "b": [1, 0, 0, 0]}, 1: {"a": [0, 0, 0, 0], "b": [0, 1, 0, 0]}}
+    calls = []
+
+    def paired_search(flights, spec, key, budget, margin, pool, log):
+        seed = len(calls)
+        calls.append(budget)
+        runs, falsified = {}, {}
+        for f in flights:
+            hit = np.asarray(lost[seed][f.label], bool)
+            records = [{"cost": float(i + 1), "draw": {"fault_type": 1, "fault_thruster": i, "fault_onset": 30.0}}
+                       for i in np.flatnonzero(hit)]
+            runs[f.label] = {"counterexamples": records, "screening_seconds": 0.5}
+            falsified[f.label] = hit
+        return {"runs": runs, "falsified": falsified}
+
+    monkeypatch.setattr(studies, "random_search_paired", paired_search)
+    flights = [Flight("a", "tsppc", u.paper_gains()), Flight("b", "tsppc", u.paper_gains())]
+    r = adversary_rates(flights, u.SamplerSpec(), 0.0, 16, seeds=2, budget=4, log=lambda *_: None)
+    assert calls == [4, 4]
+    a, b = r["summary"]["a"], r["summary"]["b"]
+    assert (a["counterexamples"], a["falsified"], b["counterexamples"], b["falsified"]) == (2, 1, 2, 2)
+    assert a["per_counterexample"] == pytest.approx(8 / 2)
+    assert a["per_draw"]["rate"] == pytest.approx(2 / 8)
+    p = r["pairs"]["a vs b"]  # "kept": not a counterexample
+    assert (p["both"], p["only_first"], p["only_second"], p["neither"]) == (5, 1, 1, 1)
