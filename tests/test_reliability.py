@@ -56,6 +56,7 @@ def _bad_cases(rng, n):
     return cases
 
 
+@pytest.mark.slow  # a fuzz; the named bounds are test_validation's, the held state under jit is tested below
 def test_random_bad_inputs_give_an_error_or_an_invalid_flag_never_a_nan():
     """A few hundred random bad inputs: eagerly each is a ValueError naming a field; under jit and
     vmap (where no eager check runs) each rollout is flagged invalid, ends at t = 0 and holds a

@@ -130,6 +130,7 @@ def test_vmap_equals_python_loop():
         assert u.Summary.of(batched).row(i)["max_ratio"] == pytest.approx(u.Summary.of(single).row()["max_ratio"])
 
 
+@pytest.mark.slow  # its own traced batch program; per-scenario gains stay in the default run in test_montecarlo
 def test_structure_of_arrays_batch_equals_one_by_one(n=6):
     """simulate_batch (batch axis last inside) on sampled scenarios, each under its own gains
     ((n, 6) fields: a sweep over gains), equals simulate of each under its gains, field by field.

@@ -40,7 +40,7 @@ class ObjectiveWeights:
     track: float = 1.0  # ∫‖ε‖² dt (the transformed error: what the controller sees)
     effort: float = 0.3  # ∫‖u_c‖² dt
     saturation: float = 0.1  # ∫‖u − u_c‖² dt
-    saturation_cap: float = math.inf  # the saturation term's ceiling (before its weight)
+    saturation_cap: float | None = None  # the saturation term's ceiling before its weight (None: none)
     barrier: float = 0.5  # −log(1 − excess of max|e|/ρ over its start)
     fault: float = 1.0  # −log(1 − max|e|/ρ after the first fault's onset): keep the envelope after a fault
     band: float = 0.0  # −log(1 − max band ratio after the onset): keep z inside both bounds of (4) after a fault
@@ -108,6 +108,13 @@ def _kappa_penalty(metrics, w: ObjectiveWeights):
     return jax.nn.relu(w.kappa_margin - law.kappa1_min) ** 2 + jax.nn.relu(w.kappa_margin - law.kappa2_min) ** 2
 
 
+def _saturation(share, cap):
+    """log(1 + ∫‖u − u_c‖²/ref), at most ``cap`` when one is given: the log because the integral is
+    unbounded when a rollout nears RK4's stability limit or the band (a command of ε → ∞)."""
+    value = jnp.log1p(share)
+    return value if cap is None else jnp.minimum(value, cap)
+
+
 def _after_onset_barrier(ratio):
     """−log(1 − y/(1 + 10⁻³)) of an after-onset ratio y (0 without a fault): smooth up to y = 1 (a
     rollout ends at the band, so its valid part has y < 1), so its gradient reaches the draws lost after
@@ -125,8 +132,7 @@ def scenario_losses(metrics, reference, start_ratio, w: ObjectiveWeights = Objec
     terms = {
         "track": metrics.int_epsilon2 / reference["int_epsilon2"],
         "effort": metrics.int_uc2 / reference["int_uc2"],
-        # log: ∫‖u − u_c‖² is unbounded when a rollout nears RK4's stability limit or the band
-        "saturation": jnp.minimum(jnp.log1p(metrics.int_du2 / reference["int_uc2"]), w.saturation_cap),
+        "saturation": _saturation(metrics.int_du2 / reference["int_uc2"], w.saturation_cap),
         "barrier": -jnp.log1p(-excess),
         "fault": _after_onset_barrier(metrics.max_ratio_after_onset),
         "band": _after_onset_barrier(metrics.max_band_ratio_after_onset),
