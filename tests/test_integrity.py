@@ -117,6 +117,7 @@ def test_unstable_gains_only_when_asked(tmp_path, capsys):
     assert "applies to a --gains file" in _one_error_line(capsys)
 
 
+@pytest.mark.slow  # flies a tuned envelope of its own; the gains file's other fields stay in the default run
 def test_a_gains_files_envelope_is_flown_or_refused(tmp_path, capsys):
     path = _gains_file(tmp_path, envelope={"k": [0.2] * 6, "tf": [20.0] * 6})
     assert main(["simulate", "--duration", "2", "--json", "--gains", str(path)]) == 0

@@ -53,9 +53,11 @@ def test_a_fresh_process_loads_the_rollout_and_gets_the_same_bits(store):
     sc = short_scenario("spiral", "incipient")
     cfg = rollout_module.metrics_config(sc)
     options = RolloutOptions(metrics_only=True)
+    # building the scenario may store programs of its own, once per process: only the rollout's entry counts
+    built = set(_entries(store))
     fn = _counting(rollout_module._rollout_one)
     first = StoredJit(fn, static_argnames=("options",))(sc, GAINS, cfg, options=options)
-    assert fn.count == 1 and len(_entries(store)) == 1
+    assert fn.count == 1 and len(set(_entries(store)) - built) == 1
     second = StoredJit(fn, static_argnames=("options",))(sc, GAINS, cfg, options=options)
     assert fn.count == 1, "the second process traced the rollout again"
     plain = jax.jit(rollout_module._rollout_one, static_argnames=("options",))(sc, GAINS, cfg, options=options)
@@ -135,11 +137,12 @@ def test_a_batch_split_over_a_mesh_is_stored_and_keeps_its_sharding(store):
     static = dict(options=RolloutOptions(metrics_only=True), sharing=Sharing.detect(scenarios),
                   mesh=batch_mesh(2, scenarios.n_steps, jax.devices()[:2]))
     assert static["mesh"] is not None
+    built = set(_entries(store))  # the scenarios' own programs, as in the test above
     fn = _counting(rollout_batch_on)
     make = lambda: StoredJit(fn, static_argnames=tuple(static), mesh_of=lambda mesh, **_: mesh)
     first = make()(scenarios, GAINS, cfg, **static)
     second = make()(scenarios, GAINS, cfg, **static)
-    assert fn.count == 1 and len(_entries(store)) == 1
+    assert fn.count == 1 and len(set(_entries(store)) - built) == 1
     plain = jax.jit(rollout_batch_on, static_argnames=tuple(static))(scenarios, GAINS, cfg, **static)
     _leaves_equal(first, plain)
     _leaves_equal(second, plain)

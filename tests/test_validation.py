@@ -208,6 +208,7 @@ def test_numpy_and_jnp_scalars_are_numbers():
         u.paper_scenario(dt=True)
 
 
+@pytest.mark.slow  # compiles a traced rollout of its own
 def test_trace_memory_is_estimated_and_guarded(monkeypatch):
     """The estimate is the recorded trace's real size; above half the machine's memory it is
     refused with the ways out (save_every, metrics_only, the chunked runner)."""
