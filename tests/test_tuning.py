@@ -282,3 +282,17 @@ def test_the_directional_check_against_a_quadratic():
     for row in r["steps"]:
         assert row["predicted"] == pytest.approx(12.5 - 5.0 * row["h"])
         assert row["actual"] == pytest.approx(0.5 * (5.0 - row["h"]) ** 2)
+
+
+def test_the_es_direction_points_up_a_linear_score():
+    """``tuning.es.es_direction`` on score(x) = a·x: each antithetic pair ±ε ranks the side with a·ε > 0
+    higher, so ĝ·a = Σ |Δrank| |a·ε| > 0 whatever the draw; the scores are a·(x ± σε)."""
+    from tuning.es import es_direction
+
+    a, flat = jnp.array([1.0, -2.0, 0.5, 3.0]), jnp.array([0.1, 0.2, 0.3, 0.4])
+    for seed in range(5):
+        g, scores = es_direction(lambda x: float(a @ x), flat, jax.random.PRNGKey(seed), 8, 0.1)
+        assert float(g @ a) > 0
+        half = jax.random.normal(jax.random.PRNGKey(seed), (4, 4), flat.dtype)
+        eps = jnp.concatenate([half, -half])
+        np.testing.assert_allclose(scores, np.asarray((flat + 0.1 * eps) @ a), rtol=1e-12)

@@ -17,6 +17,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 STEPS = (1e-4, 1e-3, 1e-2, 3e-2)  # h, in raw-parameter units (Adam's step is of the order of its rate, 0.02)
 
@@ -25,7 +26,7 @@ def directional(grad, raw, scenarios, reference, steps=STEPS) -> dict:
     """L and ‖g‖ at ``raw``, and per h: the predicted and the actual L at raw − h g/‖g‖ (``grad``: the
     compiled value and gradient of ``tuning.train.gradient_fn``), with each scenario's change."""
     (value, (_, total, _)), g = grad(raw, scenarios, reference)
-    norm = float(np.sqrt(sum(float(jnp.sum(x ** 2)) for x in jax.tree_util.tree_leaves(g))))
+    norm = float(optax.global_norm(g))
     rows = []
     for h in steps:
         moved = jax.tree_util.tree_map(lambda x, d: x - h * d / norm, raw, g)

@@ -53,6 +53,16 @@ def centred_ranks(values):
     return ranks / (len(values) - 1) - 0.5
 
 
+def es_direction(score, flat, key, population, sigma):
+    """The antithetic estimate ĝ = Σ_j shaped_j ε_j / (population σ) of the gradient of the loss smoothed at
+    σ, from ``population`` perturbations ±σε of the flat parameters ``flat`` scored by ``score`` (a host
+    float per flat vector) and shaped by ``centred_ranks``. Returns (ĝ, the scores)."""
+    half = jax.random.normal(key, (population // 2, flat.size), flat.dtype)
+    eps = jnp.concatenate([half, -half])
+    scores = np.array([score(flat + sigma * e) for e in eps])
+    return jnp.asarray(centred_ranks(scores)) @ eps / (population * sigma), scores
+
+
 def es_train(cfg: TuneConfig, reference, budget_seconds, es: ESConfig = ESConfig(), weights=ObjectiveWeights(),
              margins=Margins(), log=print):
     """ES from the paper gains until ``budget_seconds`` of wall time are spent after its first
@@ -71,12 +81,10 @@ def es_train(cfg: TuneConfig, reference, budget_seconds, es: ESConfig = ESConfig
     clock = None  # seconds are counted from the end of the first (compiling) iteration, as for the gradient run
     while clock is None or time.perf_counter() - clock < budget_seconds:
         scenarios, _ = cfg.draw(jax.random.fold_in(train_key, 0 if cfg.fixed_batch else it), cfg.batch)
-        half = jax.random.normal(jax.random.fold_in(noise_key, it), (es.population // 2, flat.size), flat.dtype)
-        eps = jnp.concatenate([half, -half])
         centre = float(value(unravel(flat), scenarios, reference))  # the objective the gradient run logs
-        scores = np.array([float(value(unravel(flat + es.sigma * e), scenarios, reference)) for e in eps])
+        grad, scores = es_direction(lambda x: float(value(unravel(x), scenarios, reference)), flat,
+                                    jax.random.fold_in(noise_key, it), es.population, es.sigma)
         rollouts += (es.population + 1) * cfg.batch
-        grad = jnp.asarray(centred_ranks(scores)) @ eps / (es.population * es.sigma)
         updates, state = opt.update(grad, state, flat)
         flat = flat + updates
         clock = time.perf_counter() if clock is None else clock

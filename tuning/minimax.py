@@ -46,7 +46,7 @@ from jax.flatten_util import ravel_pytree
 from uasnn_jax.sim import scenario_of_draw
 from uasnn_jax.studies import Flight, first_onset, floor_draws, flown_verdicts, fly_draws, gradient_search
 
-from .es import centred_ranks
+from .es import es_direction
 from .objective import OBJECTIVES, objective
 from .params import Margins, from_gains, to_gains
 from .train import TuneConfig, gradient_fn, keys, training_reference
@@ -157,11 +157,9 @@ def _tuner_step(cfg: TuneConfig, mm: MinimaxConfig, weights, margins):
 
     def es_step(raw, scenarios, reference, key):
         flat, unravel = ravel_pytree(raw)
-        half = jax.random.normal(key, (mm.population // 2, flat.size), flat.dtype)
-        eps = jnp.concatenate([half, -half])
         value, terms = value_fn(raw, scenarios, reference)
-        scores = np.array([float(value_fn(unravel(flat + mm.sigma * e), scenarios, reference)[0]) for e in eps])
-        direction = jnp.asarray(centred_ranks(scores)) @ eps / (mm.population * mm.sigma)
+        direction, _ = es_direction(lambda x: float(value_fn(unravel(x), scenarios, reference)[0]), flat, key,
+                                    mm.population, mm.sigma)
         return value, terms, unravel(direction)
     return es_step
 
