@@ -66,7 +66,7 @@ OBJECTIVES = {
     # the falsifier's robustness after the onset in place of max|e|/ρ: what min–max gains minimise, the
     # quantity their adversary maximises (tuning/minimax.py). The saturation term is capped at the
     # barrier's ceiling: on a draw at the band's edge the command of ε → ∞ makes ∫‖u − u_c‖² reach
-    # 10⁹⁸ and its log 226, which would outweigh every other term of the adversary's draws
+    # 10¹⁰³ and its log 226, which would outweigh every other term of the adversary's draws
     "band_tolerance": ObjectiveWeights(fault=0.0, band=1.0, saturation_cap=BARRIER_CEILING),
 }
 
