@@ -23,7 +23,8 @@ def test_bad_value_exits_cleanly():
 
 def test_simulate_replays_a_scenario_file(tmp_path, capsys):
     """``simulate --scenario`` flies a file's draw (``sim.scenario_of_draw`` of its spec) and gives the
-    library's summary of that scenario bit for bit; a counterexamples file needs ``--index`` when it
+    library's summary of that scenario bit for bit (the command's one rollout compiled quick, as
+    ``simulate(..., optimise=False)``); a counterexamples file needs ``--index`` when it
     holds several, and the paper-case options are refused beside a file."""
     import jax
     import jax.numpy as jnp
@@ -40,7 +41,7 @@ def test_simulate_replays_a_scenario_file(tmp_path, capsys):
     assert main(["simulate", "--scenario", str(single), "--json"]) == 0
     replayed = capsys.readouterr().out
     sc = scenario_of_draw({k: jnp.asarray(v[1]) for k, v in draws.items()}, spec)
-    expected = u.Summary.of(u.simulate(sc, u.paper_gains(), metrics_only=True)).row(0)
+    expected = u.Summary.of(u.simulate(sc, u.paper_gains(), metrics_only=True, optimise=False)).row(0)
     assert replayed == dumps(expected)
     several = tmp_path / "counterexamples.json"
     several.write_text(json.dumps({"spec": spec.to_dict(), "counterexamples": [{"draw": one(0)}, {"draw": one(1)}]}))

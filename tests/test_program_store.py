@@ -162,3 +162,55 @@ def test_no_folder_no_store(tmp_path):
 def test_static_arguments_are_keywords(store):
     with pytest.raises(TypeError, match="power"):
         StoredJit(_toy, static_argnames=("power",))(np.arange(3.0), 1.0, powr=2)
+
+
+def _compile_events():
+    """A list that fills with the names of JAX's compilation events (tracing, lowering, compiling)."""
+    events = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, _secs, **_: events.append(name) if name.startswith("/jax/core/compile/") else None)
+    return events
+
+
+def test_a_prepared_program_is_compiled_before_its_call_and_the_call_compiles_nothing(store):
+    """``prepare`` traces, lowers and compiles in a background thread; the call then waits for it and
+    runs that program: no tracing, lowering or compiling of its own, and the plain jit's bits."""
+    fn = _counting(_toy)
+    stored = StoredJit(fn, static_argnames=("power",))
+    x = np.arange(5.0)
+    events = _compile_events()
+    stored.prepare(x, 2.0, power=3)
+    (thread,) = stored._pending.values()
+    thread.join()
+    assert fn.count == 1 and "/jax/core/compile/backend_compile_duration" in events
+    seen = len(events)
+    out = stored(x, 2.0, power=3)
+    assert events[seen:] == [] and fn.count == 1 and stored._pending == {}
+    _leaves_equal(out, jax.jit(_toy, static_argnames=("power",))(x, 2.0, power=3))
+    stored.prepare(x, 5.0, power=3)  # this program has run here already: nothing to prepare
+    assert stored._pending == {}
+
+
+def test_a_failed_preparation_leaves_the_call_to_raise(store):
+    def broken(x):
+        raise ValueError("refused while tracing")
+
+    stored = StoredJit(broken)
+    stored.prepare(np.arange(3.0))
+    (thread,) = stored._pending.values()
+    thread.join()  # the thread swallowed the error
+    with pytest.raises(ValueError, match="refused while tracing"):
+        stored(np.arange(3.0))
+    assert _entries(store) == []
+
+
+def test_only_concrete_stored_calls_are_prepared(store):
+    stored = StoredJit(_toy, static_argnames=("power",))
+    jax.jit(lambda x: stored.prepare(x, 1.0, power=2) or x)(jnp.arange(3.0))  # under a trace
+    before = program_store.folder()
+    program_store.use_folder(None)
+    try:
+        stored.prepare(np.arange(3.0), 1.0, power=2)  # no store configured
+    finally:
+        program_store.use_folder(before)
+    assert stored._pending == {}

@@ -279,6 +279,19 @@ def test_new_scenario_of_same_shapes_does_not_retrace():
     assert rollout_module._rollout_jit._cache_size() == before + 1
 
 
+def test_the_quick_program_agrees_with_the_optimised_one_and_is_refused_under_a_trace():
+    """``optimise=False`` (XLA's level 0) flies the same closed loop: the same verdict and events, the
+    metrics equal to round-off; under a trace, where it would change nothing, it is refused."""
+    sc = short_scenario("spiral", "intermittent")
+    quick = u.simulate(sc, GAINS, metrics_only=True, optimise=False)
+    assert_trees_close(quick.status, u.simulate(sc, GAINS, metrics_only=True).status)
+    assert_trees_close(quick.metrics, u.simulate(sc, GAINS, metrics_only=True).metrics, rtol=1e-11, equal_nan=True)
+    with pytest.raises(ValueError, match="optimise: must be True or False"):
+        u.simulate(sc, GAINS, metrics_only=True, optimise=1)
+    with pytest.raises(ValueError, match="optimise: False sets how this call's own program is compiled"):
+        jax.jit(lambda g: u.simulate(sc, g, metrics_only=True, optimise=False).metrics.max_ratio)(GAINS)
+
+
 def test_sign_branch_with_positive_delta():
     """With δ > 0 the band of a negative e(0) is (−1, δ): its hi > 0 must not flip the branch."""
     sc = short_scenario("straight", "none")

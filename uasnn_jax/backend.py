@@ -20,9 +20,10 @@ whole loop into one kernel. Two kinds of thing follow, both named here and nowhe
 
 **Compiler options** of one program:
 
-- ``UNOPTIMISED``: XLA's backend optimisation level 0, for a program that runs once on a few rows
-  before a rollout (the start linearisation of ``sim.checks``): the user waits for its compilation,
-  which level 0 halves, not for its run.
+- ``UNOPTIMISED``: XLA's backend optimisation level 0, for a program the user waits to compile rather
+  than to run: the start linearisation of ``sim.checks`` (once, on a few rows, before a rollout) and a
+  one-off rollout (``simulate(..., optimise=False)``, the CLI's ``simulate``). Level 0 halves the
+  compilation; a 100 s rollout then runs a few tenths of a second instead of a few hundredths.
 
 **In-graph helpers**, which the core calls instead of carrying the trick inline. On any other
 backend each reduces to the plain operation:

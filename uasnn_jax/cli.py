@@ -168,7 +168,8 @@ def cmd_simulate(args) -> int:
         title = (f"{args.case} / {args.fault} / {args.controller} / envelope {args.envelope} / "
                  f"A = {args.current} m/s / u_max = {args.u_max} N")
     t0 = time.perf_counter()
-    ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True))
+    # one rollout per process: its compilation, not its run, is what the command waits for
+    ro = jax.block_until_ready(simulate(sc, gains, metrics_only=True, optimise=False))
     wall = time.perf_counter() - t0
     summary = Summary.of(ro).row(0)
     if args.json:
@@ -179,7 +180,15 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+MAX_FIGURE_WORKERS = 3  # a report's two dozen figures gain little from more
+
+
+def _figure_workers() -> int:
+    return max(0, min(MAX_FIGURE_WORKERS, (os.cpu_count() or 1) - 1))
+
+
 def cmd_reproduce(args) -> int:
+    from .output.drawing import Drawing
     from .output.paper import write_paper
     from .output.records import prepare_output, pytree_to_dict, run_metadata, signature_defaults
     from .sim.scenario import paper_scenario
@@ -206,14 +215,16 @@ def cmd_reproduce(args) -> int:
         print(f"[{step[0]}/{1 + len(other)}] {message}  ({time.perf_counter() - t0:.1f} s)", flush=True)
 
     gains = paper_gains()
-    result = run_paper(gains, duration=args.duration, dt=args.dt, save_every=args.save_every, other_gains=other,
-                       progress=progress)
-    config = run_metadata(
-        "uasnn reproduce", out=str(args.out), duration=args.duration, dt=args.dt, save_every=args.save_every,
-        paper_scenario_defaults=signature_defaults(paper_scenario), gains=pytree_to_dict(gains),
-        other_gains={k: pytree_to_dict(v) for k, v in other.items()}, gains_file=args.gains,
-        cases=[{"name": c.name, "case": c} for c in RECORDED_CASES + SWEPT_CASES])
-    write_paper(result, args.out, config, force=args.force)
+    workers = args.figure_workers if args.figure_workers is not None else _figure_workers()
+    with Drawing(workers) as drawing:  # its workers start now and import while the rollouts compile and run
+        result = run_paper(gains, duration=args.duration, dt=args.dt, save_every=args.save_every, other_gains=other,
+                           progress=progress)
+        config = run_metadata(
+            "uasnn reproduce", out=str(args.out), duration=args.duration, dt=args.dt, save_every=args.save_every,
+            paper_scenario_defaults=signature_defaults(paper_scenario), gains=pytree_to_dict(gains),
+            other_gains={k: pytree_to_dict(v) for k, v in other.items()}, gains_file=args.gains,
+            cases=[{"name": c.name, "case": c} for c in RECORDED_CASES + SWEPT_CASES])
+        write_paper(result, args.out, config, force=args.force, drawing=drawing)
     print(f"wrote {args.out}/summary.md, summary.json, config.json and figures/ in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -441,6 +452,7 @@ def _int_at_least(lowest, what):
 
 _non_negative_int = _int_at_least(0, "an integer ≥ 0")
 _positive_int = _int_at_least(1, "a positive integer")
+_count = _int_at_least(0, "an integer ≥ 0")
 
 
 def _add_common(p, out=None, float32=True):
@@ -506,6 +518,9 @@ def _reproduce_parser(sub):
     r.add_argument("--gains", help=GAINS_HELP + "; its claims are added as a column beside Table 4's")
     r.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
+    r.add_argument("--figure-workers", type=_count, default=None,
+                   help="processes drawing the figures beside this one (default: one per further core, at most "
+                        f"{MAX_FIGURE_WORKERS}; 0 draws them all here)")
     _add_common(r, "results/paper")
     r.set_defaults(func=cmd_reproduce)
 

@@ -22,18 +22,25 @@ program split over the devices of a mesh (``shard_map``) is called under that me
 (``jax.set_mesh``; where this jax has none, it runs the plain jit). Both paths run the same
 StableHLO, so their results are equal bit for bit (a test checks it).
 
+``StoredJit.prepare`` compiles a program in a background thread while the caller does something
+else (``sim.rollout.simulate`` checks its step size meanwhile, which compiles a program of its own);
+the call then runs the prepared program.
+
 ``runtime.configure_compilation_cache`` configures the store in a folder inside the compilation
 cache's (deleting it at any time is safe); ``UASNN_COMPILATION_CACHE=off`` turns both off.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import hashlib
 import inspect
 import os
 import pickle
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import jax
@@ -92,6 +99,17 @@ def _environment() -> tuple:
             str(jax.config.jax_default_matmul_precision))
 
 
+@dataclasses.dataclass(frozen=True)
+class _Route:
+    """Where a call goes: its in-process key, flat arguments and tree (key None: the plain jit), and the
+    mesh its program is split over (None: one device)."""
+
+    key: tuple | None
+    leaves: list | None
+    in_tree: object
+    mesh: object
+
+
 class StoredJit:
     """``jax.jit(fun, static_argnames=..., compiler_options=...)`` whose concrete calls go through the
     store. Static arguments are passed by keyword; ``mesh_of(**static)`` names the mesh a program is
@@ -104,30 +122,66 @@ class StoredJit:
         self.plain = jax.jit(fun, static_argnames=self.static_argnames, compiler_options=compiler_options)
         self._mesh_of = mesh_of
         self._programs = {}  # in-process key -> the jitted call of a deserialised program (or None: not storable)
+        self._pending = {}  # in-process key -> the thread compiling its program (``prepare``)
         self.name = f"{fun.__module__}.{fun.__qualname__}"
         self._own_source = _outside_source_digest(fun)
 
     def __call__(self, *args, **static):
+        route = self._route(args, static)
+        pending = self._pending.pop(route.key, None) if route.key is not None else None
+        if pending is not None:
+            pending.join()  # its compiled program is in this process's caches now
+        return self._run(route, args, static, compile_only=False)
+
+    def prepare(self, *args, **static) -> None:
+        """Start compiling the program of these (concrete) arguments in a background thread and return
+        at once; the next call with arguments of the same shapes waits for it, then runs the compiled
+        program. A caller that checks its inputs eagerly (``sim.rollout.simulate``: the start
+        linearisation, a program of its own) compiles both programs at the same time, on two cores:
+        XLA compiles a program on one thread, outside Python's lock. A preparation that fails leaves
+        the call to compile (and raise) as it would have. Only stored programs are prepared."""
+        route = self._route(args, static)
+        if route.key is None or route.key in self._pending or route.key in self._programs:
+            return  # not stored, being prepared, or already run in this process
+
+        def compile_ahead():
+            try:
+                self._run(route, args, static, compile_only=True)
+            except Exception:  # noqa: BLE001 (the call itself meets and raises whatever this was)
+                pass
+
+        thread = threading.Thread(target=compile_ahead, name=f"compile {self.name}", daemon=True)
+        self._pending[route.key] = thread
+        thread.start()
+
+    def _route(self, args, static) -> _Route:
         unknown = set(static) - set(self.static_argnames)
         if unknown:
             raise TypeError(f"{self.name}: pass only the static arguments {self.static_argnames} by keyword, "
                             f"got {sorted(unknown)}")
         mesh = self._mesh_of(**static) if self._mesh_of is not None else None
         if _folder is None or not is_concrete(args) or (mesh is not None and _SET_MESH is None):
-            return self.plain(*args, **static)
+            return _Route(None, None, None, mesh)  # the plain jit
         leaves, in_tree = jax.tree_util.tree_flatten(args)
         statics = tuple(sorted(static.items()))
-        key = (in_tree, tuple(str(jax.typeof(x)) for x in leaves), statics)
-        program = self._programs.get(key, ...)
-        if program is ...:
-            program = self._programs[key] = self._load_or_export(leaves, in_tree, key, static)
+        return _Route((in_tree, tuple(str(jax.typeof(x)) for x in leaves), statics), leaves, in_tree, mesh)
+
+    def _run(self, route, args, static, compile_only):
+        """Call (or only compile) the stored program of ``route``, loaded or exported on first use, under
+        the mesh it was split over; the plain jit where there is none."""
+        program = None
+        if route.key is not None:
+            program = self._programs.get(route.key, ...)
+            if program is ...:
+                program = self._programs[route.key] = self._load_or_export(route.leaves, route.in_tree, route.key,
+                                                                           static)
         if program is None:
-            return self.plain(*args, **static)
+            return self.plain.lower(*args, **static).compile() if compile_only else self.plain(*args, **static)
         call, out_tree = program
-        if mesh is None:
-            return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
-        with _SET_MESH(mesh):  # the devices the exported program was split over
-            return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+        with _SET_MESH(route.mesh) if route.mesh is not None else contextlib.nullcontext():
+            if compile_only:
+                return call.lower(*route.leaves).compile()
+            return jax.tree_util.tree_unflatten(out_tree, call(*route.leaves))
 
     def _cache_size(self) -> int:
         """Programs this process holds, stored or plain (for tests that a new input does not retrace)."""

@@ -12,7 +12,7 @@ from ..physics.current import FEASIBLE_AMPLITUDE, PAPER_AMPLITUDE, inertial_curr
 from ..physics.thrusters import U_MAX, paper_fault, fault_effectiveness
 from ..sim.scenario import PPC_U_MAX
 from ..studies import paper as study
-from . import plots
+from .drawing import Drawing
 from .records import jsonable, result_folder, with_provenance, write_json, write_text_atomic
 
 
@@ -22,8 +22,9 @@ def _case_arrays(result, case):
     return trace, lo, hi
 
 
-def write_figures(result: study.PaperResult, folder):
-    """The paper's Figs 4–17 and the extra figures, as PNG files in ``folder``."""
+def write_figures(result: study.PaperResult, folder, drawing: Drawing):
+    """The paper's Figs 4–17 and the extra figures, as PNG files in ``folder``, drawn by ``drawing``
+    (``output.drawing``). Returns once every file is written."""
     folder.mkdir(parents=True, exist_ok=True)
     A = FEASIBLE_AMPLITUDE
     t = None
@@ -32,53 +33,53 @@ def write_figures(result: study.PaperResult, folder):
         r, lo, hi = _case_arrays(result, case)
         t = r.t
         title = f"{tr} line, {f} fault, table3 envelope, A = {A:g} m/s, {U_MAX:g} N"
-        plots.tracking_errors(folder / f"fig{fig_e:02d}_tracking_{tr}_{f}.png", t, r.e, r.rho, lo, hi, r.alive,
-                              f"Fig. {fig_e}: tracking errors — {title}")
-        plots.observation_errors(folder / f"fig{fig_d:02d}_observer_{tr}_{f}.png", t, r.D, r.law.D_hat, r.alive,
-                                 f"Fig. {fig_d}: observation errors — {title}")
+        drawing.draw("tracking_errors", folder / f"fig{fig_e:02d}_tracking_{tr}_{f}.png", t, r.e, r.rho, lo, hi,
+                     r.alive, f"Fig. {fig_e}: tracking errors — {title}")
+        drawing.draw("observation_errors", folder / f"fig{fig_d:02d}_observer_{tr}_{f}.png", t, r.D, r.law.D_hat,
+                     r.alive, f"Fig. {fig_d}: observation errors — {title}")
     for fig_no, axis, axis_name in ((16, 0, "surge"), (17, 5, "yaw")):
         series = {}
         for c, label in (("tsppc", "TSPPC"), ("tsppc_no_aux", "TSPPC without (23)"), ("ppc", "PPC")):
             r, lo, hi = _case_arrays(result, study.comparison(A, "straight", c))
             series[label] = (r.e[:, axis], hi[axis] * r.rho[:, axis], lo[axis] * r.rho[:, axis], r.alive)
-        plots.comparison(folder / f"fig{fig_no}_tsppc_vs_ppc_{axis_name}.png", t, series, axis,
-                         f"Fig. {fig_no}: {axis_name} error, abrupt fault, {PPC_U_MAX:g} N, A = {A:g} m/s")
+        drawing.draw("comparison", folder / f"fig{fig_no}_tsppc_vs_ppc_{axis_name}.png", t, series, axis,
+                     f"Fig. {fig_no}: {axis_name} error, abrupt fault, {PPC_U_MAX:g} N, A = {A:g} m/s")
     abrupt = study.Case("grid", "straight", "abrupt", "table3", "tsppc", A, U_MAX)
     r, _, _ = _case_arrays(result, abrupt)
-    plots.thrusters(folder / "thrusters_straight_abrupt.png", t, r.u, r.u_c, U_MAX, r.alive,
-                    f"Thruster commands, straight line, abrupt fault, A = {A:g} m/s")
+    drawing.draw("thrusters", folder / "thrusters_straight_abrupt.png", t, r.u, r.u_c, U_MAX, r.alive,
+                 f"Thruster commands, straight line, abrupt fault, A = {A:g} m/s")
     profiles = {f"{name} ({eq})": np.asarray(jax.vmap(lambda tt: fault_effectiveness(paper_fault(name), tt)[0])(t))
                 for name, eq in (("incipient", 35), ("intermittent", 36), ("abrupt", 37))}
-    plots.fault_profiles(folder / "fault_profiles.png", t, profiles)
+    drawing.draw("fault_profiles", folder / "fault_profiles.png", t, profiles)
     for tr in study.TRAJECTORIES:
         r, _, _ = _case_arrays(result, study.Case("grid", tr, "abrupt", "table3", "tsppc", A, U_MAX))
-        plots.path3d(folder / f"path3d_{tr}.png", r.eta, r.eta_d, r.alive,
+        drawing.draw("path3d", folder / f"path3d_{tr}.png", r.eta, r.eta_d, r.alive,
                      f"{tr} trajectory, abrupt fault, A = {A:g} m/s")
     literal = study.Case("grid", "straight", "incipient", "table3", "tsppc", PAPER_AMPLITUDE, U_MAX)
     r, lo, hi = _case_arrays(result, literal)
     current = result.recorded.scenario_of(literal).current
     v_c = np.asarray(jax.vmap(lambda tt: inertial_current(current, tt)[0][0])(t))
     lim = {(l["u_max"], l["k_thruster1"]): l for l in result.thrust_budget["limits"]}
-    plots.literal_current(folder / "literal_current_straight.png", t, r.e, r.rho, lo, hi, r.alive, v_c,
-                          lim[(U_MAX, 0.0)]["sustainable_speed"],
-                          f"The paper's literal current A = {PAPER_AMPLITUDE:g} m/s, straight line, {U_MAX:g} N")
+    drawing.draw("literal_current", folder / "literal_current_straight.png", t, r.e, r.rho, lo, hi, r.alive, v_c,
+                 lim[(U_MAX, 0.0)]["sustainable_speed"],
+                 f"The paper's literal current A = {PAPER_AMPLITUDE:g} m/s, straight line, {U_MAX:g} N")
     series = {}
     for env in study.ENVELOPES:
         r, lo, hi = _case_arrays(result, study.Case("grid", "straight", "abrupt", env, "tsppc", A, U_MAX))
         series[f"TSPPC, {env}"] = (r.e[:, 0], hi[0] * r.rho[:, 0], lo[0] * r.rho[:, 0], r.alive)
-    plots.comparison(folder / "envelope_presets_surge.png", t, series, 0,
-                     "Surge error under the two envelope presets (t_f = 80 s and 20 s)")
+    drawing.draw("comparison", folder / "envelope_presets_surge.png", t, series, 0,
+                 "Surge error under the two envelope presets (t_f = 80 s and 20 s)")
     amps = np.asarray(study.SWEEP_AMPLITUDES)
     curves = {}
     for u in (U_MAX, PPC_U_MAX):
         s = result.summary_of(*(study.current_case(u, a) for a in study.SWEEP_AMPLITUDES))
         curves[f"TSPPC, {u:g} N"] = (np.asarray(s.metrics.max_ratio), ~s.success)
-    plots.current_sweep(folder / "current_sweep.png", amps, curves,
-                        {f"budget limit {u:g} N": v["budget_amplitude_no_fault"]
-                         for u, v in result.current_thresholds.items()},
-                        "Straight line, abrupt fault: envelope ratio against the current amplitude")
-    plots.umax_sweep(folder / "umax_sweep.png", np.asarray(study.SWEEP_U_MAX), _umax_curves(result),
-                     f"Straight line, abrupt fault, A = {A:g} m/s: what each part of TSPPC contributes")
+    drawing.draw("current_sweep", folder / "current_sweep.png", amps, curves,
+                 {f"budget limit {u:g} N": v["budget_amplitude_no_fault"] for u, v in result.current_thresholds.items()},
+                 "Straight line, abrupt fault: envelope ratio against the current amplitude")
+    drawing.draw("umax_sweep", folder / "umax_sweep.png", np.asarray(study.SWEEP_U_MAX), _umax_curves(result),
+                 f"Straight line, abrupt fault, A = {A:g} m/s: what each part of TSPPC contributes")
+    drawing.wait()
 
 
 def _umax_curves(result):
@@ -220,10 +221,11 @@ def _cases_section(result) -> list:
     return lines
 
 
-def write_paper(result: study.PaperResult, out, config: dict, force=False):
-    """The whole result folder, atomically: figures/, summary.md, summary.json, config.json."""
+def write_paper(result: study.PaperResult, out, config: dict, force=False, drawing: Drawing | None = None):
+    """The whole result folder, atomically: figures/ (drawn by ``drawing``, as ``write_figures``),
+    summary.md, summary.json, config.json; None draws every figure in this process."""
     with result_folder(out, force) as tmp:
-        write_figures(result, tmp / "figures")
+        write_figures(result, tmp / "figures", drawing or Drawing(workers=0))
         write_json(tmp / "summary.json", result_record(result))
         write_text_atomic(tmp / "summary.md", with_provenance(render_markdown(result), config))
         write_json(tmp / "config.json", config)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .._pytree import is_concrete
+from ..backend import UNOPTIMISED
 from ..control.lyapunov import MU2
 from ..program_store import stored_jit
 from .batch import batch_mesh, rollout_batch_on
@@ -60,12 +62,13 @@ def _rollout_one(sc, gains, cfg, options):
 
 # compiled once per options and shapes; a fresh process loads the traced program (``program_store``)
 _rollout_jit = stored_jit(_rollout_one, static_argnames=("options",))
+_rollout_quick_jit = stored_jit(_rollout_one, static_argnames=("options",), compiler_options=UNOPTIMISED)
 _rollout_batch_jit = stored_jit(rollout_batch_on, static_argnames=("options", "sharing", "mesh"),
                                 mesh_of=lambda mesh, **_: mesh)
 
 
 def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="autodiff", checkpoint_every=None,
-             mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
+             optimise=True, mu2=MU2, settle_tol=SETTLE_TOL, observer_t0=OBSERVER_T0, settle_by=SETTLE_BY) -> Rollout:
     """Roll out the closed loop of one ``scenario`` under ``gains`` (pure; jit/vmap/grad-able).
 
     save_every: record every k-th step (k must divide n_steps).
@@ -74,18 +77,29 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="auto
         forward mode works too) or ``"discrete"`` (the discrete RK4 adjoint, every step rematerialised:
         memory bounded in the horizon; needs ``metrics_only``; reverse mode only). docs/model.md §8.
     checkpoint_every: with ``"discrete"``, the steps per rematerialised chunk (must divide n_steps).
+    optimise: False compiles this call's program at XLA's backend level 0 (``backend.UNOPTIMISED``): about
+        half the compilation for a run several times slower, for a one-off rollout whose compilation is
+        what the user waits for (``uasnn simulate``). Its numbers equal the optimised program's to
+        round-off. Refused inside a trace, where the enclosing program is what is compiled.
     mu2, settle_tol, observer_t0, settle_by: the μ₂ of κ₂, the settling threshold, the start of the
         observer's window, the time by which the error should have settled (``int_unsettled2``).
     """
     check_batching(scenario, gains, batched=False)
     check_scenario(scenario)
     check_gains(gains)
+    if not isinstance(optimise, bool):
+        raise ValueError(f"optimise: must be True or False, got {optimise!r}")
+    if not optimise and not is_concrete((scenario, gains)):
+        raise ValueError("optimise: False sets how this call's own program is compiled; inside a trace (jit, vmap, "
+                         "grad) the enclosing program is compiled instead (leave it True)")
     options = rollout_options(scenario, save_every=save_every, metrics_only=metrics_only, adjoint=adjoint,
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenario, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenario, gains, save_every, metrics_only)
+    program = _rollout_jit if optimise else _rollout_quick_jit
+    program.prepare(scenario, gains, cfg, options=options)  # compiled while the start is linearised
     check_step_size(scenario, gains)
-    return _rollout_jit(scenario, gains, cfg, options=options)
+    return program(scenario, gains, cfg, options=options)
 
 
 def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoint="autodiff",
@@ -109,9 +123,11 @@ def simulate_batch(scenarios, gains, *, save_every=1, metrics_only=False, adjoin
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenarios, mu2, settle_tol, observer_t0, settle_by)
     check_trace_memory(scenarios, gains, save_every, metrics_only)
+    static = dict(options=options, sharing=Sharing.detect(scenarios),
+                  mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
+    _rollout_batch_jit.prepare(scenarios, gains, cfg, **static)  # compiled while the start is linearised
     check_step_size(scenarios, gains)
-    return _rollout_batch_jit(scenarios, gains, cfg, options=options, sharing=Sharing.detect(scenarios),
-                              mesh=batch_mesh(np.shape(scenarios.dt)[0], scenarios.n_steps, devices))
+    return _rollout_batch_jit(scenarios, gains, cfg, **static)
 
 
 def rollout_batch_unchecked(scenarios, gains, *, sharing=Sharing(), mesh=None, mu2=MU2, settle_tol=SETTLE_TOL,
