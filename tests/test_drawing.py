@@ -19,7 +19,7 @@ def test_a_worker_draws_the_same_bytes_as_this_process(tmp_path):
     with Drawing(workers=0) as drawing:
         _figures(drawing, here)
     with Drawing(workers=1) as drawing:
-        _figures(drawing, there)  # one in two drawn by the worker
+        _figures(drawing, there)  # the worker draws the first, this process the second, then whichever is free
     names = sorted(p.name for p in here.iterdir())
     assert names == sorted(p.name for p in there.iterdir()) == [f"profiles_{i}.png" for i in range(3)]
     for name in names:
@@ -35,7 +35,7 @@ def test_a_workers_error_is_raised_and_bad_input_is_refused(tmp_path):
     with pytest.raises(ValueError, match="must not be None"):
         with Drawing(workers=1) as drawing:
             drawing.draw("fault_profiles", tmp_path / "b.png", t, {"k": t})
-            drawing.draw("fault_profiles", tmp_path / "c.png", t, {"k": None})  # the second: drawn here, at once
+            drawing.draw("fault_profiles", tmp_path / "c.png", t, {"k": None})  # the second: drawn here
     with pytest.raises(ValueError, match="plots has no figure 'nothing'"):
         Drawing(workers=0).draw("nothing")
     with pytest.raises(ValueError, match="workers: must be an integer ≥ 0"):

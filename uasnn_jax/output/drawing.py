@@ -3,8 +3,8 @@
 A study's figures are matplotlib's work, single-threaded Python (text layout, ticks, Agg rendering)
 of about half a second each; a report of a few dozen figures waits for them after its rollouts have
 run. ``Drawing(workers)`` starts its workers when entered, so that their imports happen while the
-study still computes, and then shares the figures between them and the main process, one in
-``workers + 1`` drawn here: the files are the same whichever process draws them.
+study still computes, and then shares the figures between them and the main process, each drawn by
+whichever is free next: the files are the same whichever process draws them.
 
 The workers are started with ``spawn`` (a fresh interpreter): forking a process that runs JAX's
 threads can deadlock the child. They import ``plots`` and never start a JAX backend.
@@ -12,6 +12,7 @@ threads can deadlock the child. They import ``plots`` and never start a JAX back
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import multiprocessing
 
@@ -27,40 +28,47 @@ def _draw(name, args, kwargs):
 
 
 class Drawing:
-    """``with Drawing(workers) as drawing: drawing.draw("tracking_errors", path, …)``: each call runs
-    ``plots.<name>(…)`` here or in a worker; ``wait()`` (and leaving the block) returns once every
-    figure is written and raises the first error of any. ``workers=0`` draws everything here."""
+    """``with Drawing(workers) as drawing: drawing.draw("tracking_errors", path, …)``: each call queues
+    ``plots.<name>(…)``; ``wait()`` (and leaving the block) draws the queue, each figure in whichever of
+    this process and the workers is free next, and returns once every file is written, raising the first
+    error of any. ``workers=0`` draws everything here."""
 
     def __init__(self, workers: int = 1):
         if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 0):
             raise ValueError(f"workers: must be an integer ≥ 0, got {workers!r}")
         self.workers = workers
         self._pool = None
-        self._pending = []
-        self._calls = 0
+        self._started = []
+        self._queue = collections.deque()
 
     def __enter__(self) -> Drawing:
         if self.workers:
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
             # start every worker now, so that its imports overlap the caller's computing
-            self._pending += [self._pool.submit(_started) for _ in range(self.workers)]
+            self._started = [self._pool.submit(_started) for _ in range(self.workers)]
         return self
 
     def draw(self, name: str, *args, **kwargs):
         if not callable(getattr(plots, name, None)):
             raise ValueError(f"draw: plots has no figure {name!r}")
-        here = self._pool is None or self._calls % (self.workers + 1) == self.workers
-        self._calls += 1
-        if here:
-            _draw(name, args, kwargs)
-        else:
-            self._pending.append(self._pool.submit(_draw, name, args, kwargs))
+        self._queue.append((name, args, kwargs))
 
     def wait(self):
-        pending, self._pending = self._pending, []
-        for future in pending:
-            future.result()
+        queue, self._queue = self._queue, collections.deque()
+        running = set(self._started)
+        self._started = []
+        while queue or running:
+            while self._pool is not None and queue and len(running) < self.workers:
+                running.add(self._pool.submit(_draw, *queue.popleft()))
+            if queue:
+                _draw(*queue.popleft())  # this process draws the next one meanwhile
+            else:
+                concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+            done = {f for f in running if f.done()}
+            running -= done
+            for future in done:
+                future.result()
 
     def __exit__(self, kind, error, traceback):
         try:
