@@ -187,6 +187,27 @@ def _step_fn(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions)
     return step
 
 
+def _scan_keeping_every(step, carry, xs, k):
+    """``jax.lax.scan(step, carry, xs)`` with only the outputs of steps 0, k, 2k, … kept, each written into
+    a carried buffer of len(xs) / k rows as its step runs: the scan never holds the outputs it drops (a
+    scan's stacked outputs would hold every step's, and a loop holding them outgrows the small-loop
+    kernels, ``backend.SMALL_WHILE_LOOP``)."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    first = jax.eval_shape(step, carry, jax.tree_util.tree_map(lambda x: x[0], xs))[1]
+    buffer = jax.tree_util.tree_map(lambda a: jnp.zeros((n // k,) + a.shape, a.dtype), first)
+
+    def body(state, x_j):
+        carry, buffer = state
+        x, j = x_j
+        carry, out = step(carry, x)
+        row, kept = j // k, j % k == 0
+        buffer = jax.tree_util.tree_map(lambda b, o: b.at[row].set(jnp.where(kept, o, b[row])), buffer, out)
+        return (carry, buffer), None
+
+    (carry, buffer), _ = jax.lax.scan(body, (carry, buffer), (xs, jnp.arange(n)))
+    return carry, buffer
+
+
 def rollout(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions, sharing=Sharing()) -> Rollout:
     """The scan over one scenario (``sc.dt`` of shape ()) or a batch-last batch (``sc.dt`` (B,)) under
     ``controller`` (a ``control.interface.Controller``: ``Gains`` for TSPPC/PPC)."""
@@ -199,10 +220,10 @@ def rollout(sc, controller, const, cfg: MetricsConfig, options: RolloutOptions, 
 
     def run_chunk(carry, start):
         steps = start + jnp.arange(chunk)
-        carry, obs = jax.lax.scan(step, carry, (steps, tabulate(sc, steps, sharing)))
-        if obs is not None and options.save_every > 1:
-            obs = jax.tree_util.tree_map(lambda x: x[::options.save_every], obs)
-        return carry, obs
+        xs = (steps, tabulate(sc, steps, sharing))
+        if options.metrics_only or options.save_every == 1:
+            return jax.lax.scan(step, carry, xs)
+        return _scan_keeping_every(step, carry, xs, options.save_every)
 
     if options.adjoint == "discrete" and saved_step_bytes(carry0, sc, chunk, sharing) * n > STEP_REMAT_BYTES:
         run_chunk = jax.checkpoint(run_chunk)  # the forward pass saves one carry per chunk
