@@ -452,7 +452,6 @@ def _int_at_least(lowest, what):
 
 _non_negative_int = _int_at_least(0, "an integer ≥ 0")
 _positive_int = _int_at_least(1, "a positive integer")
-_count = _int_at_least(0, "an integer ≥ 0")
 
 
 def _add_common(p, out=None, float32=True):
@@ -518,7 +517,7 @@ def _reproduce_parser(sub):
     r.add_argument("--gains", help=GAINS_HELP + "; its claims are added as a column beside Table 4's")
     r.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
-    r.add_argument("--figure-workers", type=_count, default=None,
+    r.add_argument("--figure-workers", type=_non_negative_int, default=None,
                    help="processes drawing the figures beside this one (default: one per further core, at most "
                         f"{MAX_FIGURE_WORKERS}; 0 draws them all here)")
     _add_common(r, "results/paper")
