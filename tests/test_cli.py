@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from uasnn_jax.cli import main
 
 
@@ -100,3 +102,10 @@ def test_the_searches_for_counterexamples_offer_no_float32():
     offers = {name: any("--float32" in a.option_strings for a in p._actions) for name, p in sub.choices.items()}
     assert offers == {"simulate": True, "reproduce": True, "montecarlo": True, "tune": True, "falsify": False,
                       "frontier": False, "minimax": False, "best-of-many": False}
+
+
+def test_reproduce_refuses_a_negative_figure_worker_count(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["reproduce", "--figure-workers", "-1"])
+    assert stop.value.code == 2
+    assert "--figure-workers: must be an integer ≥ 0, got -1" in capsys.readouterr().err
