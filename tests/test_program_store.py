@@ -173,8 +173,8 @@ def _compile_events():
 
 
 def test_a_prepared_program_is_compiled_before_its_call_and_the_call_compiles_nothing(store):
-    """``prepare`` traces, lowers and compiles in a background thread; the call then waits for it and
-    runs that program: no tracing, lowering or compiling of its own, and the plain jit's bits."""
+    """``prepare`` traces and lowers here and compiles in a background thread; the call then waits for
+    it and runs that program: no tracing, lowering or compiling of its own, and the plain jit's bits."""
     fn = _counting(_toy)
     stored = StoredJit(fn, static_argnames=("power",))
     x = np.arange(5.0)
@@ -196,9 +196,8 @@ def test_a_failed_preparation_leaves_the_call_to_raise(store):
         raise ValueError("refused while tracing")
 
     stored = StoredJit(broken)
-    stored.prepare(np.arange(3.0))
-    (thread,) = stored._pending.values()
-    thread.join()  # the thread swallowed the error
+    stored.prepare(np.arange(3.0))  # traced here: the error is swallowed and nothing is compiled
+    assert stored._pending == {}
     with pytest.raises(ValueError, match="refused while tracing"):
         stored(np.arange(3.0))
     assert _entries(store) == []

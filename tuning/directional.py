@@ -26,7 +26,7 @@ def directional(grad, raw, scenarios, reference, steps=STEPS) -> dict:
     """L and ‖g‖ at ``raw``, and per h: the predicted and the actual L at raw − h g/‖g‖ (``grad``: the
     compiled value and gradient of ``tuning.train.gradient_fn``), with each scenario's change."""
     (value, (_, total, _)), g = grad(raw, scenarios, reference)
-    norm = float(optax.global_norm(g))
+    norm = float(optax.tree.norm(g))
     rows = []
     for h in steps:
         moved = jax.tree_util.tree_map(lambda x, d: x - h * d / norm, raw, g)

@@ -131,23 +131,28 @@ class StoredJit:
         pending = self._pending.pop(route.key, None) if route.key is not None else None
         if pending is not None:
             pending.join()  # its compiled program is in this process's caches now
-        return self._run(route, args, static, compile_only=False)
+        return self._run(route, args, static, lower_only=False)
 
     def prepare(self, *args, **static) -> None:
-        """Start compiling the program of these (concrete) arguments in a background thread and return
-        at once; the next call with arguments of the same shapes waits for it, then runs the compiled
-        program. A caller that checks its inputs eagerly (``sim.rollout.simulate``: the start
-        linearisation, a program of its own) compiles both programs at the same time, on two cores:
-        XLA compiles a program on one thread, outside Python's lock. A preparation that fails leaves
-        the call to compile (and raise) as it would have. Only stored programs are prepared."""
+        """Trace and lower the program of these (concrete) arguments here, then compile it in a
+        background thread and return; the next call with arguments of the same shapes waits for it,
+        then runs the compiled program. A caller that checks its inputs eagerly (``sim.rollout.simulate``:
+        the start linearisation, a program of its own) thereby traces its check while XLA compiles the
+        rollout outside Python's lock, and compiles the check beside it on a second core. A
+        preparation that fails leaves the call to compile (and raise) as it would have. Only stored
+        programs are prepared."""
         route = self._route(args, static)
         if route.key is None or route.key in self._pending or route.key in self._programs:
             return  # not stored, being prepared, or already run in this process
+        try:
+            lowered = self._run(route, args, static, lower_only=True)
+        except Exception:  # noqa: BLE001 (the call itself meets and raises whatever this was)
+            return
 
         def compile_ahead():
             try:
-                self._run(route, args, static, compile_only=True)
-            except Exception:  # noqa: BLE001 (the call itself meets and raises whatever this was)
+                lowered.compile()
+            except Exception:  # noqa: BLE001 (as above)
                 pass
 
         thread = threading.Thread(target=compile_ahead, name=f"compile {self.name}", daemon=True)
@@ -166,9 +171,9 @@ class StoredJit:
         statics = tuple(sorted(static.items()))
         return _Route((in_tree, tuple(str(jax.typeof(x)) for x in leaves), statics), leaves, in_tree, mesh)
 
-    def _run(self, route, args, static, compile_only):
-        """Call (or only compile) the stored program of ``route``, loaded or exported on first use, under
-        the mesh it was split over; the plain jit where there is none."""
+    def _run(self, route, args, static, lower_only):
+        """Call (or only trace and lower) the stored program of ``route``, loaded or exported on first use,
+        under the mesh it was split over; the plain jit where there is none."""
         program = None
         if route.key is not None:
             program = self._programs.get(route.key, ...)
@@ -176,11 +181,11 @@ class StoredJit:
                 program = self._programs[route.key] = self._load_or_export(route.leaves, route.in_tree, route.key,
                                                                            static)
         if program is None:
-            return self.plain.lower(*args, **static).compile() if compile_only else self.plain(*args, **static)
+            return self.plain.lower(*args, **static) if lower_only else self.plain(*args, **static)
         call, out_tree = program
         with _SET_MESH(route.mesh) if route.mesh is not None else contextlib.nullcontext():
-            if compile_only:
-                return call.lower(*route.leaves).compile()
+            if lower_only:
+                return call.lower(*route.leaves)
             return jax.tree_util.tree_unflatten(out_tree, call(*route.leaves))
 
     def _cache_size(self) -> int:
