@@ -40,3 +40,22 @@ def test_a_workers_error_is_raised_and_bad_input_is_refused(tmp_path):
         Drawing(workers=0).draw("nothing")
     with pytest.raises(ValueError, match="workers: must be an integer ≥ 0"):
         Drawing(workers=-1)
+
+
+def test_figures_of_a_lost_worker_are_drawn_here(tmp_path):
+    """A worker that dies (or never starts) costs a warning, not the figures: its figure and the rest are
+    drawn in this process, the same bytes as ever."""
+    here = tmp_path / "here"
+    here.mkdir()
+    with Drawing(workers=0) as drawing:
+        _figures(drawing, here)
+    with pytest.warns(RuntimeWarning, match="the figure workers stopped"):
+        with Drawing(workers=1) as drawing:
+            for started in drawing._started:
+                started.result()
+            for process in drawing._pool._processes.values():
+                process.kill()
+                process.join()
+            _figures(drawing, tmp_path)
+    for name in (p.name for p in here.iterdir()):
+        assert (tmp_path / name).read_bytes() == (here / name).read_bytes(), name

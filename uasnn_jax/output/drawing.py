@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import concurrent.futures.process
 import multiprocessing
+import warnings
 
 from . import plots
 
@@ -56,19 +58,39 @@ class Drawing:
 
     def wait(self):
         queue, self._queue = self._queue, collections.deque()
-        running = set(self._started)
+        running = {future: None for future in self._started}  # future -> its figure (None: a worker's start)
         self._started = []
         while queue or running:
-            while self._pool is not None and queue and len(running) < self.workers:
-                running.add(self._pool.submit(_draw, *queue.popleft()))
-            if queue:
-                _draw(*queue.popleft())  # this process draws the next one meanwhile
-            else:
-                concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
-            done = {f for f in running if f.done()}
-            running -= done
-            for future in done:
-                future.result()
+            try:
+                self._top_up(queue, running)
+                if queue:
+                    _draw(*queue.popleft())  # this process draws the next one meanwhile
+                else:
+                    concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+                for future in [f for f in running if f.done()]:
+                    future.result()
+                    running.pop(future)
+            except concurrent.futures.process.BrokenProcessPool as err:
+                queue.extend(job for job in running.values() if job is not None)
+                running.clear()
+                self._lose_workers(err)
+
+    def _top_up(self, queue, running):
+        while self._pool is not None and queue and len(running) < self.workers:
+            job = queue.popleft()
+            try:
+                running[self._pool.submit(_draw, *job)] = job
+            except concurrent.futures.process.BrokenProcessPool:
+                queue.appendleft(job)
+                raise
+
+    def _lose_workers(self, err):
+        """A worker died or could not start (e.g. a main module that starts the command again when a
+        spawned worker imports it): its figures and every later one are drawn here."""
+        warnings.warn(f"uasnn_jax.output.drawing: the figure workers stopped ({err}); drawing the remaining "
+                      "figures in this process", RuntimeWarning, stacklevel=3)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = None
 
     def __exit__(self, kind, error, traceback):
         try:
