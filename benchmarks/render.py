@@ -161,7 +161,8 @@ def throughput_section(b) -> list:
     if fc:
         lines += ["", f"A newcomer's first command, `uasnn simulate --case straight --fault incipient` (one 100 s "
                   f"rollout) in a fresh process: {fc['empty_cache']['wall_s']:.1f} s with an empty compilation cache, "
-                  f"{fc['warm_cache']['wall_s']:.1f} s with a warm one."]
+                  f"{fc['warm_cache']['wall_s']:.1f} s with a warm one, at this run's revision (the start-up section "
+                  "below measures the current one against an earlier tree)."]
     return lines + [""]
 
 
