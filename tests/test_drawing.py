@@ -51,7 +51,7 @@ def test_figures_of_a_lost_worker_are_drawn_here(tmp_path):
         _figures(drawing, here)
     with pytest.warns(RuntimeWarning, match="the figure workers stopped"):
         with Drawing(workers=1) as drawing:
-            for started in drawing._started:
+            for started in drawing._starting:
                 started.result()
             for process in drawing._pool._processes.values():
                 process.kill()

@@ -164,21 +164,28 @@ def test_static_arguments_are_keywords(store):
         StoredJit(_toy, static_argnames=("power",))(np.arange(3.0), 1.0, powr=2)
 
 
-def _compile_events():
-    """A list that fills with the names of JAX's compilation events (tracing, lowering, compiling)."""
+@pytest.fixture
+def compile_events():
+    """A list that fills with the names of JAX's compilation events (tracing, lowering, compiling)
+    during the test."""
     events = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda name, _secs, **_: events.append(name) if name.startswith("/jax/core/compile/") else None)
-    return events
+
+    def listen(name, _secs, **_):
+        if name.startswith("/jax/core/compile/"):
+            events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    yield events
+    jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def test_a_prepared_program_is_compiled_before_its_call_and_the_call_compiles_nothing(store):
+def test_a_prepared_program_is_compiled_before_its_call_and_the_call_compiles_nothing(store, compile_events):
     """``prepare`` traces and lowers here and compiles in a background thread; the call then waits for
     it and runs that program: no tracing, lowering or compiling of its own, and the plain jit's bits."""
     fn = _counting(_toy)
     stored = StoredJit(fn, static_argnames=("power",))
     x = np.arange(5.0)
-    events = _compile_events()
+    events = compile_events
     stored.prepare(x, 2.0, power=3)
     (thread,) = stored._pending.values()
     thread.join()

@@ -180,15 +180,8 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-MAX_FIGURE_WORKERS = 3  # a report's two dozen figures gain little from more
-
-
-def _figure_workers() -> int:
-    return max(0, min(MAX_FIGURE_WORKERS, (os.cpu_count() or 1) - 1))
-
-
 def cmd_reproduce(args) -> int:
-    from .output.drawing import Drawing
+    from .output.drawing import Drawing, default_workers
     from .output.paper import write_paper
     from .output.records import prepare_output, pytree_to_dict, run_metadata, signature_defaults
     from .sim.scenario import paper_scenario
@@ -215,7 +208,7 @@ def cmd_reproduce(args) -> int:
         print(f"[{step[0]}/{1 + len(other)}] {message}  ({time.perf_counter() - t0:.1f} s)", flush=True)
 
     gains = paper_gains()
-    workers = args.figure_workers if args.figure_workers is not None else _figure_workers()
+    workers = args.figure_workers if args.figure_workers is not None else default_workers()
     with Drawing(workers) as drawing:  # its workers start now and import while the rollouts compile and run
         result = run_paper(gains, duration=args.duration, dt=args.dt, save_every=args.save_every, other_gains=other,
                            progress=progress)
@@ -518,8 +511,8 @@ def _reproduce_parser(sub):
     r.add_argument("--allow-unstable-gains", action="store_true",
                    help="accept a gains file that breaks the static conditions of (26)")
     r.add_argument("--figure-workers", type=_non_negative_int, default=None,
-                   help="processes drawing the figures beside this one (default: one per further core, at most "
-                        f"{MAX_FIGURE_WORKERS}; 0 draws them all here)")
+                   help="processes drawing the figures beside this one (default: one per core beyond this one's, "
+                        "output.drawing.default_workers; 0 draws them all here)")
     _add_common(r, "results/paper")
     r.set_defaults(func=cmd_reproduce)
 

@@ -128,7 +128,7 @@ class StoredJit:
 
     def __call__(self, *args, **static):
         route = self._route(args, static)
-        pending = self._pending.pop(route.key, None) if route.key is not None else None
+        pending = self._pending.pop(route.key, None)  # never None's: the plain jit is not prepared
         if pending is not None:
             pending.join()  # its compiled program is in this process's caches now
         return self._run(route, args, static, lower_only=False)

@@ -16,9 +16,17 @@ import collections
 import concurrent.futures
 import concurrent.futures.process
 import multiprocessing
+import os
 import warnings
 
 from . import plots
+
+MAX_WORKERS = 3  # a report's two dozen figures gain little from more
+
+
+def default_workers() -> int:
+    """One worker per core beyond this process's, at most ``MAX_WORKERS``."""
+    return max(0, min(MAX_WORKERS, (os.cpu_count() or 1) - 1))
 
 
 def _started():
@@ -40,7 +48,7 @@ class Drawing:
             raise ValueError(f"workers: must be an integer ≥ 0, got {workers!r}")
         self.workers = workers
         self._pool = None
-        self._started = []
+        self._starting = []
         self._queue = collections.deque()
 
     def __enter__(self) -> Drawing:
@@ -48,7 +56,7 @@ class Drawing:
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
             # start every worker now, so that its imports overlap the caller's computing
-            self._started = [self._pool.submit(_started) for _ in range(self.workers)]
+            self._starting = [self._pool.submit(_started) for _ in range(self.workers)]
         return self
 
     def draw(self, name: str, *args, **kwargs):
@@ -58,8 +66,8 @@ class Drawing:
 
     def wait(self):
         queue, self._queue = self._queue, collections.deque()
-        running = {future: None for future in self._started}  # future -> its figure (None: a worker's start)
-        self._started = []
+        running = {future: None for future in self._starting}  # future -> its figure (None: a worker's start)
+        self._starting = []
         while queue or running:
             try:
                 self._top_up(queue, running)
