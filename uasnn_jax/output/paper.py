@@ -16,6 +16,12 @@ from .drawing import Drawing
 from .records import jsonable, result_folder, with_provenance, write_json, write_text_atomic
 
 
+# the figures' time series, one compiled program each: run eagerly, every operation of the vmap would be
+# dispatched (and, in a fresh process, compiled) as a program of its own
+_fault_series = jax.jit(jax.vmap(lambda fault, t: fault_effectiveness(fault, t)[0], in_axes=(None, 0)))
+_current_speed_series = jax.jit(jax.vmap(lambda current, t: inertial_current(current, t)[0][0], in_axes=(None, 0)))
+
+
 def _case_arrays(result, case):
     trace = result.recorded.trace_of(case)
     lo, hi = (np.asarray(v) for v in band(result.recorded.scenario_of(case).envelope, trace.e[0]))
@@ -48,7 +54,7 @@ def write_figures(result: study.PaperResult, folder, drawing: Drawing):
     r, _, _ = _case_arrays(result, abrupt)
     drawing.draw("thrusters", folder / "thrusters_straight_abrupt.png", t, r.u, r.u_c, U_MAX, r.alive,
                  f"Thruster commands, straight line, abrupt fault, A = {A:g} m/s")
-    profiles = {f"{name} ({eq})": np.asarray(jax.vmap(lambda tt: fault_effectiveness(paper_fault(name), tt)[0])(t))
+    profiles = {f"{name} ({eq})": np.asarray(_fault_series(paper_fault(name), t))
                 for name, eq in (("incipient", 35), ("intermittent", 36), ("abrupt", 37))}
     drawing.draw("fault_profiles", folder / "fault_profiles.png", t, profiles)
     for tr in study.TRAJECTORIES:
@@ -58,7 +64,7 @@ def write_figures(result: study.PaperResult, folder, drawing: Drawing):
     literal = study.Case("grid", "straight", "incipient", "table3", "tsppc", PAPER_AMPLITUDE, U_MAX)
     r, lo, hi = _case_arrays(result, literal)
     current = result.recorded.scenario_of(literal).current
-    v_c = np.asarray(jax.vmap(lambda tt: inertial_current(current, tt)[0][0])(t))
+    v_c = np.asarray(_current_speed_series(current, t))
     lim = {(l["u_max"], l["k_thruster1"]): l for l in result.thrust_budget["limits"]}
     drawing.draw("literal_current", folder / "literal_current_straight.png", t, r.e, r.rho, lo, hi, r.alive, v_c,
                  lim[(U_MAX, 0.0)]["sustainable_speed"],

@@ -103,6 +103,19 @@ def _desired_pose_at_start(trajectory):
     return jax.vmap(lambda tr: desired_pose(tr, 0.0 * tr.omega))(trajectory)
 
 
+@jax.jit
+def _a4(envelope):
+    """a₄ of (6) per axis, compiled for the reason of ``_desired_pose_at_start`` (a program this small
+    compiles faster than the store loads one)."""
+    return finite_time_coefficients(envelope.rho0, envelope.rho_inf, envelope.k, envelope.tf)[3]
+
+
+@jax.jit
+def _band_at_start(envelope, e0):
+    """(lo, hi) of (4) at the start (``band``), compiled as ``_a4`` is."""
+    return band(envelope, e0)
+
+
 def check_scenario(sc):
     """Every bound of docs/model.md §2–§4 that a scenario must respect before a rollout."""
     if not is_concrete(sc):
@@ -155,7 +168,7 @@ def _check_envelope(env, nb):
     _check("envelope.tf", env.tf, np.asarray(env.tf) > 0, "t_f > 0", nb, AXES)
     delta = np.asarray(env.delta)
     _check("envelope.delta", delta, (delta >= 0) & (delta <= 1), "0 ≤ δ ≤ 1", nb, AXES)
-    a4 = np.asarray(finite_time_coefficients(rho0, rho_inf, np.asarray(env.k), np.asarray(env.tf))[3])
+    a4 = np.asarray(_a4(env))
     _check("envelope (a₄ of (6))", a4, np.isfinite(a4) & (a4 > 0), "a₄ > 0 (k t_f too small)", nb, AXES)
 
 
@@ -180,7 +193,7 @@ def _check_start(sc, nb):
     e0 = eta0 - eta_d0
     rho0, delta = np.asarray(sc.envelope.rho0), np.asarray(sc.envelope.delta)
     z0 = e0 / rho0
-    lo, hi = (np.asarray(v) for v in band(sc.envelope, e0))
+    lo, hi = (np.asarray(v) for v in _band_at_start(sc.envelope, e0))
     singular = (e0 == 0) & (delta == 0)
     outside = ~((z0 > lo) & (z0 < hi)) & ~singular
     if not (singular | outside).any():
