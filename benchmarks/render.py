@@ -171,19 +171,39 @@ def step_anatomy_section(b) -> list:
     lines = ["## Where a step's time goes: one block on one core", "",
              f"{_source(b)}. One structure-of-arrays block of paper-grid scenarios, 1000 steps, on one device, "
              "against XLA's count of the work of one RK4 stage's vector field compiled alone (four per step; each "
-             "operation of the model once), perf's samples of the run and libm's calls counted by uprobes "
-             "(`benchmarks/step_anatomy.py`).", "",
+             "operation of the model once), the loop nests (kernels) the compiled program runs per step when no "
+             "scenario is sub-stepped, one core's GEMM and L2 streaming rates as its practical peaks, perf's samples of the run and "
+             "libm's calls counted by uprobes (`benchmarks/step_anatomy.py`).", "",
              "| dtype | block | ns per scenario-step | flops per scenario-step (4 stages) | transcendentals per "
              "scenario-step (4 stages) | bytes through the stage's fusions per scenario-step (4 stages) | "
-             "achieved Gflop/s | achieved GB/s | samples in libm | samples in compiled code |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "achieved Gflop/s | one-thread GEMM Gflop/s | achieved GB/s | kernels per step (fusions in the program) | "
+             "ns per kernel and scenario | samples in libm | samples in compiled code |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    peak = b.get("core_peaks", {})
     for r in b["rows"]:
         flops, trans = 4 * r["stage_flops_per_scenario"], 4 * r["stage_transcendentals_per_scenario"]
         moved, ns = 4 * r["stage_bytes_per_scenario"], r["ns_per_scenario_step"]
         objects = r.get("samples", {}).get("by_object_percent", {})
         libm = sum(v for k, v in objects.items() if k.startswith("libm"))
+        kernels = r.get("kernels_per_step", float("nan"))
         lines.append(f"| {r['dtype']} | {r['block']} | {ns:.0f} | {flops:.0f} | {trans:.0f} | {moved:.0f} | "
-                     f"{flops / ns:.2f} | {moved / ns:.1f} | {libm:.0f} % | {objects.get('compiled code', float('nan')):.0f} % |")
+                     f"{flops / ns:.2f} | {peak.get(r['dtype'], float('nan')):.1f} | {moved / ns:.1f} | "
+                     f"{kernels:.0f} ({r.get('fusions_in_program', '—')}) | {ns / kernels:.1f} | {libm:.0f} % | "
+                     f"{objects.get('compiled code', float('nan')):.0f} % |")
+    for r in b["rows"]:
+        if "kernels_per_step" not in r or r["dtype"] not in peak or "l2_stream_GBps" not in peak:
+            continue
+        per_nest = r["ns_per_scenario_step"] * r["block"] / r["kernels_per_step"]  # ns per loop nest over the block
+        flops = 4 * r["stage_flops_per_scenario"] * r["block"] / r["kernels_per_step"]
+        moved = 4 * r["stage_bytes_per_scenario"] * r["block"] / r["kernels_per_step"]
+        compute, stream = flops / peak[r["dtype"]], moved / peak["l2_stream_GBps"]
+        lines += ["", f"{r['dtype']}: a step is {r['kernels_per_step']:.0f} loop nests over the block of {r['block']}, "
+                  f"{per_nest:.0f} ns each. A nest's {flops:.0f} flops would take {compute:.0f} ns at this core's GEMM "
+                  f"rate and its {moved / 1e3:.1f} kB {stream:.0f} ns at its L2 streaming rate: together "
+                  f"{100 * (compute + stream) / per_nest:.0f} % of the nest's time. The rest is spent per loop nest, "
+                  "not per flop or byte: the step runs as many small loops one after the other, each storing its "
+                  "results for the next. Fewer, larger fusions of the same step are what would make it faster (the "
+                  "measurements below list what was tried)."]
     calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
     if calls:
         lines += ["", "libm calls per scenario-step (uprobes on libm's float64 functions, which XLA:CPU calls once per "

@@ -15,7 +15,16 @@ sharing ``run_rollouts`` detects) compiled for one device and run in this proces
 - **libm calls per scenario-step** (``perf stat`` on uprobes of libm, when perf may add them, as root):
   the transcendentals the compiled program evaluates, against the four stages' count above. Their
   ratio is what fusion duplicates (XLA:CPU fuses a producer into each consumer and evaluates it once
-  per element the consumer reads).
+  per element the consumer reads);
+- **kernels per step**: the loop nests (fusions and every other instruction that is not a tuple, a
+  parameter or a constant) the compiled program executes per step when no scenario is sub-stepped,
+  counted in its optimised HLO with the loops' trip counts (``kernels_executed``). Each reads its
+  operands from memory and writes its results back, so this count and the bytes above are what the
+  block's time is spent on, whether or not XLA:CPU runs the loop as one small-loop kernel;
+- **the core's peaks**: one-thread GEMM (numpy's OpenBLAS, ``OPENBLAS_NUM_THREADS=1``) in float64 and
+  float32, the rate this core reaches on dense arithmetic, and numpy's ``a + b`` over three arrays of
+  256 kB (within the core's L2 cache), the rate it streams data from its caches: what the achieved
+  Gflop/s and GB/s read against.
 
 Results go to results/benchmarks_step_anatomy.json and, through ``benchmarks/render.py``,
 docs/performance.md.
@@ -38,6 +47,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 LIBM_SYMBOLS = ("__sin_fma", "__cos_fma", "__sincos_fma", "__ieee754_log_fma", "__ieee754_exp_fma")
+# instructions that move no data through a loop of their own
+FREE_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
+            "replica-id", "opt-barrier"}
+GEMM = r"""
+import sys, time
+import numpy as np
+n = 2048
+for dtype in (np.float64, np.float32):
+    a, b = (np.random.default_rng(k).standard_normal((n, n)).astype(dtype) for k in (0, 1))
+    best = min((lambda t0: (a @ b, time.perf_counter() - t0)[1])(time.perf_counter()) for _ in range(5))
+    print(np.dtype(dtype).name, 2 * n**3 / best / 1e9)
+x, y, z = (np.ones(32768) for _ in range(3))  # 3 × 256 kB: within a core's L2 cache
+for _ in range(100):
+    np.add(x, y, out=z)
+best = min((lambda t0: ([np.add(x, y, out=z) for _ in range(1000)], time.perf_counter() - t0)[1])(time.perf_counter())
+           for _ in range(5))
+print("l2_stream_GBps", 3 * x.nbytes * 1000 / best / 1e9)
+"""
 
 WORKER = r"""
 import json, os, sys, time
@@ -63,6 +90,7 @@ gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), u.make_gains())
 cfg = metrics_config(sc, R.MU2, R.SETTLE_TOL, R.OBSERVER_T0, R.SETTLE_BY)
 run = jax.jit(lambda s, g, c: rollout_batch_on(s, g, c, RolloutOptions(metrics_only=True), sharing, None))
 compiled = run.lower(sc, gains, cfg).compile()
+open(sys.argv[7], "w").write(compiled.as_text())
 
 # one stage's vector field on the same block, batch last, compiled alone: the work of one stage
 const = batch_last(jax.vmap(loop_constants)(sc))
@@ -116,9 +144,10 @@ def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
     with tempfile.TemporaryDirectory(prefix="uasnn-anatomy-") as tmp:
         ready, done = Path(tmp) / "ready", Path(tmp) / "done"
         env = {**os.environ, "UASNN_COMPILATION_CACHE": "off", "XLA_FLAGS": ""}
+        hlo = Path(tmp) / "program.hlo"
         proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT / "benchmarks"), dtype, str(steps),
-                                 str(repeats), str(ready), str(done)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, cwd=ROOT, env=env)
+                                 str(repeats), str(ready), str(done), str(hlo)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
         while not ready.exists() and proc.poll() is None:
             time.sleep(0.2)
         perf, data = None, Path(tmp) / "perf.data"
@@ -142,6 +171,8 @@ def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
         if proc.returncode != 0:
             raise SystemExit(f"step_anatomy worker failed:\n{err[-3000:]}")
         row = json.loads(out.strip().splitlines()[-1])
+        kernels, fusions = kernels_executed(hlo.read_text())
+        row.update(kernels_per_step=kernels / steps, fusions_in_program=fusions)
         if tool == "record":
             row["samples"] = _shares(data)
         elif tool == "stat":
@@ -152,6 +183,66 @@ def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
                     calls[parts[2].split(":")[1]] = int(parts[0]) / (row["block"] * steps * repeats)
             row["libm_calls_per_scenario_step"] = calls
         return row
+
+
+def _computations(text: str):
+    """An optimised HLO module's computations: {name: [(opcode, line)]} and the entry's name."""
+    computations, current, entry = {}, None, None
+    for line in text.splitlines():
+        head = re.match(r"^(ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if head:
+            current = head.group(2)
+            computations[current] = []
+            entry = current if head.group(1) else entry
+        elif line.startswith("}"):
+            current = None
+        elif current is not None and (op := re.match(r"^\s*(?:ROOT )?%?[\w.\-]+ = .*? ([\w\-]+)\(", line)):
+            computations[current].append((op.group(1), line))
+    return computations, entry
+
+
+def kernels_executed(text: str):
+    """(loop nests the program executes, fusions it holds): every instruction but ``FREE_OPS`` counts
+    one; a ``while`` its trip count (XLA's ``known_trip_count``) times its body and condition; a
+    ``conditional`` one plus its cheapest branch (the common path: no scenario sub-stepped, no event);
+    a ``call`` its callee. A loop without a known trip count is an error: the count would be wrong."""
+    computations, entry = _computations(text)
+    memo = {}
+
+    def count(name):
+        if name not in memo:
+            total = 0
+            for op, line in computations[name]:
+                if op in FREE_OPS:
+                    continue
+                if op == "while":
+                    trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
+                    if trips is None:
+                        raise ValueError(f"a while loop without a known trip count: {line.strip()[:120]}")
+                    body, cond = (re.search(rf"{k}=%?([\w.\-]+)", line).group(1) for k in ("body", "condition"))
+                    total += int(trips.group(1)) * (count(body) + count(cond)) + count(cond)
+                elif op == "conditional":
+                    names = re.search(r"branch_computations=\{([^}]*)\}", line)
+                    names = ([b.strip().lstrip("%") for b in names.group(1).split(",")] if names else
+                             [re.search(rf"{k}_computation=%?([\w.\-]+)", line).group(1) for k in ("true", "false")])
+                    total += 1 + min(count(b) for b in names)
+                elif op == "call":
+                    total += count(re.search(r"to_apply=%?([\w.\-]+)", line).group(1))
+                else:
+                    total += 1
+            memo[name] = total
+        return memo[name]
+
+    fusions = sum(op == "fusion" for ops in computations.values() for op, _ in ops)
+    return count(entry), fusions
+
+
+def gemm_peak() -> dict:
+    """One-thread GEMM Gflop/s of this core, float64 and float32, and its L2 streaming rate in GB/s
+    (``l2_stream_GBps``; numpy, in a fresh process)."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", GEMM], capture_output=True, text=True, env=env, check=True).stdout
+    return {name: float(rate) for name, rate in (line.split() for line in out.strip().splitlines())}
 
 
 def _shares(data: Path) -> dict:
@@ -184,6 +275,8 @@ def main():
     perf = shutil.which("perf") is not None
     libm = _libm() if perf else None
     probes = _probes(libm) if libm and os.geteuid() == 0 else []
+    peaks = [gemm_peak()]  # measured again after the rows, the larger of the two kept (the machine drifts)
+    print(json.dumps({"peaks": peaks[0]}), flush=True)
     rows = []
     for dtype in ("float64", "float32"):
         row = _measure(dtype, args.steps, 5, None)
@@ -196,7 +289,9 @@ def main():
         rows.append(row)
     from uasnn_jax.output import write_json
 
-    write_json(out, {**started, "rows": rows, "perf": perf, "probes": probes,
+    peaks.append(gemm_peak())
+    peak = {k: max(p[k] for p in peaks) for k in peaks[0]}
+    write_json(out, {**started, "rows": rows, "perf": perf, "probes": probes, "core_peaks": peak,
                      "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                  "cpu": platform.processor() or platform.machine()}})
     print(f"wrote {out}")
