@@ -176,7 +176,7 @@ def step_anatomy_section(b) -> list:
              "libm's calls counted by uprobes (`benchmarks/step_anatomy.py`).", "",
              "| dtype | block | ns per scenario-step | flops per scenario-step (4 stages) | transcendentals per "
              "scenario-step (4 stages) | bytes through the stage's fusions per scenario-step (4 stages) | "
-             "achieved Gflop/s | one-thread GEMM Gflop/s | achieved GB/s | kernels per step (fusions in the program) | "
+             "achieved Gflop/s | one-thread GEMM Gflop/s | achieved GB/s | kernels per step (of which copies; fusions in the program) | "
              "ns per kernel and scenario | samples in libm | samples in compiled code |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     peak = b.get("core_peaks", {})
@@ -188,7 +188,8 @@ def step_anatomy_section(b) -> list:
         kernels = r.get("kernels_per_step", float("nan"))
         lines.append(f"| {r['dtype']} | {r['block']} | {ns:.0f} | {flops:.0f} | {trans:.0f} | {moved:.0f} | "
                      f"{flops / ns:.2f} | {peak.get(r['dtype'], float('nan')):.1f} | {moved / ns:.1f} | "
-                     f"{kernels:.0f} ({r.get('fusions_in_program', '—')}) | {ns / kernels:.1f} | {libm:.0f} % | "
+                     f"{kernels:.0f} ({r.get('copies_per_step', float('nan')):.0f}; {r.get('fusions_in_program', '—')}) | "
+                     f"{ns / kernels:.1f} | {libm:.0f} % | "
                      f"{objects.get('compiled code', float('nan')):.0f} % |")
     for r in b["rows"]:
         if "kernels_per_step" not in r or r["dtype"] not in peak or "l2_stream_GBps" not in peak:

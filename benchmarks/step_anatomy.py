@@ -18,7 +18,8 @@ sharing ``run_rollouts`` detects) compiled for one device and run in this proces
   per element the consumer reads);
 - **kernels per step**: the loop nests (fusions and every other instruction that is not a tuple, a
   parameter or a constant) the compiled program executes per step when no scenario is sub-stepped,
-  counted in its optimised HLO with the loops' trip counts (``kernels_executed``). Each reads its
+  counted in its optimised HLO with the loops' trip counts (``kernels_executed``), and how many of them
+  are copies (most of the RK4 stage loop's zero-initialised carries, each copied into a buffer of its own). Each reads its
   operands from memory and writes its results back, so this count and the bytes above are what the
   block's time is spent on, whether or not XLA:CPU runs the loop as one small-loop kernel;
 - **the core's peaks**: one-thread GEMM (numpy's OpenBLAS, ``OPENBLAS_NUM_THREADS=1``) in float64 and
@@ -172,7 +173,8 @@ def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
             raise SystemExit(f"step_anatomy worker failed:\n{err[-3000:]}")
         row = json.loads(out.strip().splitlines()[-1])
         kernels, fusions = kernels_executed(hlo.read_text())
-        row.update(kernels_per_step=kernels / steps, fusions_in_program=fusions)
+        copies, _ = kernels_executed(hlo.read_text(), only="copy")
+        row.update(kernels_per_step=kernels / steps, copies_per_step=copies / steps, fusions_in_program=fusions)
         if tool == "record":
             row["samples"] = _shares(data)
         elif tool == "stat":
@@ -201,11 +203,12 @@ def _computations(text: str):
     return computations, entry
 
 
-def kernels_executed(text: str):
+def kernels_executed(text: str, only=None):
     """(loop nests the program executes, fusions it holds): every instruction but ``FREE_OPS`` counts
-    one; a ``while`` its trip count (XLA's ``known_trip_count``) times its body and condition; a
-    ``conditional`` one plus its cheapest branch (the common path: no scenario sub-stepped, no event);
-    a ``call`` its callee. A loop without a known trip count is an error: the count would be wrong."""
+    one (with ``only``, only instructions of that opcode); a ``while`` its trip count (XLA's
+    ``known_trip_count``) times its body and condition; a ``conditional`` one plus its cheapest branch
+    (the common path: no scenario sub-stepped, no event); a ``call`` its callee. A loop without a known
+    trip count is an error: the count would be wrong."""
     computations, entry = _computations(text)
     memo = {}
 
@@ -213,7 +216,7 @@ def kernels_executed(text: str):
         if name not in memo:
             total = 0
             for op, line in computations[name]:
-                if op in FREE_OPS:
+                if op in FREE_OPS or (only is not None and op not in (only, "while", "conditional", "call")):
                     continue
                 if op == "while":
                     trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
@@ -225,7 +228,7 @@ def kernels_executed(text: str):
                     names = re.search(r"branch_computations=\{([^}]*)\}", line)
                     names = ([b.strip().lstrip("%") for b in names.group(1).split(",")] if names else
                              [re.search(rf"{k}_computation=%?([\w.\-]+)", line).group(1) for k in ("true", "false")])
-                    total += 1 + min(count(b) for b in names)
+                    total += (only is None) + min(count(b) for b in names)
                 elif op == "call":
                     total += count(re.search(r"to_apply=%?([\w.\-]+)", line).group(1))
                 else:
