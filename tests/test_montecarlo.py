@@ -159,6 +159,23 @@ def test_exact_mcnemar_against_the_binomial_tail():
     assert (counts["both"], counts["only_first"], counts["only_second"], counts["neither"]) == (1, 2, 1, 1)
 
 
+def test_mcnemar_power_against_simulated_paired_trials():
+    """With every discordant pair on one side, the exact test first rejects at 6 pairs (2·2⁻⁶ < 0.05 <
+    2·2⁻⁵); at another share the power equals the rejection rate of simulated binomial counts."""
+    from uasnn_jax.analysis import discordant_pairs_needed, mcnemar_power
+
+    assert discordant_pairs_needed(1.0) == 6 and mcnemar_power(5, 1.0) == 0.0 and mcnemar_power(6, 1.0) == 1.0
+    rng = np.random.default_rng(0)
+    for n, share in ((30, 0.75), (72, 2 / 3)):
+        wins = rng.binomial(n, share, size=20_000)
+        rejected = np.mean([mcnemar_exact(int(k), n - int(k)) < 0.05 for k in wins])
+        assert mcnemar_power(n, share) == pytest.approx(rejected, abs=0.015)
+    n = discordant_pairs_needed(2 / 3)
+    assert mcnemar_power(n, 2 / 3) >= 0.8 > max(mcnemar_power(m, 2 / 3) for m in range(1, n))
+    with pytest.raises(ValueError, match="share"):
+        discordant_pairs_needed(0.5)
+
+
 def test_tiny_cli_run(tmp_path):
     from uasnn_jax.cli import main
     out = tmp_path / "mc"

@@ -45,6 +45,25 @@ def mcnemar_exact(b: int, c: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
 
 
+def mcnemar_power(n: int, share: float, alpha: float = 0.05) -> float:
+    """The probability that ``mcnemar_exact`` rejects at ``alpha`` on ``n`` discordant pairs when each
+    favours the better arm with probability ``share``: the binomial mass of the counts it rejects."""
+    return sum(math.comb(n, k) * share**k * (1.0 - share) ** (n - k) for k in range(n + 1)
+               if mcnemar_exact(k, n - k) < alpha)
+
+
+def discordant_pairs_needed(share: float, alpha: float = 0.05, power: float = 0.8, limit: int = 10_000) -> int:
+    """The fewest discordant pairs at which ``mcnemar_exact`` tells two arms apart at ``alpha`` with
+    probability ≥ ``power``, when each discordant pair favours the better one with probability ``share``
+    (½ < share ≤ 1): how many draws a paired comparison needs, at the rate its draws are discordant."""
+    if not 0.5 < share <= 1.0:
+        raise ValueError(f"share: must be in (0.5, 1], got {share!r}")
+    for n in range(1, limit + 1):
+        if mcnemar_power(n, share, alpha) >= power:
+            return n
+    raise ValueError(f"share: {share} needs more than {limit} discordant pairs")
+
+
 def paired(ok_a, ok_b) -> dict:
     """Paired outcomes of two controllers on the same draws: the four counts and McNemar's p."""
     a, b = np.asarray(ok_a, dtype=bool), np.asarray(ok_b, dtype=bool)
