@@ -166,14 +166,22 @@ def throughput_section(b) -> list:
     return lines + [""]
 
 
+def _line(points):
+    """Least-squares (intercept, slope) through (x, y) points."""
+    x, y = np.array(points, float).T
+    slope, intercept = np.polyfit(x, y, 1)
+    return intercept, slope
+
+
 def step_anatomy_section(b) -> list:
     """One block of distinct scenarios on one core: time, the work the step needs, where the samples fall."""
     lines = ["## Where a step's time goes: one block on one core", "",
              f"{_source(b)}. One structure-of-arrays block of paper-grid scenarios, 1000 steps, on one device, "
              "against XLA's count of the work of one RK4 stage's vector field compiled alone (four per step; each "
              "operation of the model once), the loop nests (kernels) the compiled program runs per step when no "
-             "scenario is sub-stepped, one core's GEMM and L2 streaming rates as its practical peaks, perf's samples of the run and "
-             "libm's calls counted by uprobes (`benchmarks/step_anatomy.py`).", "",
+             "scenario is sub-stepped, the same program at three block sizes, one core's GEMM and L2 streaming "
+             "rates as its practical peaks, perf's samples of the run and libm's calls counted by uprobes "
+             "(`benchmarks/step_anatomy.py`).", "",
              "| dtype | block | ns per scenario-step | flops per scenario-step (4 stages) | transcendentals per "
              "scenario-step (4 stages) | bytes through the stage's fusions per scenario-step (4 stages) | "
              "achieved Gflop/s | one-thread GEMM Gflop/s | achieved GB/s | kernels per step (of which copies; fusions in the program) | "
@@ -191,20 +199,32 @@ def step_anatomy_section(b) -> list:
                      f"{kernels:.0f} ({r.get('copies_per_step', float('nan')):.0f}; {r.get('fusions_in_program', '—')}) | "
                      f"{ns / kernels:.1f} | {libm:.0f} % | "
                      f"{objects.get('compiled code', float('nan')):.0f} % |")
+    per_dtype = {}
     for r in b["rows"]:
-        if "kernels_per_step" not in r or r["dtype"] not in peak or "l2_stream_GBps" not in peak:
+        points = [(q["block"], q["ns_per_scenario_step"] * q["block"]) for q in b.get("block_sizes", [])
+                  if q["dtype"] == r["dtype"]] + [(r["block"], r["ns_per_scenario_step"] * r["block"])]
+        if len(points) < 3 or r["dtype"] not in peak or "l2_stream_GBps" not in peak:
             continue
-        per_nest = r["ns_per_scenario_step"] * r["block"] / r["kernels_per_step"]  # ns per loop nest over the block
-        flops = 4 * r["stage_flops_per_scenario"] * r["block"] / r["kernels_per_step"]
-        moved = 4 * r["stage_bytes_per_scenario"] * r["block"] / r["kernels_per_step"]
-        compute, stream = flops / peak[r["dtype"]], moved / peak["l2_stream_GBps"]
-        lines += ["", f"{r['dtype']}: a step is {r['kernels_per_step']:.0f} loop nests over the block of {r['block']}, "
-                  f"{per_nest:.0f} ns each. A nest's {flops:.0f} flops would take {compute:.0f} ns at this core's GEMM "
-                  f"rate and its {moved / 1e3:.1f} kB {stream:.0f} ns at its L2 streaming rate: together "
-                  f"{100 * (compute + stream) / per_nest:.0f} % of the nest's time. The rest is spent per loop nest, "
-                  "not per flop or byte: the step runs as many small loops one after the other, each storing its "
-                  "results for the next. Fewer, larger fusions of the same step are what would make it faster (the "
-                  "measurements below list what was tried)."]
+        fixed, per_scenario = _line(points)  # ns per block-step: fixed + per_scenario × block
+        flops, moved = 4 * r["stage_flops_per_scenario"], 4 * r["stage_bytes_per_scenario"]
+        sizes = ", ".join(f"{B}: {t / B:.0f}" for B, t in sorted(points))
+        lines += ["", f"{r['dtype']}: ns per scenario-step at blocks of {sizes}. A block-step costs {fixed / 1e3:.1f} µs "
+                  f"whatever its size ({fixed / r['kernels_per_step']:.0f} ns for each of its {r['kernels_per_step']:.0f} "
+                  f"loop nests) plus {per_scenario:.0f} ns per scenario: at the default block, "
+                  f"{100 * per_scenario * r['block'] / (fixed + per_scenario * r['block']):.0f} % of the time is per scenario. "
+                  f"Per scenario, the step's {flops:.0f} flops run at {flops / per_scenario:.1f} Gflop/s "
+                  f"({100 * flops / per_scenario / peak[r['dtype']]:.0f} % of this core's GEMM rate) and the "
+                  f"{moved / 1e3:.1f} kB its loop nests load and store at {moved / per_scenario:.1f} GB/s "
+                  f"({100 * moved / per_scenario / peak['l2_stream_GBps']:.0f} % of its L2 streaming rate)."]
+        per_dtype[r["dtype"]] = (per_scenario, flops, moved)
+    if {"float64", "float32"} <= set(per_dtype):
+        (t64, f64, m64), (t32, f32, m32) = per_dtype["float64"], per_dtype["float32"]
+        lines += ["", f"float32 does {f32 / f64:.2f} of float64's flops per scenario, moves {m32 / m64:.2f} of its bytes "
+                  f"and takes {t32 / t64:.2f} of its time per scenario: the step's cost follows the bytes its loop "
+                  "nests load and store (every nest's results go through memory to the next), though neither "
+                  "the arithmetic nor the traffic reaches the core's peak rate. Fewer, larger fusions of the same "
+                  "step are what would cut it; a larger block does not (the measurements below list what was "
+                  "tried)."]
     calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
     if calls:
         lines += ["", "libm calls per scenario-step (uprobes on libm's float64 functions, which XLA:CPU calls once per "

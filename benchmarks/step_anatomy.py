@@ -19,9 +19,14 @@ sharing ``run_rollouts`` detects) compiled for one device and run in this proces
 - **kernels per step**: the loop nests (fusions and every other instruction that is not a tuple, a
   parameter or a constant) the compiled program executes per step when no scenario is sub-stepped,
   counted in its optimised HLO with the loops' trip counts (``kernels_executed``), and how many of them
-  are copies (most of the RK4 stage loop's zero-initialised carries, each copied into a buffer of its own). Each reads its
-  operands from memory and writes its results back, so this count and the bytes above are what the
-  block's time is spent on, whether or not XLA:CPU runs the loop as one small-loop kernel;
+  are copies (most of them the RK4 stage loop's zero-initialised carries, each copied into a buffer of
+  its own). Each reads its operands from memory and writes its results back, so this count and the
+  bytes above are what the block's time is spent on, whether or not XLA:CPU runs the loop as one
+  small-loop kernel;
+- **the block's size**: the same block program at 8 and 16 scenarios beside the default, so that a
+  block-step's time splits into what is paid once per step (per loop nest, whatever the block holds)
+  and what per scenario (per element the nests compute and move): a least-squares line through the
+  three;
 - **the core's peaks**: one-thread GEMM (numpy's OpenBLAS, ``OPENBLAS_NUM_THREADS=1``) in float64 and
   float32, the rate this core reaches on dense arithmetic, and numpy's ``a + b`` over three arrays of
   256 kB (within the core's L2 cache), the rate it streams data from its caches: what the achieved
@@ -48,6 +53,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 LIBM_SYMBOLS = ("__sin_fma", "__cos_fma", "__sincos_fma", "__ieee754_log_fma", "__ieee754_exp_fma")
+SIZE_SWEEP = (8, 16)  # further block sizes timed beside BLOCK_SCENARIOS
 # instructions that move no data through a loop of their own
 FREE_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
             "replica-id", "opt-barrier"}
@@ -84,7 +90,7 @@ from uasnn_jax.sim.signals import Sharing, signals_at
 
 dtype = {"float64": jnp.float64, "float32": jnp.float32}[sys.argv[2]]
 steps, repeats, ready, done = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6]
-block = BLOCK_SCENARIOS
+block = int(sys.argv[8]) if len(sys.argv) > 8 else BLOCK_SCENARIOS
 sc = workloads.paper_grid(block, steps, dtype)
 sharing = Sharing.detect(jax.device_get(sc))
 gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), u.make_gains())
@@ -139,7 +145,7 @@ def _probes(libm) -> list:
     return added
 
 
-def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
+def _measure(dtype, steps, repeats, tool, probes=(), block=None) -> dict:
     """The worker in a fresh process; ``tool`` ('record', or 'stat' counting ``probes``, or None)
     attaches perf to it once the program is compiled and has run once."""
     with tempfile.TemporaryDirectory(prefix="uasnn-anatomy-") as tmp:
@@ -147,7 +153,8 @@ def _measure(dtype, steps, repeats, tool, probes=()) -> dict:
         env = {**os.environ, "UASNN_COMPILATION_CACHE": "off", "XLA_FLAGS": ""}
         hlo = Path(tmp) / "program.hlo"
         proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT / "benchmarks"), dtype, str(steps),
-                                 str(repeats), str(ready), str(done), str(hlo)], stdout=subprocess.PIPE,
+                                 str(repeats), str(ready), str(done), str(hlo)] + ([str(block)] if block else []),
+                                stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
         while not ready.exists() and proc.poll() is None:
             time.sleep(0.2)
@@ -290,11 +297,19 @@ def main():
                         if k == "libm_calls_per_scenario_step"})
         print(json.dumps(row), flush=True)
         rows.append(row)
+    # the time of one block-step against the block's size: what is paid per step (per loop nest) and
+    # what per scenario (per element the nests compute and move)
+    sizes = []
+    for block in SIZE_SWEEP:
+        for dtype in ("float64", "float32"):
+            r = _measure(dtype, args.steps, 5, None, block=block)
+            sizes.append({k: r[k] for k in ("dtype", "block", "ns_per_scenario_step", "kernels_per_step")})
+            print(json.dumps(sizes[-1]), flush=True)
     from uasnn_jax.output import write_json
 
     peaks.append(gemm_peak())
     peak = {k: max(p[k] for p in peaks) for k in peaks[0]}
-    write_json(out, {**started, "rows": rows, "perf": perf, "probes": probes, "core_peaks": peak,
+    write_json(out, {**started, "rows": rows, "perf": perf, "probes": probes, "core_peaks": peak, "block_sizes": sizes,
                      "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                  "cpu": platform.processor() or platform.machine()}})
     print(f"wrote {out}")
