@@ -219,12 +219,14 @@ def step_anatomy_section(b) -> list:
         per_dtype[r["dtype"]] = (per_scenario, flops, moved)
     if {"float64", "float32"} <= set(per_dtype):
         (t64, f64, m64), (t32, f32, m32) = per_dtype["float64"], per_dtype["float32"]
-        lines += ["", f"float32 does {f32 / f64:.2f} of float64's flops per scenario, moves {m32 / m64:.2f} of its bytes "
-                  f"and takes {t32 / t64:.2f} of its time per scenario: the step's cost follows the bytes its loop "
-                  "nests load and store (every nest's results go through memory to the next), though neither "
-                  "the arithmetic nor the traffic reaches the core's peak rate. Fewer, larger fusions of the same "
-                  "step are what would cut it; a larger block does not (the measurements below list what was "
-                  "tried)."]
+        at_block = {r["dtype"]: r["ns_per_scenario_step"] for r in b["rows"]}
+        lines += ["", f"float32 does {f32 / f64:.2f} of float64's flops per scenario and moves {m32 / m64:.2f} of its "
+                  f"bytes; it took {t32 / t64:.2f} of float64's time per scenario by the lines above and "
+                  f"{at_block['float32'] / at_block['float64']:.2f} at the default block. Neither the arithmetic nor "
+                  "the traffic reaches the core's peak rate: the per-scenario cost is that of running the step as "
+                  "hundreds of small loop nests, each storing its results for the next. Fewer, larger fusions of "
+                  "the same step are what would cut it; a larger block does not (the measurements below list what "
+                  "was tried)."]
     calls = [(r["dtype"], r["libm_calls_per_scenario_step"]) for r in b["rows"] if r.get("libm_calls_per_scenario_step")]
     if calls:
         lines += ["", "libm calls per scenario-step (uprobes on libm's float64 functions, which XLA:CPU calls once per "
