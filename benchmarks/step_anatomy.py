@@ -20,9 +20,8 @@ sharing ``run_rollouts`` detects) compiled for one device and run in this proces
   parameter or a constant) the compiled program executes per step when no scenario is sub-stepped,
   counted in its optimised HLO with the loops' trip counts (``kernels_executed``), and how many of them
   are copies (most of them the RK4 stage loop's zero-initialised carries, each copied into a buffer of
-  its own). Each reads its operands from memory and writes its results back, so this count and the
-  bytes above are what the block's time is spent on, whether or not XLA:CPU runs the loop as one
-  small-loop kernel;
+  its own). Each reads its operands from memory and writes its results back, whether or not XLA:CPU
+  runs the loop as one small-loop kernel;
 - **the block's size**: the same block program at 8 and 16 scenarios beside the default, so that a
   block-step's time splits into what is paid once per step (per loop nest, whatever the block holds)
   and what per scenario (per element the nests compute and move): a least-squares line through the
@@ -154,8 +153,7 @@ def _measure(dtype, steps, repeats, tool, probes=(), block=None) -> dict:
         hlo = Path(tmp) / "program.hlo"
         proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT / "benchmarks"), dtype, str(steps),
                                  str(repeats), str(ready), str(done), str(hlo)] + ([str(block)] if block else []),
-                                stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
         while not ready.exists() and proc.poll() is None:
             time.sleep(0.2)
         perf, data = None, Path(tmp) / "perf.data"
