@@ -177,8 +177,9 @@ def _measure(dtype, steps, repeats, tool, probes=(), block=None) -> dict:
         if proc.returncode != 0:
             raise SystemExit(f"step_anatomy worker failed:\n{err[-3000:]}")
         row = json.loads(out.strip().splitlines()[-1])
-        kernels, fusions = kernels_executed(hlo.read_text())
-        copies, _ = kernels_executed(hlo.read_text(), only="copy")
+        text = hlo.read_text()
+        kernels, fusions = kernels_executed(text)
+        copies, _ = kernels_executed(text, only="copy")
         row.update(kernels_per_step=kernels / steps, copies_per_step=copies / steps, fusions_in_program=fusions)
         if tool == "record":
             row["samples"] = _shares(data)

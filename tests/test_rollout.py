@@ -284,8 +284,9 @@ def test_the_quick_program_agrees_with_the_optimised_one_and_is_refused_under_a_
     metrics equal to round-off; under a trace, where it would change nothing, it is refused."""
     sc = short_scenario("spiral", "intermittent")
     quick = u.simulate(sc, GAINS, metrics_only=True, optimise=False)
-    assert_trees_close(quick.status, u.simulate(sc, GAINS, metrics_only=True).status)
-    assert_trees_close(quick.metrics, u.simulate(sc, GAINS, metrics_only=True).metrics, rtol=1e-11, equal_nan=True)
+    optimised = u.simulate(sc, GAINS, metrics_only=True)
+    assert_trees_close(quick.status, optimised.status)
+    assert_trees_close(quick.metrics, optimised.metrics, rtol=1e-11, equal_nan=True)
     with pytest.raises(ValueError, match="optimise: must be True or False"):
         u.simulate(sc, GAINS, metrics_only=True, optimise=1)
     with pytest.raises(ValueError, match="optimise: False sets how this call's own program is compiled"):

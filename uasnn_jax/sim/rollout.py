@@ -84,14 +84,14 @@ def simulate(scenario, gains, *, save_every=1, metrics_only=False, adjoint="auto
     mu2, settle_tol, observer_t0, settle_by: the μ₂ of κ₂, the settling threshold, the start of the
         observer's window, the time by which the error should have settled (``int_unsettled2``).
     """
-    check_batching(scenario, gains, batched=False)
-    check_scenario(scenario)
-    check_gains(gains)
     if not isinstance(optimise, bool):
         raise ValueError(f"optimise: must be True or False, got {optimise!r}")
     if not optimise and not is_concrete((scenario, gains)):
         raise ValueError("optimise: False sets how this call's own program is compiled; inside a trace (jit, vmap, "
                          "grad) the enclosing program is compiled instead (leave it True)")
+    check_batching(scenario, gains, batched=False)
+    check_scenario(scenario)
+    check_gains(gains)
     options = rollout_options(scenario, save_every=save_every, metrics_only=metrics_only, adjoint=adjoint,
                               checkpoint_every=checkpoint_every)
     cfg = metrics_config(scenario, mu2, settle_tol, observer_t0, settle_by)

@@ -5,8 +5,8 @@ or a structure-of-arrays batch (every array components first, batch last: ``phys
 outer scan runs over chunks of steps; each chunk tabulates its time-only signals
 (``signals.tabulate``) and runs an inner scan of steps over them. Each step is taken as
 ``sim.stepping`` decides; it records an ``Observation`` (with ``save_every = k``, only every k-th step's
-is kept, written as it runs), folds it into the ``Metrics`` and checks its result (``events``). With ``adjoint="discrete"`` every step goes through the hand-written adjoint
-(``sim.adjoint``) and is rematerialised in reverse mode, so the gradient's memory is bounded.
+is kept, written as it runs), folds it into the ``Metrics`` and checks its result (``events``). With
+``adjoint="discrete"`` every step goes through the hand-written adjoint (``sim.adjoint``) and is rematerialised in reverse mode, so the gradient's memory is bounded.
 """
 
 from __future__ import annotations

@@ -110,10 +110,7 @@ def _a4(envelope):
     return finite_time_coefficients(envelope.rho0, envelope.rho_inf, envelope.k, envelope.tf)[3]
 
 
-@jax.jit
-def _band_at_start(envelope, e0):
-    """(lo, hi) of (4) at the start (``band``), compiled as ``_a4`` is."""
-    return band(envelope, e0)
+_band_at_start = jax.jit(band)  # (lo, hi) of (4) at the start, compiled as ``_a4`` is
 
 
 def check_scenario(sc):
